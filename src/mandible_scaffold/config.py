@@ -180,10 +180,6 @@ class CaseConfig(StrictModel):
     input: InputSettings
     segmentation: SegmentationSettings = SegmentationSettings()
 
-    def section(self, name: str) -> dict:
-        """A JSON-ready dict of one section, for Snakemake ``params`` (change tracking)."""
-        return json.loads(getattr(self, name).model_dump_json())
-
 
 CaseEntry = Union[str, dict[str, Any]]
 
@@ -201,10 +197,16 @@ class StudyConfig(StrictModel):
 # --------------------------------------------------------------------------- loading
 
 
+_INPUT_KINDS = {"phantom", "dicom", "volume", "raw", "mask"}
+
+
 def _format_errors(err: ValidationError, source: str) -> str:
     lines = [f"{source}: invalid configuration ({err.error_count()} problem(s)):"]
     for e in err.errors():
-        loc = ".".join(str(p) for p in e["loc"] if not (isinstance(p, str) and p in {"phantom", "dicom", "volume", "raw", "mask"} and e["loc"][0] == "input" and e["loc"].index(p) == 1))
+        loc = list(e["loc"])
+        if loc[:1] == ["input"] and len(loc) > 1 and loc[1] in _INPUT_KINDS:
+            del loc[1]  # the discriminated union's tag is not a key the user wrote
+        loc = ".".join(map(str, loc))
         value = e.get("input")
         shown = json.dumps(value, default=str) if not isinstance(value, dict) else "{...}"
         if len(shown) > 80:

@@ -1,0 +1,103 @@
+"""Stage entry points on files: read the stage's inputs, call the library, write outputs.
+
+Each function is what one Snakemake rule runs (through a short script in ``scripts/``),
+and can be called directly from Python for the same result. Outputs are written
+atomically, so a failed stage leaves nothing half-written.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from .config import InputSettings, PhantomSettings, SegmentationSettings, SurfaceSettings
+from .errors import InputError
+from .volume import load_nrrd, save_volume
+
+log = logging.getLogger(__name__)
+
+
+def run_phantom(settings: PhantomSettings, out_dir: str | Path) -> dict:
+    """Write the synthetic head CT of a phantom case (DICOM series + ground truth)."""
+    from .phantom import write_phantom
+
+    truth = write_phantom(settings, out_dir)
+    log.info("phantom written to %s", out_dir)
+    return truth
+
+
+def run_import_ct(inp: InputSettings, out_volume: str | Path, out_meta: str | Path,
+                  phantom_dir: str | Path | None = None) -> None:
+    """Read the case's CT into an HU volume in LPS (``ct.nrrd``) with its reading report."""
+    from .ctio import read_dicom_series, read_input
+    from .meshqa import write_json
+
+    if inp.kind == "phantom":
+        if phantom_dir is None:
+            raise InputError("input.kind 'phantom' needs the phantom folder written by the phantom stage")
+        volume = read_dicom_series(Path(phantom_dir) / "ct")
+    elif inp.kind == "mask":
+        raise InputError("input.kind 'mask' has no CT to import; the mask goes straight to segmentation")
+    else:
+        volume = read_input(inp)
+    for w in volume.meta.get("warnings", []):
+        log.warning("%s", w)
+    # HU are integers by definition; int16 halves the cache against float32.
+    hu = np.clip(np.round(volume.data), -32768, 32767).astype(np.int16)
+    save_volume(out_volume, volume.with_data(hu))
+    write_json(_volume_report(volume), out_meta)
+
+
+def run_segment(inp: InputSettings | dict, settings: SegmentationSettings, out_mask: str | Path,
+                out_report: str | Path, ct_path: str | Path | None = None) -> None:
+    """Mandible mask from the imported CT, or from a ready mask file (``input.kind: mask``)."""
+    from .ctio import read_mask
+    from .meshqa import write_json
+    from .segmentation import isolate_mandible
+
+    if getattr(inp, "kind", None) == "mask":
+        mask = read_mask(inp)
+        report = {"method": "ready mask", "source": str(inp.path), "label": inp.label}
+    else:
+        if ct_path is None:
+            raise InputError("segmentation of a CT needs the imported volume (ct.nrrd)")
+        hu = load_nrrd(ct_path)
+        mask, report = isolate_mandible(hu, settings)
+    voxels = int(np.count_nonzero(mask.data))
+    report.update(voxels=voxels, volume_mm3=voxels * mask.voxel_volume,
+                  spacing_mm=mask.spacing.tolist())
+    log.info("mandible mask: %d voxels, %.0f mm^3", voxels, report["volume_mm3"])
+    save_volume(out_mask, mask.with_data(mask.data.astype(np.uint8)))
+    write_json(report, out_report)
+
+
+def run_reconstruct(settings: SurfaceSettings, mask_path: str | Path, out_mesh: str | Path,
+                    out_qa: str | Path) -> None:
+    """Marching cubes of the mandible mask → ``original.stl`` (LPS mm) and its QA."""
+    from .meshqa import require_qa, write_json, write_mesh
+    from .surface import mask_to_mesh
+
+    mask = load_nrrd(mask_path)
+    mask = mask.with_data(mask.data > 0)
+    mesh = mask_to_mesh(mask, settings)
+    qa = require_qa(mesh, stage="reconstruct (original.stl)")
+    qa["mask_volume_mm3"] = float(np.count_nonzero(mask.data) * mask.voxel_volume)
+    qa["volume_vs_mask"] = qa["volume_mm3"] / qa["mask_volume_mm3"] - 1.0
+    write_mesh(mesh, out_mesh)
+    write_json(qa, out_qa)
+
+
+def _volume_report(volume) -> dict:
+    meta = {k: v for k, v in volume.meta.items() if k != "warnings"}
+    return {
+        "shape": list(volume.shape),
+        "spacing_mm": volume.spacing.tolist(),
+        "origin_mm": volume.origin.tolist(),
+        "direction": volume.direction.tolist(),
+        "frame": "LPS",
+        "value_range": [float(volume.data.min()), float(volume.data.max())],
+        "warnings": list(volume.meta.get("warnings", [])),
+        "meta": meta,
+    }

@@ -1,0 +1,172 @@
+"""Glue between Snakemake and the library: the study's cases, per-stage params and code hashes.
+
+Nothing here computes anything about bone; it keeps the Snakefile and rules free of logic.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import glob
+import hashlib
+import importlib.util
+import inspect
+import json
+import logging
+import sys
+import time
+import traceback
+import warnings
+from pathlib import Path
+
+from .config import CaseConfig, load_study, read_yaml
+from .errors import ConfigError, ScaffoldError
+
+DEFAULT_CONFIG = Path("config") / "config.yaml"
+
+#: Library modules each stage's result depends on. A change to any of these files
+#: changes the stage's ``code`` param, which makes Snakemake rerun that stage
+#: (Snakemake does not look inside an installed package by itself).
+STAGE_MODULES: dict[str, tuple[str, ...]] = {
+    "phantom": ("phantom", "dicom", "volume"),
+    "import_ct": ("ctio", "dicom", "volume"),
+    "segment": ("segmentation", "ctio", "volume"),
+    "reconstruct": ("surface", "meshqa", "volume"),
+}
+
+#: The entry point in :mod:`mandible_scaffold.pipeline` of each stage.
+STAGE_ENTRY = {
+    "phantom": "run_phantom",
+    "import_ct": "run_import_ct",
+    "segment": "run_segment",
+    "reconstruct": "run_reconstruct",
+}
+
+WILDCARD_CASE = r"[A-Za-z0-9_-]+"
+
+
+def code_hash(stage: str) -> str:
+    """SHA-256 (16 hex) of the code a stage runs: its library modules and its pipeline entry.
+
+    Settings are not part of it (they are params of their own, section by section), so
+    editing config.py or another stage's entry point reruns nothing by itself.
+    """
+    from . import pipeline
+
+    h = hashlib.sha256()
+    for name in STAGE_MODULES[stage]:
+        spec = importlib.util.find_spec(f"mandible_scaffold.{name}")
+        if spec is None or spec.origin is None:
+            raise ConfigError(f"stage '{stage}': library module mandible_scaffold.{name} not found")
+        h.update(name.encode())
+        h.update(Path(spec.origin).read_bytes())
+    h.update(inspect.getsource(getattr(pipeline, STAGE_ENTRY[stage])).encode())
+    return h.hexdigest()[:16]
+
+
+class Study:
+    """The cases of one Snakemake run, validated up front (a bad case file stops the dry run)."""
+
+    def __init__(self, cases: dict[str, CaseConfig]):
+        self.cases = cases
+
+    @classmethod
+    def from_snakemake(cls, config: dict) -> "Study":
+        """Build from Snakemake's ``config``; empty means the built-in sample study."""
+        if config:
+            return cls(load_study(dict(config)))
+        return cls(load_study(read_yaml(DEFAULT_CONFIG), str(DEFAULT_CONFIG)))
+
+    @property
+    def ids(self) -> list[str]:
+        return list(self.cases)
+
+    def __getitem__(self, case_id: str) -> CaseConfig:
+        return self.cases[case_id]
+
+    def section(self, case_id: str, path: str, exclude: tuple[str, ...] = ()) -> dict:
+        """Settings at a dotted ``path`` of one case as a JSON-ready dict (a rule's params:
+        Snakemake reruns the rule when they change). ``exclude`` drops sub-sections that
+        belong to another stage."""
+        obj = self.cases[case_id]
+        for part in path.split("."):
+            obj = getattr(obj, part)
+        data = json.loads(obj.model_dump_json())
+        return {k: v for k, v in data.items() if k not in exclude}
+
+    def segment_source(self, case_id: str) -> dict:
+        """What the segmentation stage needs of ``input``: all of it for a ready mask,
+        only the kind otherwise (CT reading settings reach it through ct.nrrd)."""
+        inp = self.cases[case_id].input
+        return self.section(case_id, "input") if inp.kind == "mask" else {"kind": inp.kind}
+
+    def ids_with_input(self, *kinds: str) -> list[str]:
+        return [cid for cid, c in self.cases.items() if c.input.kind in kinds]
+
+    def ct_source(self, case_id: str) -> list[str]:
+        """Files the import stage reads (so Snakemake reruns it when they change)."""
+        inp = self.cases[case_id].input
+        if inp.kind == "phantom":
+            return [f"results/{case_id}/phantom"]
+        if inp.kind == "mask":
+            return []
+        if inp.kind == "dicom":
+            root = Path(inp.path)
+            if not root.is_dir():
+                raise ConfigError(f"case '{case_id}': input.path = '{inp.path}' is not a folder "
+                                  f"(run from the project root; relative paths are relative to it)")
+            return sorted(str(p) for p in root.rglob("*") if p.is_file())
+        if inp.kind == "raw":
+            files = sorted(glob.glob(inp.path))
+            if not files:
+                raise ConfigError(f"case '{case_id}': input.path = '{inp.path}' matches no file")
+            return files
+        if not Path(inp.path).is_file():
+            raise ConfigError(f"case '{case_id}': input.path = '{inp.path}' not found")
+        return [str(inp.path)]
+
+    def mask_source(self, case_id: str) -> dict[str, str]:
+        """Input of the segmentation stage: the imported CT, or a ready mask file."""
+        inp = self.cases[case_id].input
+        if inp.kind == "mask":
+            if not Path(inp.path).is_file():
+                raise ConfigError(f"case '{case_id}': input.path = '{inp.path}' not found")
+            return {"mask": str(inp.path)}
+        return {"ct": f"results/{case_id}/ct.nrrd"}
+
+
+@contextlib.contextmanager
+def stage_logging(log_path: str | Path, stage: str, case_id: str):
+    """Send logging and warnings of one stage to its Snakemake log file.
+
+    On an error the message (and, for unexpected errors, the traceback) is written to
+    the log and to stderr, then re-raised so Snakemake marks the job failed and
+    removes its outputs.
+    """
+    log_path = Path(log_path)
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    handler = logging.FileHandler(log_path, mode="w")
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger()
+    root.addHandler(handler)
+    root.setLevel(logging.INFO)
+    logging.captureWarnings(True)
+    log = logging.getLogger(f"mandible_scaffold.{stage}")
+    start = time.perf_counter()
+    log.info("case %s: stage %s started", case_id, stage)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("always")
+            yield log
+    except ScaffoldError as exc:
+        log.error("%s", exc)
+        print(f"[{case_id}/{stage}] ERROR: {exc}", file=sys.stderr)
+        raise
+    except Exception:
+        log.error("unexpected failure:\n%s", traceback.format_exc())
+        raise
+    else:
+        log.info("case %s: stage %s done in %.2f s", case_id, stage, time.perf_counter() - start)
+    finally:
+        root.removeHandler(handler)
+        handler.close()
+
