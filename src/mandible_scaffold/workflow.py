@@ -54,13 +54,18 @@ def code_hash(stage: str) -> str:
 
     h = hashlib.sha256()
     for name in STAGE_MODULES[stage]:
-        spec = importlib.util.find_spec(f"mandible_scaffold.{name}")
-        if spec is None or spec.origin is None:
-            raise ConfigError(f"stage '{stage}': library module mandible_scaffold.{name} not found")
         h.update(name.encode())
-        h.update(Path(spec.origin).read_bytes())
+        h.update(module_file(name).read_bytes())
     h.update(inspect.getsource(getattr(pipeline, STAGE_ENTRY[stage])).encode())
     return h.hexdigest()[:16]
+
+
+def module_file(name: str) -> Path:
+    """Source file of library module ``mandible_scaffold.<name>``."""
+    spec = importlib.util.find_spec(f"mandible_scaffold.{name}")
+    if spec is None or spec.origin is None:
+        raise ConfigError(f"library module mandible_scaffold.{name} not found (is the package installed?)")
+    return Path(spec.origin)
 
 
 class Study:
