@@ -96,3 +96,14 @@ def test_study_duplicate_ids_and_bad_entry(tmp_path, monkeypatch):
 def test_neither_case_nor_study():
     with pytest.raises(ConfigError, match="neither a case"):
         load_study({"foo": 1})
+
+
+def test_cli_validate_reports_good_and_bad(tmp_path, capsys, monkeypatch):
+    from mandible_scaffold.cli import main
+
+    monkeypatch.chdir(ROOT)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("case: {id: 'x/y'}\ninput: {kind: phantom}\n")
+    assert main(["validate", "config/cases/phantom_left.yaml"]) == 0
+    assert main(["validate", str(bad)]) == 1
+    assert "case.id" in capsys.readouterr().err
