@@ -127,6 +127,14 @@ class RawInput(StrictModel):
             raise ValueError("must be an integer or float dtype such as '>i2'")
         return v
 
+    @field_validator("orientation")
+    @classmethod
+    def _orientation_ok(cls, v: str) -> str:
+        axes = sorted({"L": 0, "R": 0, "P": 1, "A": 1, "S": 2, "I": 2}[ch] for ch in v)
+        if axes != [0, 1, 2]:
+            raise ValueError(f"'{v}': each of L/R, P/A and S/I must appear exactly once (e.g. 'LPS', 'LPI')")
+        return v
+
 
 class MaskInput(StrictModel):
     kind: Literal["mask"]
