@@ -39,3 +39,113 @@ OUTSIDE_SCAN_HU = -1024.0
 
 #: |cos| between two axes of a volume's affine above which it counts as non-orthogonal.
 AFFINE_ORTHOGONALITY_TOL = 1e-3
+
+# --------------------------------------------------------------------------- mandible isolation
+# Anatomical plausibility ranges of an adult (or adolescent) mandible, used to recognise the
+# mandible among the bone components of a head CT. Deliberately wide: they reject the skull,
+# spine, hyoid and maxilla, not unusual mandibles.
+
+#: Left-right extent (condyle to condyle, outer), mm.
+MANDIBLE_WIDTH_MM = (70.0, 130.0)
+#: Antero-posterior extent (chin to condyle / gonion), mm.
+MANDIBLE_DEPTH_MM = (45.0, 130.0)
+#: Supero-inferior extent (condyle or coronoid to the lower border of the chin), mm.
+MANDIBLE_HEIGHT_MM = (30.0, 120.0)
+#: Bone volume of the mask (cortical shell with or without filled cancellous bone), mm^3.
+MANDIBLE_VOLUME_MM3 = (10_000.0, 200_000.0)
+
+#: Voxel size (mm) of the coarse grid on which the erosion search runs for fine scans.
+SEPARATION_GRID_MM = 0.8
+#: Step (mm) of the progressive erosion.
+SEPARATION_STEP_MM = 0.25
+#: Eroded fragments below this volume (mm^3) are not watershed markers of their own: they are
+#: flooded from the neighbour with the widest bone connection (teeth, coronoid tips).
+SEPARATION_MARKER_MIN_MM3 = 300.0
+#: After the watershed, regions below this fraction of the mandible's volume that touch it are
+#: merged into the neighbour they share the largest contact with (loose teeth, fragments).
+SEPARATION_MERGE_FRACTION = 0.1
+
+#: Radius (mm) of the in-plane opening in metal-artefact slices: thinner structures are
+#: streak candidates.
+STREAK_HALF_WIDTH_MM = 2.5
+#: Voxels saturated at the scanner maximum count as metal when at least this many share the
+#: maximum value (a clipping plateau) and it lies this far above hu_min.
+CLIP_PLATEAU_MIN_VOXELS = 50
+CLIP_PLATEAU_MIN_ABOVE_BONE_HU = 1000.0
+
+#: Mesh shells with fewer faces than this are dropped as degenerate debris.
+MESH_MIN_SHELL_FACES = 20
+
+# --------------------------------------------------------------------------- repair model (§3.2)
+
+#: Defect envelope: stump cross-sections swept between the resection points, scaled about their
+#: centroid by this factor and grown by this margin (mm); see ``repair_config.DefectSettings``.
+DEFECT_ENVELOPE_SCALE = 1.5
+DEFECT_ENVELOPE_MARGIN_MM = 6.0
+
+#: A resection plane's point must lie within this distance (mm) of the bone section it cuts.
+DEFECT_MAX_POINT_DISTANCE_MM = 10.0
+
+#: A defect region holding more than this fraction of the mandible volume is refused.
+DEFECT_MAX_VOLUME_FRACTION = 0.6
+
+#: Shortest distance (mm) between the two resection points.
+DEFECT_MIN_LENGTH_MM = 5.0
+
+#: Offset (mm) into the stump at which stump cross-sections are taken.
+DEFECT_SECTION_OFFSET_MM = 1.0
+
+#: A region reaching less than this (mm) across the mid-sagittal plane still counts as one-sided.
+MIDLINE_TOLERANCE_MM = 1.0
+
+#: Symmetry registration: fewer inliers than this fraction is a failed plane.
+SYMMETRY_MIN_INLIER_FRACTION = 0.6
+
+# --------------------------------------------------------------------------- lattice scaffold (§4)
+
+#: Default triangle budget of a lattice negative or scaffold (about 5 GB of mesh in memory).
+LATTICE_MAX_TRIANGLES = 30_000_000
+#: Margin, as a fraction of the spacing t, by which a lattice cell box is grown when testing it
+#: against the prosthesis surface: cells this close to the surface go through the Boolean, so no
+#: cell wall of the tiled negative comes near the prosthesis surface (no coplanar contacts).
+LATTICE_CELL_MARGIN_REL = 0.05
+#: Points tested per connected region of non-surface cells to decide inside / outside.
+LATTICE_INSIDE_PROBES = 3
+#: Meshes with at most this many triangles are also checked with trimesh ``is_volume`` and a
+#: manifold3d round trip; larger ones with the equivalent vectorised edge-pairing test only.
+LATTICE_FULL_CHECK_MAX_TRIANGLES = 3_000_000
+#: Relative tolerance on the volume when comparing a tiled negative with a Boolean union.
+LATTICE_VOLUME_REL_TOL = 1e-6
+#: Porosity (fraction) and pore size (mm) ranges recommended for bone scaffolds (paper §4.2).
+POROSITY_RANGE = (0.50, 0.90)
+PORE_SIZE_RANGE_MM = (0.100, 0.500)
+#: Thin structures in metal slices are kept as bone where the bone interpolated through the
+#: artefact slab from its two bounding slices lies within this distance (mm).
+STREAK_SUPPORT_MM = 3.0
+#: Enclosed in-plane (axial) holes up to this area (mm^2) in the bone mask are cancellous bone
+#: inside a cortical ring and are filled (with fill_cavities) before the mandible is separated.
+#: Larger enclosed regions (the temporal fossa inside the zygomatic arch) are not bone.
+CANCELLOUS_HOLE_MAX_MM2 = 300.0
+#: The posterior part of a mandible (rami) rises at least this far (mm) above its anterior part.
+MANDIBLE_RAMUS_RISE_MM = 15.0
+
+# --------------------------------------------------------------------------- prosthesis (§3.3)
+
+#: Teeth by HU (mirrored CT): enamel seeds at or above this (real enamel ~2500-3000+ HU, the phantom's
+#: 2850; cortical bone stays below ~2000 HU).
+TEETH_ENAMEL_MIN_HU = 2500.0
+#: Tooth voxels (dentine) at or above this, connected to enamel seeds (phantom: dentine 1800, cortex 1700).
+TEETH_DENTINE_MIN_HU = 1750.0
+#: Tooth voxels lie at most this far (mm) from the enamel: the crown and the neck, not the root.
+TEETH_REACH_MM = 4.0
+#: Alveolar crest points: repair-surface points between these distances (mm) from the teeth mask.
+TEETH_CREST_EXCLUSION_MM = 1.2
+TEETH_CREST_SHELL_MM = 4.0
+#: The crest under a tooth column is the highest crest point within this lateral radius (mm).
+TEETH_CREST_RADIUS_MM = 4.0
+#: The crown removal solid is grown by this (mm) sideways and up so the Boolean clears the tooth surface.
+TEETH_CLEARANCE_MM = 0.8
+#: Prosthesis pieces smaller than this (mm^3) are dropped as debris.
+PROSTHESIS_MIN_FRAGMENT_MM3 = 5.0
+#: The defect region must overlap the repair model by at least this volume (mm^3).
+PROSTHESIS_MIN_VOLUME_MM3 = 10.0

@@ -1,0 +1,133 @@
+"""Mandible mask → triangle mesh in patient millimetres (paper §3.1).
+
+Marching cubes (scikit-image, level 0.5) on the padded mask, vertices mapped to LPS mm by the
+volume's affine (anisotropic spacing and oblique or flipped directions included), Taubin
+(volume-preserving) smoothing, optional quadric decimation (pymeshlab), and checks that the
+result is a closed surface with outward normals.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import trimesh
+from scipy import ndimage as ndi
+
+from . import tolerances as tol
+from .config import SurfaceSettings
+from .errors import InputError, QAError
+from .volume import Volume
+
+log = logging.getLogger(__name__)
+
+
+def mask_to_mesh(mask: Volume, settings: SurfaceSettings | None = None) -> trimesh.Trimesh:
+    """Closed triangle mesh of a binary mask, in the mask's LPS millimetres.
+
+    Parameters
+    ----------
+    mask : Volume
+        Boolean (or 0/1) voxel mask with its index-to-LPS affine.
+    settings : SurfaceSettings
+        Smoothing (Taubin passes, lambda, mu) and decimation target.
+
+    Returns
+    -------
+    trimesh.Trimesh
+        Watertight mesh with outward normals (positive volume). Shells with fewer than
+        ``tolerances.MESH_MIN_SHELL_FACES`` faces are dropped. ``mesh.metadata`` records
+        what was done.
+
+    Raises
+    ------
+    InputError
+        Empty mask.
+    QAError
+        The surface is not closed or has non-positive volume after processing.
+    """
+    from skimage.measure import marching_cubes
+
+    s = settings or SurfaceSettings()
+    data = np.asarray(mask.data) > 0
+    if not data.any():
+        raise InputError(f"{mask.meta.get('source', 'mask')}: the mask is empty, there is no surface to extract")
+
+    # Crop to the mask, pad so the surface closes at the border of the volume.
+    box = ndi.find_objects(data.astype(np.uint8))[0]
+    lo = np.array([b.start for b in box])
+    pad = 2
+    field = np.pad(data[box], pad).astype(np.float32)
+    verts, faces, _, _ = marching_cubes(field, level=0.5, allow_degenerate=False)
+    del field
+    ijk = verts + (lo - pad)
+    xyz = mask.index_to_world(ijk)
+    if np.linalg.det(mask.affine[:3, :3]) < 0:
+        faces = faces[:, ::-1]  # a mirroring affine reverses the orientation of every triangle
+    mesh = trimesh.Trimesh(xyz, faces, process=True)
+    if mesh.volume < 0:
+        # skimage orients the faces by its gradient direction; make the normals point outward.
+        mesh.invert()
+    meta = {"marching_cubes": {"level": 0.5},
+            "faces_marching_cubes": int(len(mesh.faces))}
+
+    mesh, dropped = _drop_debris(mesh)
+    meta["shells_dropped"] = dropped
+
+    if s.smoothing_iterations > 0:
+        # One pass = a shrinking step (lambda) and an inflating step (mu < 0).
+        trimesh.smoothing.filter_taubin(mesh, lamb=s.smoothing_lambda, nu=-s.smoothing_mu,
+                                        iterations=2 * s.smoothing_iterations)
+        meta["taubin"] = {"passes": s.smoothing_iterations, "lambda": s.smoothing_lambda, "mu": s.smoothing_mu}
+
+    if s.target_faces is not None and len(mesh.faces) > s.target_faces:
+        dec = _decimate(mesh, s.target_faces)
+        if dec.is_watertight and dec.is_winding_consistent and dec.volume > 0:
+            meta["decimated"] = {"target_faces": s.target_faces, "faces": int(len(dec.faces))}
+            mesh = dec
+        else:
+            msg = (f"decimation to {s.target_faces} faces did not keep the surface closed; "
+                   f"the mesh is kept at {len(mesh.faces)} faces")
+            log.warning(msg)
+            meta.setdefault("warnings", []).append(msg)
+
+    if not mesh.is_watertight or not mesh.is_winding_consistent:
+        raise QAError(f"surface of {mask.meta.get('source', 'the mask')}: marching cubes mesh is not closed "
+                      f"(watertight={mesh.is_watertight}, winding consistent={mesh.is_winding_consistent})")
+    if mesh.volume <= 0:
+        raise QAError(f"surface of {mask.meta.get('source', 'the mask')}: mesh volume {mesh.volume:g} mm^3 "
+                      f"is not positive")
+    meta["frame"] = "LPS"
+    meta["units"] = "mm"
+    mesh.metadata.update(meta)
+    return mesh
+
+
+def _drop_debris(mesh: trimesh.Trimesh) -> tuple[trimesh.Trimesh, int]:
+    """Remove shells with fewer than MESH_MIN_SHELL_FACES faces (marching-cubes debris)."""
+    labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(mesh.faces))
+    counts = np.bincount(labels)
+    if counts.size <= 1:
+        return mesh, 0
+    keep = np.flatnonzero(counts >= tol.MESH_MIN_SHELL_FACES)
+    dropped = int(counts.size - keep.size)
+    if dropped == 0:
+        return mesh, 0
+    mask = np.isin(labels, keep)
+    out = mesh.submesh([np.flatnonzero(mask)], append=True)
+    return out, dropped
+
+
+def _decimate(mesh: trimesh.Trimesh, target_faces: int) -> trimesh.Trimesh:
+    """Quadric edge collapse (pymeshlab) preserving topology, boundary and normals."""
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.asarray(mesh.vertices, float),
+                               face_matrix=np.asarray(mesh.faces, np.int32)))
+    ms.meshing_decimation_quadric_edge_collapse(targetfacenum=int(target_faces), preservetopology=True,
+                                                preserveboundary=True, preservenormal=True,
+                                                qualitythr=0.3, optimalplacement=True)
+    m = ms.current_mesh()
+    out = trimesh.Trimesh(m.vertex_matrix(), m.face_matrix(), process=True)
+    return out

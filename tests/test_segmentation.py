@@ -1,0 +1,142 @@
+"""Bone window and isolation of the mandible from a head CT.
+
+Real data: CThead, courtesy of the University of North Carolina (SoftLab, "Chapel Hill Volume
+Rendering Test Data Set, Vol. II"), North Carolina Memorial Hospital, and the Stanford volume data
+archive. Its voxel size is not documented: we ASSUME 1 x 1 x 2 mm (README), so the extents and
+volumes asserted below are in those assumed millimetres.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mandible_scaffold.config import SegmentationSettings
+from mandible_scaffold.errors import InputError
+from mandible_scaffold.meshqa import require_qa
+from mandible_scaffold.segmentation import bone_mask, isolate_mandible
+from mandible_scaffold.surface import mask_to_mesh
+from mandible_scaffold.volume import Volume, affine_from
+
+
+def test_bone_mask_window_and_rescale_hint():
+    data = np.full((10, 10, 10), 40, np.int16)
+    data[2:5, 2:5, 2:5] = 1200
+    data[6, 6, 6] = 4000
+    vol = Volume(data, np.eye(4), {"source": "ct.nrrd"})
+    m = bone_mask(vol, 516, 3071)
+    assert m.sum() == 27 and not m[6, 6, 6]
+    raw = Volume((data.astype(np.int32) - 2000).astype(np.int16), np.eye(4), {"source": "ct.nrrd"})
+    with pytest.raises(InputError, match=r"ct.nrrd.*range -1960\.\.2000.*air is about -1000.*hu_offset"):
+        bone_mask(raw, 2100, 3071)
+
+
+def _ball_volume(spacing=(1.0, 1.0, 1.0)):
+    """A 30 mm ball of bone in soft tissue: bone, but nothing like a mandible."""
+    aff = affine_from(spacing, [-40, -40, -40])
+    shape = tuple(int(80 / s) for s in spacing)
+    ijk = np.indices(shape).reshape(3, -1).T
+    xyz = ijk * np.array(spacing) - 40
+    data = np.where(np.linalg.norm(xyz, axis=1) < 15, 1200, 40).reshape(shape).astype(np.int16)
+    return Volume(data, aff, {"source": "ball.nrrd"})
+
+
+def test_no_mandible_like_component_is_explained():
+    with pytest.raises(InputError, match=r"no mandible-like.*left-right extent.*segmentation.seed_mm"):
+        isolate_mandible(_ball_volume(), SegmentationSettings(max_separation_mm=1.0))
+
+
+def test_seed_outside_volume_or_not_in_bone():
+    vol = _ball_volume()
+    with pytest.raises(InputError, match="outside the volume"):
+        isolate_mandible(vol, SegmentationSettings(seed_mm=(500.0, 0.0, 0.0)))
+    with pytest.raises(InputError, match="not in bone"):
+        isolate_mandible(vol, SegmentationSettings(seed_mm=(30.0, 30.0, 30.0)))
+
+
+def test_seeded_isolation_of_a_plausible_bone():
+    # With a seed the component holding it is taken (only its size is checked): a bone of
+    # mandible-like volume touching a big block through a thin bridge is cut at the bridge.
+    aff = affine_from([1.0, 1.0, 1.0], [0, 0, 0])
+    data = np.full((120, 120, 90), 30, np.int16)
+    data[10:110, 20:60, 10:40] = 1000          # "mandible": 100 x 40 x 30 mm = 120 cm^3
+    data[10:110, 20:110, 55:85] = 1000         # big "skull" block above
+    data[58:61, 38:41, 40:55] = 1000           # 3 x 3 mm bridge (a joint contact)
+    vol = Volume(data, aff)
+    mask, rep = isolate_mandible(vol, SegmentationSettings(seed_mm=(60.0, 40.0, 20.0)))
+    assert rep["erosion_mm"] >= 1.0
+    m = mask.data
+    assert m[10:110, 20:60, 10:40].all()
+    assert not m[:, :, 55:].any()
+    assert m.sum() <= 100 * 40 * 30 + 3 * 3 * 15
+
+
+def _cthead_volume(arr):
+    # Axial slice: the face is at small j (rows run anterior → posterior, +y), columns run to the
+    # patient's left (+x; radiological display convention, which anatomy cannot confirm: the
+    # head is near-symmetric), slice index grows toward the neck (-z).
+    hu = arr.astype(np.int16) - 1024
+    return Volume(hu, affine_from([1.0, 1.0, 2.0], [0, 0, 0], np.diag([1.0, 1.0, -1.0])),
+                  {"source": "CThead", "spacing_note": "assumed 1 x 1 x 2 mm"})
+
+
+def test_cthead_mandible_alone(cthead_array):
+    """Checked by eye on front, side and top renders (/tmp/seg_png/cthead_mandible_final.png)."""
+    mask, rep = isolate_mandible(_cthead_volume(cthead_array), SegmentationSettings())
+    assert rep["metal"]["clip_value"] == pytest.approx(2248)  # fillings saturate the scanner
+    assert 0.5 <= rep["erosion_mm"] <= 2.0
+    mesh = mask_to_mesh(mask)
+    qa = require_qa(mesh, "cthead mandible")
+    assert qa["shells"] == 1
+    assert 40e3 <= qa["volume_mm3"] <= 56e3          # seen 48.2 cm^3
+    w, d, h = qa["extent_mm"]
+    assert 110 <= w <= 132 and 78 <= d <= 96 and 70 <= h <= 86   # seen 122 x 87 x 78 mm
+    v = mesh.vertices
+    lo, hi = mesh.bounds
+    xm = 0.5 * (lo[0] + hi[0])
+    depth = hi[1] - lo[1]
+    # Two condyles: the highest points of the posterior third, one on each side, far apart.
+    post = v[v[:, 1] > lo[1] + 0.66 * depth]
+    left = post[post[:, 0] > xm]
+    right = post[post[:, 0] < xm]
+    cl, cr = left[left[:, 2].argmax()], right[right[:, 2].argmax()]
+    assert cl[0] - cr[0] > 80                            # seen 102 mm
+    assert min(cl[2], cr[2]) > hi[2] - 8                 # condyles reach the top (seen 3.8 mm below)
+    # Above the lower condyle only the rami (condyles, coronoid tips): nothing near the midline,
+    # where upper teeth, maxilla or skull would be.
+    high = v[v[:, 2] > min(cl[2], cr[2]) - 5]
+    assert np.all(np.abs(high[:, 0] - xm) > 35)
+    midline = v[np.abs(v[:, 0] - xm) < 20]
+    assert midline[:, 2].max() < min(cl[2], cr[2]) - 25  # seen 32 mm below
+    # Chin: the lowest point is anterior and on the midline; no spine behind the arch.
+    chin = v[v[:, 2].argmin()]
+    assert chin[1] < lo[1] + 0.2 * depth and abs(chin[0] - xm) < 15
+    # (The vertebral bodies lie at y of about 130 mm, beyond lo + 0.75 depth = 98 mm; near the
+    # midline the mesh ends at 0.67 depth: lingual bits beside the fillings.)
+    assert not np.any((np.abs(v[:, 0] - xm) < 20) & (v[:, 1] > lo[1] + 0.75 * depth))
+
+
+@pytest.fixture(scope="module")
+def phantom_isolation():
+    phantom = pytest.importorskip("mandible_scaffold.phantom")
+    from mandible_scaffold.config import PhantomSettings
+
+    ph = phantom.make_phantom(PhantomSettings(shape=(256, 256, 124), pixel_spacing_mm=0.8,
+                                              slice_spacing_mm=1.0))
+    mask, report = isolate_mandible(ph.ct, SegmentationSettings())
+    return ph.labels.data, mask.data, report
+
+
+def test_phantom_isolation_dice(phantom_isolation):
+    lab, mask, _ = phantom_isolation
+    truth = np.isin(lab, [1, 2])  # mandible and lower teeth
+    dice = 2 * np.count_nonzero(truth & mask) / (truth.sum() + mask.sum())
+    assert dice >= 0.9  # seen 0.919
+    assert not np.isin(lab[mask], [3, 5, 6]).any()  # no maxilla, skull or spine
+
+
+@pytest.mark.xfail(strict=True, reason="known limitation: upper teeth in occlusion are flooded into the "
+                   "mandible (seen 6712 voxels = 4.3 cm^3 of label 4 on this grid)")
+def test_phantom_isolation_leaves_upper_teeth(phantom_isolation):
+    lab, mask, _ = phantom_isolation
+    assert not np.isin(lab[mask], [4]).any()
