@@ -1,0 +1,166 @@
+"""Cartesian lattice scaffold (paper §4.1): tiled unit-cell negative, one Boolean, checks."""
+
+import manifold3d as m3d
+import numpy as np
+import pytest
+import trimesh
+from pydantic import ValidationError
+
+from mandible_scaffold import lattice as L
+from mandible_scaffold import porosity as po
+from mandible_scaffold.errors import ConfigError, InputError, QAError
+from mandible_scaffold.lattice_config import LatticeSettings
+
+COARSE = {"radius_mm": 1.0, "spacing_mm": 3.0, "segments": 32}
+
+
+def _valid(mesh):
+    assert mesh.is_volume
+    man = L._to_manifold(mesh.vertices, mesh.faces)
+    assert man.status() == m3d.Error.NoError
+    return man
+
+
+@pytest.fixture(scope="module")
+def cube():
+    c = trimesh.creation.box(extents=(20, 20, 20))
+    c.apply_translation((10, 10, 10))
+    return c
+
+
+def test_cube_scaffold_valid_and_porosity(cube):
+    # t = 2.5 divides the 20 mm side: the cube holds whole periods, so its porosity is the cell's
+    s = {"radius_mm": 0.8, "spacing_mm": 2.5, "segments": 32, "origin_mm": (0.3, 0.7, 1.1)}
+    scaffold, negative, rep = L.make_scaffold(cube, s)
+    man = _valid(scaffold)
+    _valid(negative)
+    assert len(man.decompose()) == 1
+    assert rep["shells"]["solid_found"] == 1 and rep["shells"]["cavities"] == 0
+    assert rep["cells"]["interior"] > 0 and "interior cells tiled directly" in rep["method"]
+    assert rep["fragments_removed"] == 0 and rep["all_pores_open"]
+    assert scaffold.volume == pytest.approx(rep["volume_scaffold_mm3"], rel=1e-9)
+    poly = po.theoretical_polygonal(0.8, 2.5, 32)["porosity"]
+    assert abs(rep["porosity_mesh"] - poly) < 1e-6
+    assert negative.volume == pytest.approx(rep["volume_negative_mm3"], rel=1e-9)
+    assert rep["triangles"]["negative"] == rep["estimate"]["negative_triangles"]
+    assert rep["triangles"]["scaffold"] <= rep["estimate"]["scaffold_triangles"]
+
+
+def test_cube_paper_lattice(cube):
+    # paper lattice t = 3, r = 1 on 20 mm (not a whole number of periods): the porosity depends on
+    # the lattice phase; averaged over phases it is the cell's. The default phase (node at the
+    # centre) puts channels tangent to the faces: the corner slivers float and are removed.
+    poly = po.theoretical_polygonal(1.0, 3.0, 32)["porosity"]
+    scaffold, _, rep = L.make_scaffold(cube, COARSE, with_negative=False)
+    man = _valid(scaffold)
+    assert len(man.decompose()) == 1 and rep["shells"]["solid_kept"] == 1
+    assert rep["fragments_removed"] == 80 and rep["fragments_volume_mm3"] > 0
+    phases = []
+    for o in np.arange(6) * 0.5:
+        _, _, r = L.make_scaffold(cube, dict(COARSE, origin_mm=(o, o, o)), with_negative=False)
+        phases.append(r["porosity_mesh"])
+    assert max(phases) - min(phases) > 0.05
+    assert abs(np.mean(phases) - poly) < 0.005
+
+
+def test_tiled_equals_plain_boolean_in_a_box():
+    s = {"radius_mm": 0.7, "spacing_mm": 2.0, "segments": 12, "origin_mm": (0.3, -0.2, 0.1)}
+    lo, hi = (-3.0, -2.0, -1.5), (4.0, 3.0, 2.5)
+    tiled = L.build_negative(lo, hi, s)
+    plain = L.build_negative_plain(lo, hi, s)
+    assert tiled.is_volume and plain.status() == m3d.Error.NoError
+    assert tiled.volume == pytest.approx(plain.volume(), rel=1e-6)
+    est = L.estimate_triangles(lo, hi, s)
+    assert est["negative_triangles"] == len(tiled.faces)
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=2.4)
+    ball.apply_translation((0.5, 0.4, 0.5))
+    pm = L._to_manifold(ball.vertices, ball.faces)
+    a = pm - L._to_manifold(tiled.vertices, tiled.faces)
+    b = pm - plain
+    assert a.status() == b.status() == m3d.Error.NoError
+    assert a.volume() == pytest.approx(b.volume(), rel=1e-6)
+
+
+def test_make_scaffold_equals_plain_batch_subtract():
+    box = trimesh.creation.box(extents=(9.0, 7.0, 6.0))
+    box.apply_transform(trimesh.transformations.rotation_matrix(0.3, (1, 2, 3)))
+    s = {"radius_mm": 0.5, "spacing_mm": 1.5, "segments": 8}
+    scaffold, _, rep = L.make_scaffold(box, s, with_negative=False)
+    assert rep["cells"]["interior"] > 0
+    _valid(scaffold)
+    plain = L.make_scaffold_plain(box, s)
+    # the plain result keeps the floating slivers that make_scaffold removes (and reports)
+    assert len(plain.decompose()) == 1 + rep["fragments_removed"]
+    assert scaffold.volume + rep["fragments_volume_mm3"] == pytest.approx(plain.volume(), rel=1e-9)
+
+
+def test_sample_solid_coarse():
+    solid = L.bone_like_solid(subdivisions=5)
+    assert solid.is_volume and solid.volume == pytest.approx(12800, rel=0.01)
+    assert np.allclose(solid.extents, (50, 30, 20))
+    scaffold, negative, rep = L.make_scaffold(solid, COARSE)
+    _valid(scaffold)
+    assert 0.55 < rep["porosity_mesh"] < 0.68
+    assert scaffold.volume == pytest.approx(solid.volume * (1 - rep["porosity_mesh"]), rel=1e-9)
+    assert rep["shells"]["solid_kept"] == 1 and rep["enclosed_pores"] == 0
+
+
+def test_rotated_and_principal_frames():
+    box = trimesh.creation.box(extents=(12.0, 9.0, 7.5))
+    _, _, ref = L.make_scaffold(box, COARSE, with_negative=False)
+    R = trimesh.transformations.euler_matrix(*np.radians([10, 20, 30]), axes="sxyz")
+    turned = box.copy()
+    turned.apply_transform(R)
+    s_rot = dict(COARSE, frame="rotation", rotation_deg=(10, 20, 30))
+    sc, neg, rep = L.make_scaffold(turned, s_rot)
+    _valid(sc)
+    assert rep["porosity_mesh"] == pytest.approx(ref["porosity_mesh"], abs=1e-9)
+    sc2, _, rep2 = L.make_scaffold(turned, dict(COARSE, frame="principal"), with_negative=False)
+    _valid(sc2)
+    assert rep2["porosity_mesh"] == pytest.approx(ref["porosity_mesh"], abs=1e-6)
+
+
+def test_floating_fragments_are_removed():
+    # a 1 mm plate centred on a channel plane: the channels cut it into separate 1 x 1 mm squares
+    plate = trimesh.creation.box(extents=(8.0, 8.0, 1.0))
+    sc, _, rep = L.make_scaffold(plate, dict(COARSE, origin_mm=(0.0, 0.0, 0.0)), with_negative=False)
+    assert rep["fragments_removed"] > 0 and rep["fragments_volume_mm3"] > 0
+    assert any("floating fragment" in w for w in rep["warnings"])
+    man = _valid(sc)
+    assert len(man.decompose()) == 1
+
+
+def test_validation_errors():
+    with pytest.raises(ValidationError, match="spacing_mm/2"):
+        LatticeSettings(radius_mm=1.5, spacing_mm=3.0)
+    cube = trimesh.creation.box(extents=(10, 10, 10))
+    with pytest.raises(ConfigError, match="struts between them vanish"):
+        L.make_scaffold(cube, {"radius_mm": 1.6, "spacing_mm": 3.0})
+    with pytest.raises(ConfigError, match="segments"):
+        L.make_scaffold(cube, {"radius_mm": 1.0, "spacing_mm": 3.0, "segments": 6})
+    with pytest.raises(ConfigError, match="larger spacing_mm"):
+        L.make_scaffold(cube, dict(COARSE, max_triangles=10_000))
+    with pytest.raises(ConfigError, match="max_triangles"):
+        L.build_negative((0, 0, 0), (100, 100, 100), dict(COARSE, max_triangles=10_000))
+    with pytest.raises(ValidationError, match="rotation_deg"):
+        LatticeSettings(rotation_deg=(0, 0, 10))
+    # a small solid inside a strut: the negative misses it
+    tiny = trimesh.creation.box(extents=(0.4, 0.4, 0.4))
+    tiny.apply_translation((1.5, 1.5, 1.5))
+    with pytest.raises(QAError, match="misses"):
+        L.make_scaffold(tiny, dict(COARSE, origin_mm=(0.0, 0.0, 0.0)))
+    # an open mesh is not a prosthesis
+    open_box = trimesh.Trimesh(cube.vertices, cube.faces[:-1], process=False)
+    with pytest.raises(InputError, match="my_prosthesis.stl.*not watertight"):
+        L.make_scaffold(open_box, COARSE, name="my_prosthesis.stl")
+
+
+def test_edge_pairing_agrees_with_trimesh():
+    m = trimesh.creation.icosphere(subdivisions=2)
+    assert L.edges_paired(m.faces, len(m.vertices))
+    flipped = m.faces.copy()
+    flipped[0] = flipped[0, ::-1]
+    assert not L.edges_paired(flipped, len(m.vertices))
+    assert not L.edges_paired(m.faces[1:], len(m.vertices))
+    assert not L.edges_paired(np.concatenate([m.faces, m.faces]), len(m.vertices))
+    assert L.winding_number([[0, 0, 0], [3, 0, 0]], m.vertices, m.faces) == pytest.approx([1, 0], abs=1e-9)
