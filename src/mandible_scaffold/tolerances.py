@@ -149,3 +149,15 @@ TEETH_CLEARANCE_MM = 0.8
 PROSTHESIS_MIN_FRAGMENT_MM3 = 5.0
 #: The defect region must overlap the repair model by at least this volume (mm^3).
 PROSTHESIS_MIN_VOLUME_MM3 = 10.0
+
+# --------------------------------------------------------------------------- mandible isolation (2)
+
+#: Mid-sagittal plane of the bone by reflection: below this fraction of reflected bone samples
+#: landing in bone the head counts as too asymmetric to tell (the box centre is the midline).
+MIDSAGITTAL_MIN_SCORE = 0.5
+#: A separate bone piece is the other half of a mandible with a segmental defect (a ramus stump)
+#: when at least this fraction of it, mirrored across the mid-sagittal plane, lies within
+#: ``MANDIBLE_FRAGMENT_MIRROR_MM`` of the kept mandible, and it is at least this large (mm^3).
+MANDIBLE_FRAGMENT_MIRROR_FRACTION = 0.6
+MANDIBLE_FRAGMENT_MIRROR_MM = 5.0
+MANDIBLE_FRAGMENT_MIN_MM3 = 1500.0

@@ -1,0 +1,310 @@
+"""Evaluate the repair model (paper §3.2) on real mandibles with defects cut on purpose.
+
+Data: the 14 mandible masks in ../shared/data/mandible_masks (seven radiotherapy CTs, each
+segmented by an oncologist and a radiographer): TCIA head-and-neck segmentation set of
+Nikolov et al., "Clinically applicable segmentation of head and neck anatomy for radiotherapy",
+arXiv:1809.04430 (JMIR 2021), CTs from TCIA (Head-Neck Cetuximab, TCGA-HNSC); CC BY 4.0.
+
+For every mask: surface mesh, mid-sagittal plane of the intact mandible, an arch centreline,
+then three defects from the anatomy (resection planes placed automatically):
+  lateral   a body segment 35 mm long along the arch (25..60 mm from the symphysis), sides alternate
+  angle     ramus and angle: a body cut 20 mm in front of the gonion and a ramus cut 22 mm above it
+  midline   the symphysis, 34 mm along the arch centred on the mid-sagittal plane
+The defect is cut out (original − region), repaired, and the rebuilt region is compared with the
+intact mandible inside the same region: symmetric mean surface distance, HD95 (max of the two
+directed 95th percentiles) and the region's volume error. Midline defects are repaired by both
+hole-filling methods (loft, poisson) for the comparison.
+
+Usage:  python benchmarks/eval_repair.py [--cases N] [--png DIR] [--json OUT]
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
+
+from mandible_scaffold.defect import defect_region, section_loops, to_manifold, to_trimesh, unit  # noqa: E402
+from mandible_scaffold.errors import ScaffoldError  # noqa: E402
+from mandible_scaffold.repair import repair_model  # noqa: E402
+from mandible_scaffold.repair_config import DefectSettings, HoleFillSettings, RepairSettings  # noqa: E402
+from mandible_scaffold.symmetry import find_symmetry_plane  # noqa: E402
+from mandible_scaffold.volume import load_nrrd  # noqa: E402
+
+MASKS = ROOT.parent / "shared" / "data" / "mandible_masks"
+
+
+def mask_mesh(path) -> trimesh.Trimesh:
+    """Surface of a mask: mandible_scaffold.surface.mask_to_mesh when available, else marching cubes."""
+    vol = load_nrrd(path)
+    try:
+        from mandible_scaffold.surface import mask_to_mesh  # type: ignore
+        mesh = mask_to_mesh(vol.with_data(vol.data > 0))
+        if isinstance(mesh, trimesh.Trimesh) and mesh.is_volume:
+            return mesh
+    except Exception:
+        pass
+    from skimage.measure import marching_cubes
+
+    m = vol.data > 0
+    idx = np.argwhere(m)
+    lo, hi = idx.min(0) - 2, idx.max(0) + 3
+    lo = np.maximum(lo, 0)
+    sub = np.pad(m[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]], 1).astype(np.float32)
+    v, f, _, _ = marching_cubes(sub, 0.5)
+    v = v - 1 + lo
+    mesh = trimesh.Trimesh(vol.index_to_world(v), f, process=True)
+    comps = mesh.split(only_watertight=True)
+    mesh = max(comps, key=lambda c: abs(c.volume))
+    if mesh.volume < 0:
+        mesh.invert()
+    trimesh.smoothing.filter_taubin(mesh, lamb=0.5, nu=0.53, iterations=10)
+    return mesh
+
+
+def frame(plane):
+    """(e_lr, e_ap, e_si): plane normal (to the left), posterior, superior."""
+    e_lr = unit(plane["normal"])
+    y = np.array([0.0, 1.0, 0.0])
+    e_ap = unit(y - (y @ e_lr) * e_lr)
+    return e_lr, e_ap, np.cross(e_lr, e_ap)
+
+
+def arch_centreline(mesh, plane):
+    """Arch centreline by polar binning of surface points about a centre behind the chin.
+
+    Returns arc length s (0 at the mid-sagittal plane, + to the left), points (n, 3), tangents.
+    """
+    e_lr, e_ap, e_si = frame(plane)
+    p0 = np.asarray(plane["point"])
+    pts, _ = trimesh.sample.sample_surface(mesh, 60000, seed=0)
+    q = pts - p0
+    a, b = q @ e_lr, q @ e_ap
+    b_chin = np.percentile(b, 0.5)
+    b_o = b_chin + 40.0
+    phi = np.degrees(np.arctan2(a, b_o - b))
+    bins = np.arange(-100, 101, 4)
+    cents, angs = [], []
+    for lo, hi in zip(bins[:-1], bins[1:]):
+        sel = (phi >= lo) & (phi < hi)
+        if sel.sum() > 50:
+            cents.append(pts[sel].mean(axis=0))
+            angs.append(0.5 * (lo + hi))
+    c = np.asarray(cents)
+    # smooth
+    k = np.array([1, 2, 3, 2, 1], float)
+    k /= k.sum()
+    cs = np.stack([np.convolve(np.pad(c[:, j], 2, mode="edge"), k, mode="valid") for j in range(3)], 1)
+    seg = np.linalg.norm(np.diff(cs, axis=0), axis=1)
+    s = np.r_[0, np.cumsum(seg)]
+    # zero at the mid-sagittal plane
+    d = (cs - p0) @ e_lr
+    i = int(np.argmin(np.abs(d)))
+    s = s - s[i]
+    if np.mean(d[s > 0]) < 0:
+        s = -s
+    order = np.argsort(s)
+    s, cs = s[order], cs[order]
+    tan = unit(np.gradient(cs, s, axis=0))
+    return s, cs, tan
+
+
+def at(s, cs, tan, s0):
+    p = np.stack([np.interp(s0, s, cs[:, j]) for j in range(3)])
+    t = unit(np.stack([np.interp(s0, s, tan[:, j]) for j in range(3)]))
+    return p, t
+
+
+def section_centroid(mesh, origin, normal, near):
+    loops = section_loops(mesh, origin, normal)
+    if not loops:
+        return None
+    cents = [lp.mean(axis=0) for lp in loops]
+    k = int(np.argmin([np.linalg.norm(c - near) for c in cents]))
+    return cents[k]
+
+
+def defects_for(mesh, plane, side_sign):
+    """Three DefectSettings dicts: lateral, angle, midline."""
+    s, cs, tan = arch_centreline(mesh, plane)
+    out = {}
+    pa, ta = at(s, cs, tan, side_sign * 25.0)
+    pb, tb = at(s, cs, tan, side_sign * 60.0)
+    out["lateral"] = dict(planes=[dict(point=pa.tolist(), normal=ta.tolist()),
+                                  dict(point=pb.tolist(), normal=tb.tolist())],
+                          side="left" if side_sign > 0 else "right")
+    pa, ta = at(s, cs, tan, -17.0)
+    pb, tb = at(s, cs, tan, 17.0)
+    out["midline"] = dict(planes=[dict(point=pa.tolist(), normal=ta.tolist()),
+                                  dict(point=pb.tolist(), normal=tb.tolist())], side="midline")
+    # angle: gonion = most posterior-inferior point on that side
+    e_lr, e_ap, e_si = frame(plane)
+    v = mesh.vertices - np.asarray(plane["point"])
+    side = side_sign * (v @ e_lr) > 15
+    score = (v @ e_ap) - (v @ e_si)
+    g = mesh.vertices[np.flatnonzero(side)[np.argmax(score[side])]]
+    body_o = g - 20.0 * e_ap + 8.0 * e_si
+    body_c = section_centroid(mesh, body_o, e_ap, body_o)
+    ramus_o = g + 22.0 * e_si - 6.0 * e_ap
+    ramus_c = section_centroid(mesh, ramus_o, e_si, ramus_o)
+    if body_c is not None and ramus_c is not None:
+        out["angle"] = dict(planes=[dict(point=body_c.tolist(), normal=e_ap.tolist()),
+                                    dict(point=ramus_c.tolist(), normal=e_si.tolist())],
+                            side="left" if side_sign > 0 else "right")
+    return out
+
+
+def surface_metrics(repair, intact, region, n=4000):
+    """Symmetric surface distances inside the region and the region's volume error."""
+    from trimesh.proximity import closest_point
+
+    def pts_in(mesh):
+        p, _ = trimesh.sample.sample_surface(mesh, 60000, seed=3)
+        p = p[region.contains(p)]
+        return p[:n]
+
+    a = pts_in(repair)
+    b = pts_in(intact)
+    da = closest_point(intact, a)[1]
+    db = closest_point(repair, b)[1]
+    gt = to_manifold(intact, "intact") ^ region.manifold
+    rp = to_manifold(repair, "repair") ^ region.manifold
+    return {"mean_mm": float(np.mean(np.r_[da, db])),
+            "hd95_mm": float(max(np.percentile(da, 95), np.percentile(db, 95))),
+            "max_mm": float(max(da.max(), db.max())),
+            "vol_err_pct": float(100 * (rp.volume() - gt.volume()) / gt.volume()),
+            "gt_volume_mm3": float(gt.volume())}
+
+
+def render(meshes, titles, path, region=None):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    views = ((0, -90), (90, -90))
+    fig = plt.figure(figsize=(9, 3.6 * len(meshes)))
+    light = unit(np.array([0.3, -0.8, 0.5]))
+    lo, hi = meshes[0].bounds
+    c, r = (lo + hi) / 2, (hi - lo).max() / 2
+    for i, m in enumerate(meshes):
+        for j, (el, az) in enumerate(views):
+            ax = fig.add_subplot(len(meshes), 2, 2 * i + j + 1, projection="3d")
+            f = m.faces
+            if len(f) > 50000:
+                f = f[np.random.default_rng(0).choice(len(f), 50000, replace=False)]
+            tri = m.vertices[f]
+            nrm = unit(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]) + 1e-12)
+            sh = 0.25 + 0.75 * np.clip(nrm @ light, 0, 1)
+            ax.add_collection3d(Poly3DCollection(tri, facecolors=np.array([0.85, 0.79, 0.64]) * sh[:, None],
+                                                 edgecolor="none"))
+            if region is not None and i == 0:
+                rt = region.vertices[region.faces]
+                ax.add_collection3d(Poly3DCollection(rt, facecolors=(1, 0, 0, 0.2), edgecolor="none"))
+            ax.set_xlim(c[0] - r, c[0] + r); ax.set_ylim(c[1] - r, c[1] + r); ax.set_zlim(c[2] - r, c[2] + r)
+            ax.view_init(el, az)
+            ax.set_axis_off()
+            ax.set_title(f"{titles[i]} ({'front' if el == 0 else 'top'})", fontsize=8)
+    plt.tight_layout()
+    fig.savefig(path, dpi=75)
+    plt.close(fig)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--cases", type=int, default=0, help="only the first N masks (0: all)")
+    ap.add_argument("--only", default="", help="comma list of defect kinds")
+    ap.add_argument("--png", default="/tmp/repair_png")
+    ap.add_argument("--json", default="")
+    ap.add_argument("--poisson-cases", type=int, default=4,
+                    help="compare the poisson hole filling on the first N masks only (it is slow)")
+    args = ap.parse_args(argv)
+    files = sorted(glob.glob(str(MASKS / "*.nrrd")))
+    if not files:
+        print(f"no masks in {MASKS}: nothing to evaluate")
+        return 0
+    if args.cases:
+        files = files[: args.cases]
+    kinds = args.only.split(",") if args.only else ["lateral", "angle", "midline"]
+    Path(args.png).mkdir(parents=True, exist_ok=True)
+    rows = []
+    for ci, f in enumerate(files):
+        name = Path(f).stem.replace("validation_", "")
+        t0 = time.time()
+        intact = mask_mesh(f)
+        plane0 = find_symmetry_plane(intact)
+        sign = 1 if ci % 2 == 0 else -1
+        defs = defects_for(intact, plane0, sign)
+        print(f"# {name}: {len(intact.faces)} faces, {intact.volume / 1000:.1f} cm3, plane rms "
+              f"{plane0['rms_mm']:.2f} mm, inliers {plane0['inlier_fraction']:.2f} ({time.time() - t0:.0f} s)",
+              flush=True)
+        for kind in kinds:
+            if kind not in defs:
+                rows.append(dict(case=name, defect=kind, error="could not place the planes"))
+                continue
+            variants = [("mirror", None)]
+            if kind == "midline":
+                variants = [("loft", "loft")] + ([("poisson", "poisson")] if ci < args.poisson_cases else [])
+            try:
+                ds = DefectSettings(**defs[kind])
+                region = defect_region(intact, ds, plane0)
+                cut = to_trimesh(to_manifold(intact, "intact") - region.manifold)
+            except ScaffoldError as e:
+                rows.append(dict(case=name, defect=kind, error=str(e)[:120]))
+                print(rows[-1], flush=True)
+                continue
+            for label, hf in variants:
+                t1 = time.time()
+                try:
+                    rs = RepairSettings(hole_fill=HoleFillSettings(method=hf)) if hf else RepairSettings()
+                    rep, mir, rpt = repair_model(cut, ds, rs)
+                    met = surface_metrics(rep, intact, region)
+                    ang = np.degrees(np.arccos(min(1.0, abs(np.dot(rpt["plane"]["normal"], plane0["normal"])))))
+                    row = dict(case=name, defect=kind, method=rpt["method"] + ("/" + hf if hf else ""),
+                               position=rpt["position"], plane_rms=rpt["plane"].get("rms_mm", float("nan")),
+                               plane_dev_deg=float(ang), seconds=time.time() - t1, **met)
+                    if ci < 2 or kind == "midline" and ci < 4:
+                        render([cut, mir, rep, intact], ["cut + region", "mirror", f"repair ({label})", "intact"],
+                               Path(args.png) / f"eval_{name}_{kind}_{label}.png", region=region.mesh)
+                except ScaffoldError as e:
+                    row = dict(case=name, defect=kind, method=label, error=str(e)[:160])
+                rows.append(row)
+                print({k: (round(v, 3) if isinstance(v, float) else v) for k, v in row.items()}, flush=True)
+    # table
+    print("\n| case | defect | method | pos | mean mm | HD95 mm | vol err % | plane rms | s |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        if "error" in r:
+            print(f"| {r['case']} | {r['defect']} | {r.get('method', '')} | error: {r['error'][:80]} |")
+        else:
+            print(f"| {r['case']} | {r['defect']} | {r['method']} | {r['position']} | {r['mean_mm']:.2f} | "
+                  f"{r['hd95_mm']:.2f} | {r['vol_err_pct']:+.1f} | {r['plane_rms']:.2f} | {r['seconds']:.0f} |")
+    print("\nsummary (median over cases; targets: lateral mirror mean <= 1.0, HD95 <= 2.5; "
+          "midline hole fill mean <= 1.5, HD95 <= 3.5):")
+    for kind in kinds:
+        for meth in sorted({r.get("method") for r in rows if r["defect"] == kind and "error" not in r}):
+            sel = [r for r in rows if r["defect"] == kind and r.get("method") == meth and "error" not in r]
+            if sel:
+                print(f"  {kind:8s} {meth:22s} n={len(sel):2d}  mean {np.median([r['mean_mm'] for r in sel]):.2f} "
+                      f"(max {max(r['mean_mm'] for r in sel):.2f})  HD95 {np.median([r['hd95_mm'] for r in sel]):.2f} "
+                      f"(max {max(r['hd95_mm'] for r in sel):.2f})  |vol err| "
+                      f"{np.median([abs(r['vol_err_pct']) for r in sel]):.1f} %")
+        nerr = sum(1 for r in rows if r["defect"] == kind and "error" in r)
+        if nerr:
+            print(f"  {kind:8s} errors: {nerr}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,313 @@
+"""Repair model (paper §3.2): mirror substitution and hole filling across the midline.
+
+``repair_model(original, defect_settings, repair_settings) -> (repair, mirror, report)``
+
+1. Defect region from the resection planes (:func:`defect.defect_region`).
+2. Mid-sagittal plane, automatic (:func:`symmetry.find_symmetry_plane`, defect ignored) or given.
+3. Mirror model: the original mapped by the registered reflection, refined by a rigid fit on
+   the healthy bone next to the defect.
+4. Position 1 or 2 (one side): repair = (original − region) ∪ (mirror ∩ region), seams smoothed.
+   Position 3 (across the midline): the mirror substitutes what it covers (where the mirrored
+   bone comes from healthy bone), the rest of the gap is bridged by a loft of the stump
+   cross-sections along a C1 Hermite curve of the arch, tangent-continuous with the stumps
+   (or, optionally, a screened Poisson surface on stump and loft points).
+Every Boolean is manifold3d on inputs validated with ``is_volume`` and ``status()``; the result
+is one watertight shell.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+from . import tolerances as tol
+from .defect import (DefectRegion, build_region, check_manifold, classify_position, loft_mesh,
+                     stump_section, sweep_sections, to_manifold, to_trimesh, unit)
+from .errors import ConfigError, InputError, QAError
+from .symmetry import find_symmetry_plane, plane_dict, trimmed_icp
+
+
+# --------------------------------------------------------------------------- synthetic test shape
+
+
+def synthetic_mandible(scale: float = 1.0, n_along: int = 120, n_around: int = 40) -> trimesh.Trimesh:
+    """A mandible-like closed mesh, exactly symmetric about x = 0 (LPS mm, chin at -y).
+
+    An elliptical tube swept along a parabolic arch that bends up into two rami; for tests
+    and benchmarks (not anatomy).
+    """
+    import manifold3d as m3
+    from scipy.interpolate import splev, splprep
+
+    ctrl = np.array([[-4, -46, 0], [0, -46, 0], [14, -42, 0], [28, -30, 0], [38, -14, 0],
+                     [44, 0, 2], [47, 12, 10], [48, 18, 26], [47, 17, 44], [46, 15, 56]], float) * scale
+    tck, _ = splprep(ctrl.T, s=0, k=3)
+    t = np.linspace(0, 1, n_along)
+    curve = np.array(splev(t, tck)).T
+    der = unit(np.array(splev(t, tck, der=1)).T)
+    from .defect import rotation_minimizing_frames
+    u, w = rotation_minimizing_frames(curve, der, np.array([0, 0, 1.0]))
+    arc = np.r_[0, np.cumsum(np.linalg.norm(np.diff(curve, axis=0), axis=1))]
+    fr = arc / arc[-1]
+    a = (11.0 - 3.0 * np.exp(-((fr - 0.55) / 0.12) ** 2)) * scale   # height, narrower at the angle
+    b = (6.0 - 1.5 * fr) * scale                                        # thickness
+    th = np.linspace(0, 2 * np.pi, n_around, endpoint=False)
+    rings = curve[:, None, :] + (a[:, None, None] * np.cos(th)[None, :, None] * u[:, None, :]
+                                 + b[:, None, None] * np.sin(th)[None, :, None] * w[:, None, :])
+    from .defect import Sweep
+    half = loft_mesh(Sweep(rings, curve, t))
+    hm = to_manifold(half, "synthetic half")
+    full = hm + hm.mirror([1.0, 0.0, 0.0])
+    return to_trimesh(check_manifold(full, "synthetic mandible"))
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def transform_mesh(mesh: trimesh.Trimesh, M) -> trimesh.Trimesh:
+    out = mesh.copy()
+    out.apply_transform(np.asarray(M, float))   # trimesh re-orients faces for reflections
+    return out
+
+
+def _manifold_transform(man, M):
+    M = np.asarray(M, float)
+    return man.transform(M[:3, :4].tolist())
+
+
+def _largest_shell(man, what: str, substitute_volume: float, setting: str):
+    comps = sorted(man.decompose(), key=lambda c: -c.volume())
+    if not comps:
+        raise QAError(f"{what}: the result is empty")
+    total = sum(c.volume() for c in comps)
+    lost = total - comps[0].volume()
+    if substitute_volume > 0 and lost > 0.05 * substitute_volume + 1.0:
+        raise QAError(f"{what}: the substitute does not connect to the stumps ({lost:.0f} mm³ of "
+                      f"{total:.0f} mm³ form separate pieces); check the defect planes and {setting}")
+    return comps[0], float(lost), len(comps)
+
+
+def smooth_seams(mesh: trimesh.Trimesh, seams, width: float, iterations: int) -> tuple[trimesh.Trimesh, int]:
+    """Taubin smoothing restricted to vertices within ``width`` mm of the seam planes.
+
+    ``seams``: list of (point, normal, centre, radius); a vertex is a seam vertex when it is
+    within ``width`` of the plane and within 2 * radius + width of the centre.
+    """
+    if iterations == 0 or width == 0 or not seams:
+        return mesh, 0
+    v = mesh.vertices
+    mask = np.zeros(len(v), bool)
+    for p, n, c, r in seams:
+        mask |= (np.abs((v - p) @ n) < width) & (np.linalg.norm(v - c, axis=1) < 2 * r + width)
+    if not mask.any():
+        return mesh, 0
+    import scipy.sparse as sp
+
+    out = mesh.copy()
+    e = out.edges_unique
+    nv = len(v)
+    adj = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
+                        shape=(nv, nv)).tocsr()
+    deg = np.asarray(adj.sum(axis=1)).ravel()
+    L = sp.diags(1.0 / np.maximum(deg, 1)) @ adj          # umbrella operator
+    keep = sp.diags((~mask).astype(float))
+    L = (sp.diags(mask.astype(float)) @ L + keep).tocsr()   # pinned rows: identity
+    trimesh.smoothing.filter_taubin(out, lamb=0.5, nu=0.53, iterations=iterations, laplacian_operator=L)
+    return out, int(mask.sum())
+
+
+def local_register(mirror, original, region: DefectRegion, radius: float, settings):
+    """Rigid refinement of the mirror on the healthy bone within ``radius`` mm of the region."""
+    s = settings.symmetry
+    tp, fi = trimesh.sample.sample_surface(original, 4 * s.n_samples, seed=s.seed)
+    tn = original.face_normals[fi]
+    sp, _ = trimesh.sample.sample_surface(mirror, s.n_samples, seed=s.seed + 1)
+    near_t = region.contains(tp, margin=radius) & ~region.contains(tp, margin=s.exclude_margin_mm)
+    near_s = region.contains(sp, margin=radius) & ~region.contains(sp, margin=s.exclude_margin_mm)
+    if near_t.sum() < 200 or near_s.sum() < 200:
+        return np.eye(4), {"local_registration": "skipped (too little healthy bone near the defect)"}
+    tree = cKDTree(tp[near_t])
+    _, r0 = trimmed_icp(sp[near_s], tree, tp[near_t], tn[near_t], trim=s.trim_fraction, iters=0)
+    T, r1 = trimmed_icp(sp[near_s], tree, tp[near_t], tn[near_t], trim=s.trim_fraction, iters=s.max_iterations)
+    k = int(s.trim_fraction * len(r0))
+    rms0 = float(np.sqrt(np.mean(np.sort(r0)[:k] ** 2)))
+    rms1 = float(np.sqrt(np.mean(np.sort(r1)[:k] ** 2)))
+    if rms1 > rms0:
+        return np.eye(4), {"local_rms_before_mm": rms0, "local_rms_after_mm": rms0, "local_registration": "kept global"}
+    return T, {"local_rms_before_mm": rms0, "local_rms_after_mm": rms1, "local_registration": "applied",
+               "local_points": int(near_s.sum())}
+
+
+def _seam(section):
+    return (section.point, section.normal, section.centroid, section.radius)
+
+
+# --------------------------------------------------------------------------- hole filling
+
+
+def _gap_planes(region: DefectRegion, M):
+    """The two faces bounding what the mirror cannot cover, as (point, normal into gap, covered_by_mirror)."""
+    (pa, na), (pb, nb) = region.planes()
+    A, t = np.asarray(M)[:3, :3], np.asarray(M)[:3, 3]
+    out = []
+    for (p, n), (q, m) in (((pa, na), (pb, nb)), ((pb, nb), (pa, na))):
+        mq = A @ q + t           # the other plane, reflected onto this side
+        mm = A @ m
+        depth = (mq - p) @ n     # how far into the region the mirror's healthy bone reaches
+        if depth > 2.0 and (mq - q) @ m > 2.0:
+            mm = mm if (q - mq) @ mm > 0 else -mm
+            out.append((mq, unit(mm), True, float(depth)))
+        else:
+            out.append((p, n, False, 0.0))
+    return out
+
+
+def _poisson_patch(base: trimesh.Trimesh, loft: trimesh.Trimesh, gap_region, settings):
+    """Screened Poisson surface (pymeshlab) on stump points near the gap and loft points in it."""
+    import pymeshlab
+
+    pts_b, fb = trimesh.sample.sample_surface(base, 60000, seed=0)
+    nb = base.face_normals[fb]
+    near = gap_region.contains(pts_b, margin=15.0) if hasattr(gap_region, "contains") else np.ones(len(pts_b), bool)
+    pts_l, fl = trimesh.sample.sample_surface(loft, 20000, seed=1)
+    nl = loft.face_normals[fl]
+    inside_l = gap_region.contains(pts_l) if hasattr(gap_region, "contains") else np.ones(len(pts_l), bool)
+    P = np.vstack([pts_b[near], pts_l[inside_l]])
+    N = np.vstack([nb[near], nl[inside_l]])
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=P, v_normals_matrix=N))
+    ms.generate_surface_reconstruction_screened_poisson(depth=settings.hole_fill.poisson_depth, preclean=True)
+    m = ms.current_mesh()
+    pm = trimesh.Trimesh(m.vertex_matrix(), m.face_matrix(), process=True)
+    comps = pm.split(only_watertight=True)
+    if not comps:
+        raise QAError("hole filling (poisson): the Poisson surface is not closed; use repair.hole_fill.method = loft")
+    pm = max(comps, key=lambda c: c.volume)
+    if pm.volume < 0:
+        pm.invert()
+    return pm
+
+
+# --------------------------------------------------------------------------- main entry
+
+
+def repair_model(original: trimesh.Trimesh, defect_settings, repair_settings=None):
+    """Repair model of a mandible with a defect.
+
+    Parameters
+    ----------
+    original : trimesh.Trimesh
+        Closed mandible mesh, LPS mm, with the defect (bone may or may not be missing in it).
+    defect_settings : repair_config.DefectSettings
+    repair_settings : repair_config.RepairSettings
+
+    Returns
+    -------
+    (repair, mirror, report) : (trimesh.Trimesh, trimesh.Trimesh, dict)
+        ``report`` holds the plane dict, position (1 left, 2 right, 3 midline), method chosen,
+        volumes and QA numbers.
+    """
+    from .repair_config import RepairSettings
+
+    rs = repair_settings or RepairSettings()
+    if not isinstance(original, trimesh.Trimesh) or len(original.faces) == 0:
+        raise InputError("repair: the original mandible mesh is empty or not a triangle mesh")
+    if not original.is_volume:
+        raise InputError("repair: the original mandible mesh is not a closed, consistently oriented volume "
+                         f"(watertight={original.is_watertight}); repair the surface stage first")
+    report: dict = {}
+    region0 = build_region(original, defect_settings, None, hole_fill=rs.hole_fill)
+    if rs.plane is not None:
+        plane = plane_dict(rs.plane.point, rs.plane.normal)
+    else:
+        plane = find_symmetry_plane(original, exclude=region0, settings=rs.symmetry)
+    M = np.asarray(plane["transform"], float)
+    mirror = transform_mesh(original, M)
+    if rs.local_registration_mm > 0:
+        T, info = local_register(mirror, original, region0, rs.local_registration_mm, rs)
+        mirror = transform_mesh(mirror, T)
+        M = T @ M
+        report.update(info)
+    region = build_region(original, defect_settings, plane, extra=[mirror], hole_fill=rs.hole_fill)
+    position = region.position
+    method = rs.method if rs.method != "auto" else ("mirror" if position in (1, 2) else "hole_fill")
+    report.update(plane={k: v for k, v in plane.items()}, position=position, side=region.side, method=method,
+                  region_volume_mm3=region.volume, region_info=region.info)
+
+    om = to_manifold(original, "original mesh")
+    mm = to_manifold(mirror, "mirror model")
+    A = om - region.manifold
+    check_manifold(A, "original outside the region")
+    seams = [_seam(s) for s in region.sections]
+    if region.kind == "box":
+        c = 0.5 * (region.box[0] + region.box[1])
+        r = float(np.linalg.norm(region.box[1] - region.box[0]) / 4)
+        seams = [(c + sgn * np.eye(3)[k] * (region.box[1][k] - region.box[0][k]) / 2, np.eye(3)[k], c, r)
+                 for k in range(3) for sgn in (-1, 1)]
+    grown = check_manifold(region.grown(rs.overlap_mm), "grown region")
+
+    if method == "mirror":
+        B = mm ^ grown
+        check_manifold(B, "mirror inside the region")
+        if B.volume() < 1.0:
+            raise QAError("repair (mirror): the mirror model has no bone inside the defect region; the "
+                          "defect may cross the midline (use repair.method = hole_fill) or the plane is wrong")
+        U = A + B
+        check_manifold(U, "repair union")
+        shell, lost, ncomp = _largest_shell(U, "repair (mirror)", B.volume(), "repair.plane / repair.symmetry")
+        report.update(substitute_volume_mm3=float(B.volume()))
+    else:
+        if region.kind != "planes":
+            raise ConfigError("repair.method = hole_fill needs defect.planes (the loft runs between two stumps)")
+        # 1. what the mirror covers: mirrored bone whose source is healthy
+        gaps = _gap_planes(region, M)
+        pieces = [A]
+        covered = sum(g[2] for g in gaps) > 0
+        if covered:
+            Mr = _manifold_transform(region.manifold, M)
+            B = (mm ^ grown) - Mr
+            check_manifold(B, "mirror cover")
+            # keep only the pieces attached to a real stump (the side the mirror covers)
+            pieces.append(B)
+            report["mirror_cover_volume_mm3"] = float(B.volume())
+        base_m = check_manifold(pieces[0] + pieces[1] if len(pieces) > 1 else pieces[0], "stumps with mirror cover")
+        base = to_trimesh(base_m)
+        secs = []
+        for k, (p, n, cov, depth) in enumerate(gaps):
+            secs.append(stump_section(base, p, n, k, defect_settings, tangent_length=rs.hole_fill.tangent_length_mm,
+                                      what="hole filling: gap stump"))
+            if cov:
+                seams.append(_seam(secs[-1]))
+        hf = rs.hole_fill
+        sw = sweep_sections(secs[0], secs[1], n_sections=hf.n_sections, n_points=hf.n_points,
+                            extend=(1.5, 1.5), shrink_ends=0.2)
+        loft = loft_mesh(sw)
+        report["loft"] = {"length_mm": float(np.sum(np.linalg.norm(np.diff(sw.curve, axis=0), axis=1))),
+                          "watertight": bool(loft.is_volume), "volume_mm3": float(loft.volume)}
+        if not loft.is_volume:
+            raise QAError("hole filling: the loft between the stumps is not a closed volume (self-intersecting "
+                          "sections?); try fewer repair.hole_fill.n_points or check the planes")
+        patch = to_manifold(loft, "loft")
+        if hf.method == "poisson":
+            pm = _poisson_patch(base, loft, region, rs)
+            patch = to_manifold(pm, "poisson surface") ^ grown
+            check_manifold(patch, "poisson patch")
+            report["poisson_volume_mm3"] = float(patch.volume())
+            if patch.volume() < 0.5 * loft.volume:
+                raise QAError(f"hole filling (poisson): the Poisson surface fills only {patch.volume():.0f} mm³ of "
+                              f"the gap (the loft: {loft.volume:.0f} mm³); use repair.hole_fill.method = loft")
+        U = base_m + patch
+        check_manifold(U, "repair union")
+        shell, lost, ncomp = _largest_shell(U, "repair (hole filling)", patch.volume(), "defect.planes")
+        report.update(gap_planes=[{"point": g[0].tolist(), "normal": g[1].tolist(), "mirror_covered": g[2],
+                                   "mirror_depth_mm": g[3]} for g in gaps], hole_fill_method=hf.method)
+    rep = to_trimesh(shell)
+    rep, nsm = smooth_seams(rep, seams, rs.seam_width_mm, rs.seam_iterations)
+    if not rep.is_volume:
+        raise QAError("repair: the repaired model is not a closed volume after seam smoothing; "
+                      "lower repair.seam_iterations or repair.seam_width_mm")
+    report.update(repair_volume_mm3=float(rep.volume), original_volume_mm3=float(original.volume),
+                  discarded_volume_mm3=lost, n_components_before_keep=ncomp, seam_vertices_smoothed=nsm,
+                  watertight=bool(rep.is_watertight), mirror_transform=M.tolist())
+    return rep, mirror, report

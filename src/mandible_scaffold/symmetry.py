@@ -1,0 +1,221 @@
+"""Automatic mid-sagittal plane of a mandible (paper §3.2).
+
+Method: sample the surface; for each of several candidate planes (the three principal axes
+and the three LPS axes, through the centroid) reflect the samples and register the
+reflection rigidly onto the model with trimmed point-to-plane ICP, ignoring the defect
+region (its points, and reflected points that land in it). The best candidate (lowest
+trimmed RMS) gives a composite map  M = T ∘ S  (reflection S, then the rigid fit T = (R, t)):
+an improper isometry that, for a symmetric object, is the reflection across the symmetry
+plane. Its linear part A = R·H has eigenvalues (1, 1, -1) for a pure reflection; the plane
+normal is the eigenvector of the symmetric part (A + Aᵀ)/2 with the smallest eigenvalue, and
+the plane passes through the mean of the midpoints (x + M x) / 2 of the healthy samples.
+
+Reported: point, unit normal (LPS, pointing to the patient's left, +x), RMS asymmetry of the
+healthy parts (trimmed correspondences, point-to-plane, mm), inlier fraction (confidence),
+the composite transform (for the mirror model) and the candidates tried.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Optional
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from .errors import InputError, QAError
+
+
+def reflection_matrix(point, normal) -> np.ndarray:
+    """(4, 4) homogeneous reflection across the plane (point, normal)."""
+    n = np.asarray(normal, float)
+    n = n / np.linalg.norm(n)
+    H = np.eye(4)
+    H[:3, :3] -= 2 * np.outer(n, n)
+    H[:3, 3] = 2 * (np.asarray(point, float) @ n) * n
+    return H
+
+
+def plane_from_transform(M: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Symmetry plane (point, unit normal) of an improper isometry ``M`` (4x4) fitted to ``points``."""
+    A = M[:3, :3]
+    w, v = np.linalg.eigh(0.5 * (A + A.T))
+    n = v[:, int(np.argmin(w))]
+    if n[0] < 0:
+        n = -n
+    mid = 0.5 * (points + points @ A.T + M[:3, 3])
+    d = float(np.mean(mid @ n))
+    c = points.mean(axis=0)
+    return c - (c @ n - d) * n, n
+
+
+def _exclusion(exclude, margin: float) -> Optional[Callable[[np.ndarray], np.ndarray]]:
+    if exclude is None:
+        return None
+    if callable(exclude) and not isinstance(exclude, trimesh.Trimesh):
+        return exclude
+    if hasattr(exclude, "contains") and hasattr(exclude, "manifold"):  # DefectRegion
+        return lambda p: exclude.contains(p, margin=margin)
+    if isinstance(exclude, trimesh.Trimesh):
+        if not exclude.is_volume:
+            raise InputError("find_symmetry_plane: 'exclude' mesh is not a closed volume")
+        samp = exclude.sample(max(2000, int(exclude.area / 0.5)), seed=0)
+        tree = cKDTree(samp)
+
+        def f(p):
+            inside = exclude.contains(p)
+            if margin > 0:
+                d, _ = tree.query(p, distance_upper_bound=margin)
+                inside |= np.isfinite(d)
+            return inside
+        return f
+    raise InputError(f"find_symmetry_plane: cannot use exclude of type {type(exclude).__name__}")
+
+
+def trimmed_icp(src, tgt_tree, tgt_pts, tgt_nrm, T0=np.eye(4), trim=0.85, iters=60, keep=None):
+    """Rigid trimmed point-to-plane ICP of ``src`` onto a target; returns (T, residuals, kept mask).
+
+    ``keep`` (bool per source point) removes source points from the fit entirely.
+    """
+    T = T0.copy()
+    src_all = src
+    if keep is not None:
+        src = src[keep]
+    for _ in range(iters):
+        x = src @ T[:3, :3].T + T[:3, 3]
+        d, idx = tgt_tree.query(x, workers=1)
+        k = max(10, int(trim * len(d)) - 1)
+        thr = np.partition(d, k)[k]
+        sel = d <= thr
+        q, n, xs = tgt_pts[idx[sel]], tgt_nrm[idx[sel]], x[sel]
+        J = np.c_[np.cross(xs, n), n]
+        r = np.einsum("ij,ij->i", q - xs, n)
+        try:
+            delta = np.linalg.solve(J.T @ J + 1e-9 * np.eye(6), J.T @ r)
+        except np.linalg.LinAlgError:
+            break
+        dT = np.eye(4)
+        dT[:3, :3] = Rotation.from_rotvec(delta[:3]).as_matrix()
+        dT[:3, 3] = delta[3:]
+        T = dT @ T
+        if np.linalg.norm(delta[:3]) < 1e-5 and np.linalg.norm(delta[3:]) < 1e-4:
+            break
+    x = src_all @ T[:3, :3].T + T[:3, 3]
+    d, idx = tgt_tree.query(x, workers=1)
+    pp = np.abs(np.einsum("ij,ij->i", tgt_pts[idx] - x, tgt_nrm[idx]))
+    # point-to-plane only where the nearest point is a fair match, else Euclidean
+    res = np.where(d < 3.0, np.minimum(pp, d), d)
+    return T, res
+
+
+def _sample(mesh, n, seed):
+    pts, fi = trimesh.sample.sample_surface(mesh, n, seed=seed)
+    return np.asarray(pts), np.asarray(mesh.face_normals[fi])
+
+
+def find_symmetry_plane(mesh: trimesh.Trimesh, exclude=None, settings=None) -> dict:
+    """Mid-sagittal plane of ``mesh`` (LPS mm), ignoring the ``exclude`` region.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh (closed)
+    exclude : DefectRegion, closed trimesh, callable(points) -> bool, or None
+        Region to ignore (with ``settings.exclude_margin_mm`` around it).
+    settings : repair_config.SymmetrySettings
+
+    Returns
+    -------
+    dict with ``point``, ``normal`` (unit, +x), ``rms_mm``, ``inlier_fraction``,
+    ``confidence``, ``transform`` (4x4: maps the model onto its registered mirror image),
+    ``n_points``, ``candidates``.
+
+    Raises
+    ------
+    QAError when the inlier fraction is below ``settings.min_inlier_fraction``.
+    """
+    from .repair_config import SymmetrySettings
+
+    s = settings or SymmetrySettings()
+    if len(mesh.faces) < 20:
+        raise InputError("find_symmetry_plane: the mesh has almost no faces")
+    pts, nrm = _sample(mesh, 5 * s.n_samples, s.seed)
+    excl = _exclusion(exclude, s.exclude_margin_mm)
+    healthy = np.ones(len(pts), bool) if excl is None else ~excl(pts)
+    if healthy.sum() < 0.2 * len(pts):
+        raise InputError("find_symmetry_plane: the exclude region covers most of the mandible; "
+                         "nothing is left to register")
+    tp, tn = pts[healthy], nrm[healthy]
+    tree = cKDTree(tp)
+    rng = np.random.default_rng(s.seed)
+    src = tp[rng.choice(len(tp), size=min(s.n_samples, len(tp)), replace=False)]
+
+    c = src.mean(axis=0)
+    _, _, vt = np.linalg.svd(src - c, full_matrices=False)
+    cands = []
+    for v in [*vt, *np.eye(3)]:
+        if all(abs(v @ u) < np.cos(np.radians(20)) for u in cands):
+            cands.append(v / np.linalg.norm(v))
+    def fit(n0, src, T0=None, iters=s.max_iterations):
+        S = reflection_matrix(c, n0) if T0 is None else np.eye(4)
+        base = S if T0 is None else T0
+        refl = src @ base[:3, :3].T + base[:3, 3]
+        T, res = trimmed_icp(refl, tree, tp, tn, trim=s.trim_fraction, iters=iters)
+        M = T @ base
+        keep = None
+        if excl is not None:
+            # second pass: drop samples whose mirror image lands in (or next to) the defect
+            keep = ~excl(src @ M[:3, :3].T + M[:3, 3])
+            if keep.sum() > 0.3 * len(src):
+                T, res = trimmed_icp(refl, tree, tp, tn, T0=T, trim=s.trim_fraction, iters=iters, keep=keep)
+                M = T @ base
+                res = res[keep]
+            else:
+                keep = None
+        k = int(s.trim_fraction * len(res))
+        rms = float(np.sqrt(np.mean(np.sort(res)[:k] ** 2)))
+        return dict(M=M, rms=rms, res=res, keep=keep, n0=n0)
+
+    # coarse: every candidate on a small subsample; fine: the best on all samples
+    coarse = src[: max(300, len(src) // 5)]
+    results = [fit(n0, coarse, iters=min(40, s.max_iterations)) for n0 in cands]
+    best0 = min(results, key=lambda r: r["rms"])
+    best = fit(best0["n0"], src, T0=best0["M"])
+    best["n0"] = best0["n0"]
+    M = best["M"]
+    used = src if best["keep"] is None else src[best["keep"]]
+    point, normal = plane_from_transform(M, used)
+    res = best["res"]
+    inl = float(np.mean(res <= s.inlier_distance_mm))
+    k = int(s.trim_fraction * len(res))
+    out = {
+        "point": point.tolist(),
+        "normal": normal.tolist(),
+        "rms_mm": float(np.sqrt(np.mean(np.sort(res)[:k] ** 2))),
+        "rms_all_mm": float(np.sqrt(np.mean(res ** 2))),
+        "inlier_fraction": inl,
+        "confidence": inl,
+        "inlier_distance_mm": s.inlier_distance_mm,
+        "transform": M.tolist(),
+        "glide_deg": float(np.degrees(np.arccos(np.clip(
+            (np.trace(M[:3, :3] @ reflection_matrix(point, normal)[:3, :3]) - 1) / 2, -1, 1)))),
+        "n_points": int(len(used)),
+        "method": "automatic: reflection + trimmed point-to-plane ICP, bisecting plane",
+        "candidates": [{"init_normal": r["n0"].tolist(), "rms_mm": r["rms"]} for r in results],
+    }
+    if inl < s.min_inlier_fraction:
+        raise QAError(f"symmetry plane: only {100 * inl:.0f} % of the healthy surface lies within "
+                      f"{s.inlier_distance_mm} mm of its mirror image (repair.symmetry.min_inlier_fraction = "
+                      f"{s.min_inlier_fraction}); the registration is not trustworthy. Give the plane in "
+                      "repair.plane, or check the mesh and the defect region.")
+    return out
+
+
+def plane_dict(point, normal, **extra) -> dict:
+    """A plane given by the user, in the same form (composite = pure reflection)."""
+    n = np.asarray(normal, float)
+    n = n / np.linalg.norm(n)
+    if n[0] < 0:
+        n = -n
+    return {"point": list(map(float, point)), "normal": n.tolist(),
+            "transform": reflection_matrix(point, n).tolist(), "method": "given", **extra}

@@ -1,0 +1,117 @@
+"""Repair model: mirror substitution (Positions 1, 2) and hole filling across the midline (3)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+from trimesh.proximity import closest_point
+
+from mandible_scaffold.defect import defect_region, to_manifold, to_trimesh
+from mandible_scaffold.errors import InputError, QAError
+from mandible_scaffold.repair import repair_model, synthetic_mandible
+from mandible_scaffold.repair_config import DefectSettings, RepairSettings, SymmetrySettings
+
+FAST = RepairSettings(symmetry=SymmetrySettings(n_samples=3000))
+MID = {"point": [0.0, 0.0, 0.0], "normal": [1.0, 0.0, 0.0]}
+
+
+@pytest.fixture(scope="module")
+def mandible():
+    return synthetic_mandible()
+
+
+def _cut(mesh, d):
+    region = defect_region(mesh, d, MID)
+    return to_trimesh(to_manifold(mesh, "m") - region.manifold), region
+
+
+def _distances_in_region(rep, intact, region, n=1500):
+    p, _ = trimesh.sample.sample_surface(rep, 40000, seed=1)
+    a = p[region.contains(p)][:n]
+    q, _ = trimesh.sample.sample_surface(intact, 40000, seed=2)
+    b = q[region.contains(q)][:n]
+    return np.r_[closest_point(intact, a)[1], closest_point(rep, b)[1]]
+
+
+def _region_volume(mesh, region):
+    return (to_manifold(mesh, "m") ^ region.manifold).volume()
+
+
+def test_mirror_repair_lateral(mandible):
+    d = DefectSettings(planes=[dict(point=[20, -38, 0], normal=[1, 0.5, 0]),
+                               dict(point=[38, -14, 0], normal=[1, 0.3, 0])], side="left")
+    cut, region = _cut(mandible, d)
+    rep, mirror, report = repair_model(cut, d, FAST)
+    assert report["position"] == 1 and report["method"] == "mirror"
+    assert rep.is_volume and len(rep.split(only_watertight=False)) == 1
+    assert mirror.is_volume
+    dist = _distances_in_region(rep, mandible, region)
+    assert dist.mean() < 0.1 and np.percentile(dist, 95) < 0.3     # exact symmetry: the mirror is the truth
+    assert abs(_region_volume(rep, region) / _region_volume(mandible, region) - 1) < 0.01
+    assert abs(rep.volume / mandible.volume - 1) < 0.01
+    assert report["plane"]["inlier_fraction"] > 0.9
+
+
+def test_right_side_and_given_plane(mandible):
+    d = DefectSettings(planes=[dict(point=[-20, -38, 0], normal=[-1, 0.5, 0]),
+                               dict(point=[-38, -14, 0], normal=[-1, 0.3, 0])])
+    cut, region = _cut(mandible, d)
+    rs = RepairSettings(plane={"point": [0, 0, 0], "normal": [-1, 0, 0]}, local_registration_mm=0)
+    rep, _, report = repair_model(cut, d, rs)
+    assert report["position"] == 2 and report["side"] == "right" and report["plane"]["method"] == "given"
+    assert report["plane"]["normal"] == [1.0, 0.0, 0.0]
+    assert _distances_in_region(rep, mandible, region).mean() < 0.1
+
+
+def test_hole_fill_midline(mandible):
+    d = DefectSettings(planes=[dict(point=[15, -41.6, 0], normal=[1, 0.35, 0]),
+                               dict(point=[-15, -41.6, 0], normal=[-1, 0.35, 0])])
+    cut, region = _cut(mandible, d)
+    assert len(cut.split()) == 2
+    rep, _, report = repair_model(cut, d, FAST)
+    assert report["position"] == 3 and report["method"] == "hole_fill"
+    assert rep.is_volume and len(rep.split(only_watertight=False)) == 1
+    dist = _distances_in_region(rep, mandible, region)
+    assert dist.mean() < 0.5 and np.percentile(dist, 95) < 1.5
+    assert abs(_region_volume(rep, region) / _region_volume(mandible, region) - 1) < 0.08
+
+
+def test_hole_fill_uses_the_mirror_where_it_can(mandible):
+    # asymmetric midline defect: 25 mm to the left, 10 mm to the right
+    d = DefectSettings(planes=[dict(point=[25, -34.5, 0], normal=[1, 0.6, 0]),
+                               dict(point=[-10, -44.6, 0], normal=[-1, 0.2, 0])])
+    cut, region = _cut(mandible, d)
+    rep, _, report = repair_model(cut, d, FAST)
+    covered = [g for g in report["gap_planes"] if g["mirror_covered"]]
+    assert len(covered) == 1 and covered[0]["mirror_depth_mm"] > 10
+    assert report["mirror_cover_volume_mm3"] > 1000
+    assert rep.is_volume and len(rep.split(only_watertight=False)) == 1
+    assert _distances_in_region(rep, mandible, region).mean() < 0.5
+
+
+def test_mirror_forced_across_midline_is_an_error(mandible):
+    d = DefectSettings(planes=[dict(point=[15, -41.6, 0], normal=[1, 0.35, 0]),
+                               dict(point=[-15, -41.6, 0], normal=[-1, 0.35, 0])])
+    cut, _ = _cut(mandible, d)
+    with pytest.raises(QAError, match="mirror"):
+        repair_model(cut, d, RepairSettings(method="mirror", symmetry=SymmetrySettings(n_samples=3000)))
+
+
+def test_low_confidence_plane_stops_the_repair(mandible):
+    d = DefectSettings(planes=[dict(point=[20, -38, 0], normal=[1, 0.5, 0]),
+                               dict(point=[38, -14, 0], normal=[1, 0.3, 0])])
+    cut, _ = _cut(mandible, d)
+    rs = RepairSettings(symmetry=SymmetrySettings(n_samples=3000, min_inlier_fraction=0.999,
+                                                  inlier_distance_mm=0.001))
+    with pytest.raises(QAError, match="repair.symmetry.min_inlier_fraction"):
+        repair_model(cut, d, rs)
+
+
+def test_open_mesh_refused(mandible):
+    d = DefectSettings(planes=[dict(point=[20, -38, 0], normal=[1, 0.5, 0]),
+                               dict(point=[38, -14, 0], normal=[1, 0.3, 0])])
+    open_mesh = mandible.copy()
+    open_mesh.update_faces(np.arange(len(open_mesh.faces)) > 10)
+    with pytest.raises(InputError, match="not a closed"):
+        repair_model(open_mesh, d, FAST)

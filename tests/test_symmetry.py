@@ -1,0 +1,113 @@
+"""Mid-sagittal plane: automatic, robust to head pose, to the defect, and honest about confidence."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from mandible_scaffold.defect import defect_region, to_manifold, to_trimesh
+from mandible_scaffold.errors import QAError
+from mandible_scaffold.repair import synthetic_mandible
+from mandible_scaffold.repair_config import DefectSettings, SymmetrySettings
+from mandible_scaffold.symmetry import find_symmetry_plane, plane_from_transform, reflection_matrix
+
+from conftest import shared_path
+
+FAST = SymmetrySettings(n_samples=3000)
+
+
+@pytest.fixture(scope="module")
+def mandible():
+    return synthetic_mandible()
+
+
+def _pose(rz=10.0, ry=5.0, t=(4.0, -7.0, 12.0)):
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("zy", [rz, ry], degrees=True).as_matrix()   # vertical, then front-back axis
+    T[:3, 3] = t
+    return T
+
+
+def _angle(n, m):
+    return np.degrees(np.arccos(min(1.0, abs(float(np.dot(n, m)) / np.linalg.norm(n) / np.linalg.norm(m)))))
+
+
+def test_plane_of_a_pure_reflection_is_exact():
+    n = np.array([0.9, 0.3, -0.1]); n /= np.linalg.norm(n)
+    p = np.array([3.0, -2.0, 5.0])
+    pts = np.random.default_rng(0).normal(size=(100, 3)) * 20
+    q, m = plane_from_transform(reflection_matrix(p, n), pts)
+    assert _angle(m, n) < 1e-6
+    assert abs((q - p) @ n) < 1e-9
+
+
+def test_rotated_head_plane_within_one_degree(mandible):
+    T = _pose()
+    moved = mandible.copy()
+    moved.apply_transform(T)
+    plane = find_symmetry_plane(moved, settings=FAST)
+    truth_n = T[:3, :3] @ [1.0, 0, 0]
+    assert _angle(plane["normal"], truth_n) < 1.0
+    assert abs((np.asarray(plane["point"]) - T[:3, 3]) @ truth_n) < 0.5       # through the true midline
+    assert plane["normal"][0] > 0                                               # oriented to the patient's left
+    assert np.isclose(np.linalg.norm(plane["normal"]), 1.0)
+    assert plane["inlier_fraction"] > 0.95 and plane["rms_mm"] < 0.2
+
+
+def test_plane_ignores_the_defect(mandible):
+    T = _pose(-10, 5)
+    moved = mandible.copy()
+    moved.apply_transform(T)
+    R, t = T[:3, :3], T[:3, 3]
+    d = DefectSettings(planes=[dict(point=(R @ [20, -38, 0] + t).tolist(), normal=(R @ [1, 0.5, 0]).tolist()),
+                               dict(point=(R @ [38, -14, 0] + t).tolist(), normal=(R @ [1, 0.3, 0]).tolist())])
+    region = defect_region(moved, d)
+    cut = to_trimesh(to_manifold(moved, "m") - region.manifold)
+    plane = find_symmetry_plane(cut, exclude=region, settings=FAST)
+    assert _angle(plane["normal"], R @ [1.0, 0, 0]) < 1.0
+    # without the exclusion the missing segment's mirror image is not matched: fewer inliers
+    plane_naive = find_symmetry_plane(cut, settings=FAST)
+    assert plane["inlier_fraction"] > plane_naive["inlier_fraction"]
+
+
+def test_low_confidence_is_an_error_naming_the_setting(mandible):
+    warped = mandible.copy()
+    v = warped.vertices.copy()
+    left = v[:, 0] > 0
+    v[left, 2] += 0.25 * v[left, 0] + 0.004 * v[left, 0] ** 2   # the left half bent upwards by up to ~25 mm
+    v[left, 1] += 0.15 * v[left, 0]
+    warped.vertices = v
+    with pytest.raises(QAError, match="repair.symmetry.min_inlier_fraction"):
+        find_symmetry_plane(warped, settings=FAST)
+
+
+def test_real_mask_rotated_consistent():
+    """A real mandible (downsampled mask), turned 10 deg about the vertical and 5 deg about the
+    front-back axis: the plane found follows the rotation within 1 deg."""
+    from skimage.measure import marching_cubes
+
+    from mandible_scaffold.volume import load_nrrd
+
+    path = shared_path("mandible_masks", "validation_oncologist_TCGA-CV-5977.nrrd")
+    vol = load_nrrd(path)
+    m = vol.data[::2, ::2, :] > 0
+    idx = np.argwhere(m)
+    lo, hi = idx.min(0), idx.max(0) + 1
+    sub = np.pad(m[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]], 1).astype(np.float32)
+    v, f, _, _ = marching_cubes(sub, 0.5)
+    aff = vol.affine.copy()
+    aff[:3, 0] *= 2
+    aff[:3, 1] *= 2
+    v = (v - 1 + lo) @ aff[:3, :3].T + aff[:3, 3]
+    mesh = max(trimesh.Trimesh(v, f).split(only_watertight=True), key=lambda c: abs(c.volume))
+    p0 = find_symmetry_plane(mesh, settings=FAST)
+    assert p0["inlier_fraction"] > 0.8 and abs(p0["normal"][0]) > 0.95   # scanner frame: about along x
+    T = _pose(10, 5, (0, 0, 0))
+    c = mesh.centroid
+    T[:3, 3] = c - T[:3, :3] @ c
+    moved = mesh.copy()
+    moved.apply_transform(T)
+    p1 = find_symmetry_plane(moved, settings=FAST)
+    assert _angle(p1["normal"], T[:3, :3] @ np.asarray(p0["normal"])) < 1.0
