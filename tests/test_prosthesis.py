@@ -1,0 +1,240 @@
+"""Prosthesis (paper §3.3) on the phantom: cut, teeth removal, cavities, margin, errors.
+
+The stand-in repair model is the phantom's INTACT mandible with its lower teeth (meshed from the
+truth labels), the region comes from the truth resection planes, and the CT (with the defect)
+is mirrored across the truth mid-sagittal plane, so the right side's teeth land in the region.
+Truth: ``removed_envelope_mm3``, the bone envelope between the planes without crowns, roots and
+cancellous bone included (the volume a prosthesis with teeth removed and cavities filled has).
+"""
+
+from __future__ import annotations
+
+import manifold3d as m3
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from mandible_scaffold import phantom as P
+from mandible_scaffold.config import PhantomDefect, PhantomSettings
+from mandible_scaffold.defect import defect_region, to_manifold, to_trimesh
+from mandible_scaffold.errors import InputError, QAError
+from mandible_scaffold.prosthesis import fit_crest_plane, make_prosthesis
+from mandible_scaffold.prosthesis_config import ProsthesisSettings
+from mandible_scaffold.repair_config import DefectSettings
+from mandible_scaffold.surface import mask_to_mesh
+
+#: Tolerance on the prosthesis volume against the truth envelope. The envelope's upper face is
+#: the alveolar crest; the crowns are cut at a crest estimated from a 1.25 x 1.25 x 1.6 mm grid,
+#: good to about +-1 mm over the ~40 x 9 mm crest face (~ +-360 mm³, 2.8 % of 13 cm³). The
+#: mesh itself is within 0.1 % of its voxel mask.
+VOLUME_REL_TOL = 0.03
+#: A vertex further than this outside the bone envelope (mm) is not bone: about the half
+#: voxel diagonal of the grid plus smoothing of the marching-cubes surface.
+ENVELOPE_TOL_MM = 1.5
+
+
+@pytest.fixture(scope="module")
+def case():
+    s = PhantomSettings(shape=(160, 160, 70), pixel_spacing_mm=1.25, slice_spacing_mm=1.6,
+                        defect=PhantomDefect(side="left", length_mm=40))
+    ph = P.make_phantom(s)
+    repair = mask_to_mesh(ph.intact_mandible)
+    planes = ph.truth["defect"]["resection_planes"]
+    ds = DefectSettings(planes=[dict(point=p["point"], normal=p["normal"]) for p in planes])
+    plane = ph.truth["mid_sagittal_plane"]
+    region = defect_region(repair, ds, plane)
+    return {"ph": ph, "repair": repair, "region": region, "plane": plane,
+            "envelope": ph.truth["defect"]["removed_envelope_mm3"]}
+
+
+@pytest.fixture(scope="module")
+def hu_result(case):
+    return make_prosthesis(case["repair"], case["region"], ProsthesisSettings(teeth="hu"),
+                           ct=case["ph"].ct, plane=case["plane"])
+
+
+def _envelope_sdf(points):
+    """Signed distance (mm) of points to the phantom's mandible bone envelope (no teeth)."""
+    p = np.asarray(points, np.float32)
+    S, N = P.arch().lookup(p[:, 0], p[:, 1])
+    return P.mandible_sdf(p[:, 0], p[:, 1], p[:, 2], S, N), S
+
+
+def _crown_vertices(mesh, ph):
+    """Vertices in a lower-tooth voxel and outside the bone envelope: on a crown."""
+    v = np.asarray(mesh.vertices)
+    ijk = np.rint(ph.labels.world_to_index(v)).astype(int)
+    lab = ph.labels.data[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
+    sdf, _ = _envelope_sdf(v)
+    return int(np.count_nonzero((lab == P.LOWER_TEETH) & (sdf > ENVELOPE_TOL_MM)))
+
+
+def _encloses_void(man, step=0.5) -> bool:
+    """Inside/outside on a grid, rasterised slice by slice from manifold3d sections (even-odd over
+    all loops): True when the solid encloses an outside region (a cavity)."""
+    from matplotlib.path import Path as MPath
+    from scipy import ndimage
+
+    bb = np.asarray(man.bounding_box(), float)
+    lo, hi = bb[:3], bb[3:]
+    xs, ys = np.arange(lo[0] - 1, hi[0] + 1, step), np.arange(lo[1] - 1, hi[1] + 1, step)
+    XY = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
+    slices = []
+    for z in np.arange(lo[2] - 1, hi[2] + 1, step):
+        inside = np.zeros(len(XY), bool)
+        for poly in man.slice(float(z)).to_polygons():
+            inside ^= MPath(np.asarray(poly)).contains_points(XY)
+        slices.append(inside.reshape(len(xs), len(ys)))
+    solid = np.stack(slices, axis=-1)
+    assert solid.sum() * step ** 3 == pytest.approx(man.volume(), rel=0.05)
+    return not np.array_equal(ndimage.binary_fill_holes(solid), solid)
+
+
+def test_hu_teeth_prosthesis_is_the_bone_envelope(case, hu_result):
+    mesh, rep = hu_result
+    env = case["envelope"]
+    assert abs(rep["volume_mm3"] - env) < VOLUME_REL_TOL * env, (rep["volume_mm3"], env)
+    # the crowns were in the cut part and went: the teeth removed are the crowns' volume
+    assert rep["cut_volume_mm3"] > env * 1.1
+    assert rep["teeth"]["removed_mm3"] == pytest.approx(rep["cut_volume_mm3"] - rep["volume_mm3"], rel=1e-6)
+    assert rep["teeth"]["occlusal_direction"][2] > 0.95            # found "up" by itself
+    # one closed manifold shell
+    assert mesh.is_volume and mesh.is_watertight
+    assert rep["shells"] == 1 and len(mesh.split(only_watertight=False)) == 1
+    assert rep["qa"]["manifold"]
+    # no crown left: nothing outside the bone envelope, no vertex on a tooth crown
+    sdf, S = _envelope_sdf(mesh.vertices)
+    assert sdf.max() < ENVELOPE_TOL_MM
+    assert _crown_vertices(mesh, case["ph"]) == 0
+    # it is the segment between the planes, within the margin 0
+    arc0, arc1 = case["ph"].truth["defect"]["arc_start_mm"], case["ph"].truth["defect"]["arc_end_mm"]
+    assert S.min() > arc0 - 1.0 and S.max() < arc1 + 1.0
+
+
+def test_no_enclosed_void(hu_result):
+    mesh, rep = hu_result
+    # every shell positive (no inverted cavity shell), and the volume equals the filled volume
+    for shell in mesh.split(only_watertight=False):
+        assert shell.volume > 0
+    assert not _encloses_void(to_manifold(mesh, "prosthesis"))
+
+
+def test_teeth_none_keeps_the_crowns(case, hu_result):
+    mesh, rep = make_prosthesis(case["repair"], case["region"], ProsthesisSettings(teeth="none"))
+    assert rep["teeth"]["removed_mm3"] == 0
+    assert rep["volume_mm3"] == pytest.approx(rep["cut_volume_mm3"], rel=1e-6)
+    assert rep["volume_mm3"] > hu_result[1]["volume_mm3"] + 1500      # the crowns (~2.4 cm³)
+    assert _crown_vertices(mesh, case["ph"]) > 100                     # the crown check can fail
+
+
+def test_plane_teeth_estimated_and_given(case):
+    ph, env = case["ph"], case["envelope"]
+    mesh, rep = make_prosthesis(case["repair"], case["region"], ProsthesisSettings(teeth="plane"),
+                                ct=ph.ct, plane=case["plane"])
+    pl = rep["teeth"]["plane"]
+    assert pl["estimated"] and pl["normal"][2] > 0.95
+    # the crest under the removed teeth lies at z -11.5 .. -8.5 (phantom BODY_ZTOP over arc 15..55)
+    assert -11.5 < pl["point"][2] < -8.0
+    assert abs(rep["volume_mm3"] - env) < VOLUME_REL_TOL * env
+    assert _crown_vertices(mesh, ph) == 0
+    d = (np.asarray(mesh.vertices) - pl["point"]) @ np.asarray(pl["normal"])
+    assert d.max() < 1e-3                                       # nothing on the occlusal side
+    assert mesh.is_volume and rep["shells"] == 1
+    # a given plane (no CT needed): level at z = -9
+    s = ProsthesisSettings(teeth="plane", occlusal_plane={"point": (0, 0, -9.0), "normal": (0, 0, 2.0)})
+    mesh2, rep2 = make_prosthesis(case["repair"], case["region"], s)
+    assert np.asarray(mesh2.vertices)[:, 2].max() < -9.0 + 1e-3
+    assert rep2["teeth"]["plane"]["estimated"] is False
+    assert abs(rep2["volume_mm3"] - env) < 0.05 * env
+
+
+def test_margin_grows_volume_monotonically(case, hu_result):
+    vols = [hu_result[1]["volume_mm3"]]
+    for m in (1.0, 3.0):
+        mesh, rep = make_prosthesis(case["repair"], case["region"], ProsthesisSettings(teeth="hu", margin_mm=m),
+                                    ct=case["ph"].ct, plane=case["plane"])
+        assert rep["margin_mm"] == m and rep["shells"] == 1 and mesh.is_volume
+        assert _crown_vertices(mesh, case["ph"]) == 0
+        vols.append(rep["volume_mm3"])
+    assert vols[0] < vols[1] < vols[2]
+    # about two stump cross-sections (~2 x 150..250 mm²) per mm of margin
+    assert 150 < (vols[2] - vols[0]) / 3.0 < 800
+
+
+def test_internal_cavities_are_filled(case):
+    # hollow the bone of the segment: a sphere void (r 2.5 mm) holding a small island (r 1 mm)
+    x, y = P.arch().point(35.0)
+    c = [float(x), float(y), -24.0]
+    rep_m = to_manifold(case["repair"], "repair")
+    hollow = (rep_m - m3.Manifold.sphere(2.5, 48).translate(c)) + m3.Manifold.sphere(1.0, 24).translate(c)
+    hollow_mesh = to_trimesh(hollow)
+    assert len(hollow.decompose()) == 3
+    # crowns cut by a level plane (touching crowns leave voxel-sized pockets in the raster check)
+    s = ProsthesisSettings(teeth="plane", occlusal_plane={"point": (0, 0, -9.0), "normal": (0, 0, 1)})
+    full_mesh, full_rep = make_prosthesis(case["repair"], case["region"], s)
+    mesh, rep = make_prosthesis(hollow_mesh, case["region"], s)
+    assert rep["cavities"]["count"] == 1
+    void = 4 / 3 * np.pi * (2.5 ** 3 - 1.0 ** 3)
+    assert rep["cavities"]["volume_mm3"] == pytest.approx(4 / 3 * np.pi * 2.5 ** 3, rel=0.02)
+    assert rep["cavities"]["islands_inside"] == 1
+    assert rep["cut_volume_mm3"] == pytest.approx(full_rep["cut_volume_mm3"] - void, rel=1e-3)
+    assert rep["volume_mm3"] == pytest.approx(full_rep["volume_mm3"], rel=1e-4)
+    assert rep["shells"] == 1 and all(s.volume > 0 for s in mesh.split(only_watertight=False))
+    assert _encloses_void(hollow ^ case["region"].manifold)          # the check sees the void
+    assert not _encloses_void(to_manifold(mesh, "prosthesis"))
+
+
+def test_errors(case):
+    repair, region, ct = case["repair"], case["region"], case["ph"].ct
+    with pytest.raises(InputError, match="teeth = hu needs the CT"):
+        make_prosthesis(repair, region, ProsthesisSettings(teeth="hu"))
+    with pytest.raises(InputError, match="occlusal_plane"):
+        make_prosthesis(repair, region, ProsthesisSettings(teeth="plane"))
+    with pytest.raises(InputError, match="symmetry plane"):
+        make_prosthesis(repair, region, ProsthesisSettings(teeth="hu"), ct=ct)
+    far = repair.copy()
+    far.apply_translation([0, 0, 300.0])
+    with pytest.raises(InputError, match="misses the repair model"):
+        make_prosthesis(far, region, ProsthesisSettings(teeth="none"))
+    # an occlusal plane below the whole segment leaves nothing
+    low = ProsthesisSettings(teeth="plane", occlusal_plane={"point": (0, 0, -80.0), "normal": (0, 0, 1)})
+    with pytest.raises(QAError, match="prosthesis: the result is empty"):
+        make_prosthesis(repair, region, low)
+    # a CT that does not cover the region
+    aff = ct.affine.copy()
+    aff[2, 3] += 500.0
+    shifted = type(ct)(ct.data, aff, ct.meta)
+    with pytest.raises(InputError, match="does not cover"):
+        make_prosthesis(repair, region, ProsthesisSettings(teeth="hu", teeth_hu={"mirror": False}), ct=shifted)
+    # an open mesh is refused before any Boolean
+    holed = repair.copy()
+    holed.update_faces(np.arange(len(holed.faces)) > 10)
+    with pytest.raises(QAError, match="repair model"):
+        make_prosthesis(holed, region, ProsthesisSettings(teeth="none"))
+
+
+def test_settings_validation():
+    with pytest.raises(ValidationError):
+        ProsthesisSettings(margin_mm=-1)
+    with pytest.raises(ValidationError):
+        ProsthesisSettings(teeth="crowns")
+    with pytest.raises(ValidationError):
+        ProsthesisSettings(teeth_hu={"enamel_min_hu": 1800, "dentine_min_hu": 2000})
+    with pytest.raises(ValidationError):
+        ProsthesisSettings(occlusal_plane={"point": (0, 0, 0), "normal": (0, 0, 0)})
+    with pytest.raises(ValidationError):
+        ProsthesisSettings(marign_mm=1)
+
+
+def test_fit_crest_plane_level_across_a_straight_row():
+    # points on a line along x rising 0.1 mm/mm: the slope along the row is fitted, the plane is
+    # level across it (no information there), and fewer than 3 points is an error
+    x = np.linspace(-10, 10, 21)
+    pts = np.c_[x, np.zeros_like(x), 0.1 * x - 9.0]
+    fit = fit_crest_plane(pts, np.array([0, 0, 1.0]))
+    n = fit["normal"]
+    assert n[1] == pytest.approx(0, abs=1e-9)
+    assert -n[0] / n[2] == pytest.approx(0.1, rel=0.05)
+    assert fit["point"][2] == pytest.approx(-9.0, abs=0.05)
+    with pytest.raises(InputError):
+        fit_crest_plane(pts[:2], np.array([0, 0, 1.0]))
