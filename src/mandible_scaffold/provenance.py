@@ -1,0 +1,274 @@
+"""Provenance of a case: software versions, hashes of the case settings and of the input data,
+and per-stage time and peak memory from Snakemake's benchmark files.
+
+:func:`case_provenance` gathers all of it into one JSON-ready dict (written by the report stage
+to ``results/{case}/provenance.json``); the pieces are plain functions:
+
+* :func:`software_versions`: Python, the scientific stack, Snakemake, this package (with a hash
+  of its source files, so an edited checkout is told apart from the released version) and the
+  platform.
+* :func:`config_hash`: SHA-256 of the canonical JSON (sorted keys, no whitespace) of the validated
+  case: the same settings give the same hash whatever the YAML looked like.
+* :func:`input_hash`: SHA-256 over the sorted relative paths and the contents of the input files
+  (a DICOM series folder, a volume or mask file); folders are walked. Relative paths make the
+  hash independent of where the data sits; 124 slices of 512 KB hash in about 0.1 s.
+* :func:`read_benchmark` / :func:`stage_benchmarks`: Snakemake benchmark TSVs
+  (``s, h:m:s, max_rss, max_vms, max_uss, max_pss, io_in, io_out, mean_load, cpu_time``;
+  memory in MB, ``NA`` where nothing was measured).
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import importlib.metadata
+import json
+import math
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Iterable, Mapping
+
+from .errors import InputError
+
+#: Distributions whose versions are recorded (distribution name -> key in the output).
+PACKAGES = {
+    "numpy": "numpy", "scipy": "scipy", "trimesh": "trimesh", "manifold3d": "manifold3d",
+    "pymeshlab": "pymeshlab", "scikit-image": "scikit-image", "pydicom": "pydicom",
+    "nibabel": "nibabel", "pynrrd": "pynrrd", "pydantic": "pydantic", "matplotlib": "matplotlib",
+    "snakemake": "snakemake", "mandible-scaffold": "mandible_scaffold",
+}
+
+#: Benchmark columns kept per stage, with their unit in the output key.
+_BENCH_COLUMNS = {"s": "s", "max_rss": "max_rss_mb", "max_vms": "max_vms_mb", "max_uss": "max_uss_mb",
+                  "max_pss": "max_pss_mb", "io_in": "io_in_mb", "io_out": "io_out_mb",
+                  "mean_load": "mean_load", "cpu_time": "cpu_time_s"}
+
+_CHUNK = 1 << 20
+
+
+# --------------------------------------------------------------------------- software
+
+
+def software_versions() -> dict:
+    """Versions of Python, the packages of :data:`PACKAGES` (None when not installed), a SHA-256
+    of this package's source files, and the platform."""
+    out: dict = {"python": sys.version.split()[0], "python_implementation": platform.python_implementation()}
+    for dist, key in PACKAGES.items():
+        try:
+            out[key] = importlib.metadata.version(dist)
+        except importlib.metadata.PackageNotFoundError:
+            out[key] = None
+    out["mandible_scaffold_source_sha256"] = package_source_hash()
+    out["platform"] = {"system": platform.system(), "release": platform.release(),
+                       "machine": platform.machine(), "platform": platform.platform(),
+                       "cpu_count": os.cpu_count()}
+    return out
+
+
+def package_source_hash() -> str:
+    """SHA-256 (16 hex) of the ``*.py`` and ``*.json`` files of the installed mandible_scaffold."""
+    root = Path(__file__).resolve().parent
+    files = sorted(p for p in root.rglob("*") if p.suffix in (".py", ".json") and "__pycache__" not in p.parts)
+    return _hash_files(files, root)["sha256"][:16]
+
+
+# --------------------------------------------------------------------------- hashes
+
+
+def canonical_json(obj) -> str:
+    """Canonical JSON text: sorted keys, no whitespace, UTF-8 kept, floats as Python repr."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=False)
+
+
+def config_hash(case_config) -> str:
+    """SHA-256 (hex) of the canonical JSON of a case: a dict, JSON text, or a pydantic model."""
+    data = _config_data(case_config)
+    return hashlib.sha256(canonical_json(data).encode("utf-8")).hexdigest()
+
+
+def _config_data(case_config):
+    if hasattr(case_config, "model_dump"):
+        return case_config.model_dump(mode="json")
+    if isinstance(case_config, (str, bytes)):
+        try:
+            return json.loads(case_config)
+        except json.JSONDecodeError as exc:
+            raise InputError(f"provenance: the case configuration is not valid JSON ({exc}); "
+                             "pass the validated case as a dict or its model_dump_json()") from None
+    if isinstance(case_config, Mapping):
+        return dict(case_config)
+    raise InputError(f"provenance: case configuration of type {type(case_config).__name__}; "
+                     "expected a dict, JSON text or a pydantic model")
+
+
+def expand_files(paths: Iterable[str | os.PathLike]) -> list[Path]:
+    """Files named by ``paths``, folders walked recursively (hidden files and Snakemake's
+    ``.snakemake_timestamp`` skipped), sorted, without duplicates. A missing path is an error."""
+    out: set[Path] = set()
+    for p in paths:
+        p = Path(p)
+        if p.is_dir():
+            for f in p.rglob("*"):
+                if f.is_file() and not any(part.startswith(".") for part in f.relative_to(p).parts):
+                    out.add(f)
+        elif p.is_file():
+            out.add(p)
+        else:
+            raise InputError(f"provenance: input file {p} not found (was it moved or deleted since the run?)")
+    return sorted(out)
+
+
+def input_hash(paths: Iterable[str | os.PathLike]) -> dict:
+    """SHA-256 over the input files: for each file in order of its relative path (relative to
+    the files' common folder, ``/``-separated), the path, its size and its content.
+
+    Returns ``{"sha256", "files", "bytes", "root", "per_file": [[relpath, bytes, sha256], ...],
+    "seconds"}``. An empty list (e.g. the built-in phantom has no external input) hashes to the
+    SHA-256 of nothing.
+    """
+    t0 = time.perf_counter()
+    files = expand_files(paths)
+    if files:
+        root = Path(os.path.commonpath([str(f.resolve().parent) for f in files]))
+    else:
+        root = Path(".")
+    out = _hash_files(files, root)
+    out["root"] = str(root)
+    out["seconds"] = round(time.perf_counter() - t0, 4)
+    return out
+
+
+def _hash_files(files: list[Path], root: Path) -> dict:
+    total = hashlib.sha256()
+    per_file = []
+    nbytes = 0
+    entries = sorted(((f.resolve().relative_to(root.resolve()).as_posix(), f) for f in files))
+    for rel, f in entries:
+        h = hashlib.sha256()
+        size = 0
+        with open(f, "rb") as fh:
+            while chunk := fh.read(_CHUNK):
+                h.update(chunk)
+                size += len(chunk)
+        digest = h.hexdigest()
+        total.update(rel.encode("utf-8") + b"\0" + str(size).encode() + b"\0" + digest.encode() + b"\n")
+        per_file.append([rel, size, digest])
+        nbytes += size
+    return {"sha256": total.hexdigest(), "files": len(per_file), "bytes": nbytes, "per_file": per_file}
+
+
+# --------------------------------------------------------------------------- benchmarks
+
+
+def read_benchmark(path: str | os.PathLike) -> dict:
+    """One Snakemake benchmark TSV as ``{"s", "h:m:s", "max_rss_mb", ..., "cpu_time_s",
+    "repeats"}``: time and CPU time averaged over the repeats, memory and I/O their maximum,
+    None for ``NA`` or missing columns."""
+    path = Path(path)
+    try:
+        with open(path, newline="") as fh:
+            rows = list(csv.DictReader(fh, delimiter="\t"))
+    except OSError as exc:
+        raise InputError(f"benchmark file {path}: cannot be read ({exc})") from None
+    if not rows or "s" not in rows[0]:
+        raise InputError(f"benchmark file {path}: no header with column 's' and no data row; "
+                         "is it a Snakemake benchmark TSV?")
+    out: dict = {"repeats": len(rows)}
+    for col, key in _BENCH_COLUMNS.items():
+        vals = [v for v in (_number(r.get(col)) for r in rows) if v is not None]
+        if not vals:
+            out[key] = None
+        elif col in ("s", "cpu_time", "mean_load"):
+            out[key] = sum(vals) / len(vals)
+        else:
+            out[key] = max(vals)
+    out["h:m:s"] = rows[0].get("h:m:s")
+    return out
+
+
+def stage_name(benchmark_path: str | os.PathLike) -> str:
+    """Stage of a benchmark file: ``logs/case/segment.benchmark.tsv`` -> ``segment``."""
+    name = Path(benchmark_path).name
+    for suffix in (".benchmark.tsv", ".tsv"):
+        if name.endswith(suffix):
+            return name[: -len(suffix)]
+    return name
+
+
+def benchmark_files(logs_dir: str | os.PathLike, exclude: Iterable[str] = ("report_case",)) -> list[Path]:
+    """The benchmark TSVs of a case's stages in ``logs_dir`` (``logs/{case}``), without those of
+    the stages in ``exclude`` (by default the report itself, whose file is from the previous run)."""
+    logs_dir = Path(logs_dir)
+    skip = set(exclude)
+    return sorted(f for f in logs_dir.glob("*.benchmark.tsv") if stage_name(f) not in skip) if logs_dir.is_dir() else []
+
+
+def stage_benchmarks(benchmark_files: Iterable[str | os.PathLike]) -> dict:
+    """``{stage: read_benchmark(file)}`` plus ``"total": {"s", "cpu_time_s", "max_rss_mb"}``
+    (sums of times, the largest peak memory). Unreadable files are reported under
+    ``"errors"`` instead of stopping the report."""
+    stages: dict = {}
+    errors = []
+    for f in sorted(benchmark_files, key=lambda p: stage_name(p)):
+        try:
+            stages[stage_name(f)] = read_benchmark(f)
+        except InputError as exc:
+            errors.append(str(exc))
+    total = {"s": sum(b["s"] or 0.0 for b in stages.values()),
+             "cpu_time_s": sum(b["cpu_time_s"] or 0.0 for b in stages.values()),
+             "max_rss_mb": max((b["max_rss_mb"] for b in stages.values() if b["max_rss_mb"] is not None),
+                               default=None)}
+    out = {"stages": stages, "total": total}
+    if errors:
+        out["errors"] = errors
+    return out
+
+
+def _number(text) -> float | None:
+    if text is None:
+        return None
+    text = str(text).strip()
+    if text in ("", "NA", "-", "nan", "NaN"):
+        return None
+    try:
+        val = float(text)
+    except ValueError:
+        return None
+    return val if math.isfinite(val) else None
+
+
+# --------------------------------------------------------------------------- all together
+
+
+def case_provenance(case_config_json, input_files: Iterable[str | os.PathLike] = (),
+                    benchmark_files: Iterable[str | os.PathLike] = (), case_id: str | None = None) -> dict:
+    """Provenance record of one case (JSON-ready).
+
+    ``case_config_json``: the validated case (dict, its JSON text, or the model);
+    ``input_files``: what the case reads (DICOM files or folder, volume file, mask file);
+    ``benchmark_files``: Snakemake benchmark TSVs of the case's stages.
+    """
+    data = _config_data(case_config_json)
+    cid = case_id or (data.get("case") or {}).get("id")
+    return {
+        "case": cid,
+        "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "config_sha256": config_hash(data),
+        "input": input_hash(input_files),
+        "software": software_versions(),
+        "benchmarks": stage_benchmarks(benchmark_files),
+        "config": data,
+    }
+
+
+def write_provenance(path: str | os.PathLike, case_config_json, input_files=(), benchmark_files=(),
+                     case_id: str | None = None) -> dict:
+    """:func:`case_provenance` written atomically as JSON to ``path``; returns the record."""
+    from .meshqa import write_json
+
+    record = case_provenance(case_config_json, input_files, benchmark_files, case_id)
+    write_json(record, path)
+    return record
