@@ -164,3 +164,33 @@ def test_edge_pairing_agrees_with_trimesh():
     assert not L.edges_paired(m.faces[1:], len(m.vertices))
     assert not L.edges_paired(np.concatenate([m.faces, m.faces]), len(m.vertices))
     assert L.winding_number([[0, 0, 0], [3, 0, 0]], m.vertices, m.faces) == pytest.approx([1, 0], abs=1e-9)
+
+
+def test_merged_walls_same_solid_fewer_triangles(cube):
+    # re-triangulating the channel sides across shared walls keeps the solid and halves those strips
+    s = {"radius_mm": 0.7, "spacing_mm": 2.0, "segments": 12, "origin_mm": (0.3, -0.2, 0.1)}
+    cell = L.unit_cell(0.7, 2.0, 12)
+    cells = np.argwhere(np.ones((4, 3, 3), bool)) - 1
+    origin = np.array(s["origin_mm"])
+    plain_t = L.tile_cells(cell, cells, origin, caps=True)
+    merged = L.tile_cells(cell, cells, origin, caps=True, merge_shared=True)
+    a = trimesh.Trimesh(merged.vertices, merged.faces, process=False)
+    assert a.is_volume and _valid(a).volume() == pytest.approx(len(cells) * cell.volume, rel=1e-12)
+    wm = L.wall_merge(0.7, 2.0, 12)
+    walls = (3 * 3 * 3, 4 * 2 * 3, 4 * 3 * 2)          # shared walls of 4 x 3 x 3 cells, per axis
+    shared = sum(walls)
+    removed = sum(w * (len(wm.drop_plus[a]) + len(wm.drop_minus[a]) - len(wm.faces[a])) for a, w in enumerate(walls))
+    assert shared == 75 and len(plain_t.faces) - len(merged.faces) == removed > 0
+    assert len(merged.vertices) == len(plain_t.vertices) - 75 * 12                # shared rings dropped
+    # the same negative: same Boolean result against a ball
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=2.0)
+    ball.apply_translation(origin + (1.0, 0.5, 0.5))
+    pm = L._to_manifold(ball.vertices, ball.faces)
+    va = (pm - L._to_manifold(merged.vertices, merged.faces)).volume()
+    vb = (pm - L._to_manifold(plain_t.vertices, plain_t.faces)).volume()
+    assert va == pytest.approx(vb, rel=1e-12)
+    # the scaffold: close to the plain Boolean's triangle count (it was ~1.9x before merging)
+    sc, _, rep = L.make_scaffold(cube, dict(s, segments=32), with_negative=False)
+    plain = L.make_scaffold_plain(cube, dict(s, segments=32))
+    assert len(sc.faces) < 1.3 * plain.num_tri()
+    assert sc.volume + rep["fragments_volume_mm3"] == pytest.approx(plain.volume(), rel=1e-9)

@@ -24,7 +24,10 @@ through the single manifold3d subtraction; the *interior cells* are far from the
 so their part of the scaffold is just their channel walls, turned inside out: those are tiled
 straight into the output and welded onto the Boolean result along the discs of the walls between
 surface and interior cells (found by exact coordinates; if that seam cannot be closed exactly, the
-full negative is subtracted instead). Nothing is approximated: the result is the same solid as
+full negative is subtracted instead). Across walls shared by two tiled cells the channel sides are
+re-triangulated once per (r, t, n) (:func:`wall_merge`): the two coplanar half-strips of each prism
+side become one strip without the wall's ring vertices, about halving those triangles (the scaffold
+then has ~1.2x the triangles of the plain Boolean instead of ~1.9x). Nothing is approximated: the result is the same solid as
 prosthesis − (union of all channels), the same as a plain manifold3d batch Boolean (tested).
 
 The result is checked (manifold3d status, trimesh ``is_volume`` or the equivalent vectorised
@@ -274,6 +277,102 @@ def unit_cell(r: float, t: float, n: int) -> UnitCell:
                     volume=float(cell.volume()), core_volume_term=term)
 
 
+@dataclass(frozen=True)
+class WallMerge:
+    """How to re-triangulate the channel sides across a wall shared by two tiled cells.
+
+    Each prism side face k of the axis-a channel is split by the wall between the lower cell A
+    (its + wall) and the upper cell B (its - wall) into two coplanar half-strips, each touching the
+    wall only at the ring vertices k and k+1, which lie on the straight prism edges. Per axis:
+    ``drop_plus`` / ``drop_minus`` are the core faces of those half-strips in A / in B, and
+    ``faces`` (M, 3, 2) the triangulation of the merged strips without the ring vertices, corner =
+    (0: vertex of A, 1: vertex of B; cell-local vertex index). Same planar regions and orientation,
+    fewer triangles; the ring vertices become unused.
+    """
+
+    drop_plus: tuple
+    drop_minus: tuple
+    faces: tuple
+
+
+@functools.lru_cache(maxsize=32)
+def wall_merge(r: float, t: float, n: int) -> Optional[WallMerge]:
+    """The :class:`WallMerge` of the unit cell (r, t, n), or None when its half-strips are not of
+    the expected form (then tilings keep the walls' ring vertices)."""
+    cell = unit_cell(r, t, n)
+    V, F, nv = cell.verts, cell.core_faces, len(cell.verts)
+    step = 2.0 * np.pi / n
+    eps = 1e-9 * t
+    drops_p, drops_m, merged = [], [], []
+    for a in range(3):
+        B, C = (a + 1) % 3, (a + 2) % 3
+        ring_p, ring_m = cell.wall_ring(2 * a + 1), cell.wall_ring(2 * a)
+        tp = np.nonzero((cell.wall_of[F] == 2 * a + 1).any(axis=1))[0]
+        tm = np.nonzero((cell.wall_of[F] == 2 * a).any(axis=1))[0]
+        if np.any((cell.wall_of[F[tp]] == 2 * a).any(axis=1)):
+            return None                                   # a triangle spans the cell: no strips
+        # combined vertex ids: A's local i -> i, B's local i -> nv + i, B's - ring == A's + ring
+        ids_b = nv + np.arange(nv)
+        ids_b[ring_m] = ring_p
+        P = np.concatenate([V, V + t * np.eye(3)[a]])
+        tris = np.concatenate([F[tp], ids_b[F[tm]]])
+        cen = P[tris].mean(axis=1)
+        k_of = np.floor(np.mod(np.arctan2(cen[:, C], cen[:, B]), 2 * np.pi) / step).astype(np.int64) % n
+        out = []
+        for k in range(n):
+            grp = tris[k_of == k]
+            if len(grp) == 0:
+                return None
+            e = np.concatenate([grp[:, [0, 1]], grp[:, [1, 2]], grp[:, [2, 0]]])
+            es = {tuple(x) for x in e.tolist()}
+            bnd = [x for x in e.tolist() if (x[1], x[0]) not in es]
+            nxt = dict(bnd)
+            if len(nxt) != len(bnd):
+                return None
+            loop = [bnd[0][0]]
+            while True:
+                v = nxt.get(loop[-1])
+                if v is None:
+                    return None
+                if v == loop[0]:
+                    break
+                loop.append(v)
+                if len(loop) > len(bnd):
+                    return None
+            if len(loop) != len(bnd):
+                return None                               # not a single boundary loop
+            corners = {int(ring_p[k]), int(ring_p[(k + 1) % n])}
+            if not corners <= set(loop):
+                return None
+            # the ring vertices must be straight-through points on the prism edges
+            L_ = len(loop)
+            for i, v in enumerate(loop):
+                if v in corners:
+                    p0, p1, p2 = P[loop[i - 1]], P[v], P[loop[(i + 1) % L_]]
+                    if np.linalg.norm(np.cross(p1 - p0, p2 - p0)) > eps * np.linalg.norm(p2 - p0):
+                        return None
+            poly = [v for v in loop if v not in corners]
+            # 2D frame in the face plane: u along the channel, w along the face; u x w = outward normal
+            nrm = np.cross(P[grp[:, 1]] - P[grp[:, 0]], P[grp[:, 2]] - P[grp[:, 0]]).sum(axis=0)
+            u = np.eye(3)[a]
+            w = np.cross(nrm / np.linalg.norm(nrm), u)
+            xy = np.stack([P[poly] @ u, P[poly] @ w], axis=1)
+            tri2 = np.asarray(m3d.triangulate([xy]), dtype=np.int64)
+            if len(tri2) != len(poly) - 2:
+                return None
+            new = np.asarray(poly)[tri2]
+            nn = np.cross(P[new[:, 1]] - P[new[:, 0]], P[new[:, 2]] - P[new[:, 0]])
+            if np.any(nn @ nrm <= 0) or abs(np.linalg.norm(nn.sum(axis=0)) - np.linalg.norm(nrm)) > 1e-9 * np.linalg.norm(nrm):
+                return None                               # orientation or area changed
+            out.append(new)
+        new = np.concatenate(out)
+        side = (new >= nv).astype(np.int64)
+        merged.append(np.stack([side, new - nv * side], axis=-1))
+        drops_p.append(tp)
+        drops_m.append(tm)
+    return WallMerge(drop_plus=tuple(drops_p), drop_minus=tuple(drops_m), faces=tuple(merged))
+
+
 # --------------------------------------------------------------------------- tiling
 
 
@@ -295,11 +394,15 @@ def _node(origin: np.ndarray, t: float, q: np.ndarray) -> np.ndarray:
     return origin[None, :] + t * q.astype(np.float64)
 
 
-def tile_cells(cell: UnitCell, cells: np.ndarray, origin: np.ndarray, *, caps: bool = True) -> Tiling:
+def tile_cells(cell: UnitCell, cells: np.ndarray, origin: np.ndarray, *, caps: bool = True,
+               merge_shared: bool = False) -> Tiling:
     """Copy the cell core into ``cells`` ((N, 3) integer node indices, unique) and weld the copies.
 
     Ring vertices are identified by (axis, lower cell of the wall, k), so shared walls weld exactly.
     With ``caps`` the walls used by one cell only are closed by their disc: a closed solid.
+    With ``merge_shared`` the channel sides are re-triangulated across every wall shared by two
+    cells (:func:`wall_merge`): the same surface with about half the triangles, the shared walls'
+    ring vertices dropped (open walls keep theirs).
     """
     cells = np.asarray(cells, dtype=np.int64)
     N, n, t = len(cells), cell.n, cell.t
@@ -365,6 +468,36 @@ def tile_cells(cell: UnitCell, cells: np.ndarray, origin: np.ndarray, *, caps: b
         tris[open_side == 0] = tris[open_side == 0][:, :, ::-1]
         faces = np.concatenate([faces, tris.reshape(-1, 3)])
         cell_of_face = np.concatenate([cell_of_face, np.full(len(rows) * (n - 2), -1)])
+    wm = wall_merge(cell.r, cell.t, cell.n) if merge_shared else None
+    if wm is not None:
+        ncore = len(cell.core_faces)
+        keep = np.ones(len(faces), bool)
+        new_f, new_c = [], []
+        for ax in range(3):
+            kp, km = wall_keys[:, 2 * ax + 1], wall_keys[:, 2 * ax]
+            order = np.argsort(km)
+            pos = np.minimum(np.searchsorted(km[order], kp), N - 1)
+            cell_b = order[pos]
+            A = np.nonzero(km[cell_b] == kp)[0]            # cell A's + wall is cell B's - wall
+            if len(A) == 0:
+                continue
+            Bc = cell_b[A]
+            keep[(A[:, None] * ncore + wm.drop_plus[ax][None, :]).ravel()] = False
+            keep[(Bc[:, None] * ncore + wm.drop_minus[ax][None, :]).ravel()] = False
+            tf = wm.faces[ax]                               # (M, 3, 2): (0 = A / 1 = B, local index)
+            owner = np.where(tf[None, :, :, 0] == 0, A[:, None, None], Bc[:, None, None])
+            new_f.append(vid[owner, tf[None, :, :, 1]].reshape(-1, 3))
+            new_c.append(np.repeat(A, len(tf)))
+        if new_f:
+            faces = np.concatenate([faces[keep]] + new_f)
+            cell_of_face = np.concatenate([cell_of_face[keep]] + new_c)
+            used_v = np.zeros(len(verts), bool)
+            used_v[faces.reshape(-1)] = True
+            used_v[open_ring.reshape(-1)] = True
+            remap = np.cumsum(used_v) - 1
+            verts = verts[used_v]
+            faces = remap[faces]
+            open_ring = remap[open_ring]
     return Tiling(vertices=verts, faces=faces, cell_of_face=cell_of_face, open_walls=open_keys,
                   open_cell=open_cell, open_side=open_side, open_ring=open_ring)
 
@@ -678,9 +811,8 @@ def _shells(verts, faces, n_result_faces, inner: Optional[Tiling], inner_cluster
         vol += np.bincount(face_shell[s:s + len(f)], weights=np.einsum("ij,ij->i", a_, np.cross(b_, d_)) / 6.0,
                            minlength=n_sh)
     if inner is not None and n_cl:
-        ncore = len(cell.core_faces)
         cl_of_cell = inner_cluster
-        face_shell[nres:] = lab2[n_res_comp + np.repeat(cl_of_cell, ncore)]
+        face_shell[nres:] = lab2[n_res_comp + cl_of_cell[inner.cell_of_face]]
         # each interior cell adds minus the core's (translation invariant) volume term
         vol += np.bincount(lab2[n_res_comp + cl_of_cell], weights=np.full(len(cl_of_cell), -cell.core_volume_term),
                            minlength=n_sh)
@@ -735,7 +867,7 @@ def make_scaffold(prosthesis: trimesh.Trimesh, settings: SettingsLike, *, with_n
 
     # the Boolean part: surface cells only
     Lm = _to_manifold(Lv, Pf) if rotated else pm
-    til_s = tile_cells(cell, surf_cells, origin, caps=True)
+    til_s = tile_cells(cell, surf_cells, origin, caps=True, merge_shared=True)
     t0 = lap("tile_surface", t0)
     nm = _to_manifold(til_s.vertices, til_s.faces)
     n_info = check_solid(til_s.vertices, til_s.faces, "lattice negative (surface cells)", manifold=nm)
@@ -751,12 +883,12 @@ def make_scaffold(prosthesis: trimesh.Trimesh, settings: SettingsLike, *, with_n
     glued = None
     inner = None
     if len(int_cells):
-        inner = tile_cells(cell, int_cells, origin, caps=False)
+        inner = tile_cells(cell, int_cells, origin, caps=False, merge_shared=True)
         glued = _glue_interior(S_v, S_f, inner, n)
         if glued is None:   # seam not found intact: subtract the whole tiled negative instead
             method = "tiled unit cell + one Boolean on all cells (interior seam fallback)"
             allc = np.concatenate([surf_cells, int_cells])
-            til_a = tile_cells(cell, allc, origin, caps=True)
+            til_a = tile_cells(cell, allc, origin, caps=True, merge_shared=True)
             nm = _to_manifold(til_a.vertices, til_a.faces)
             check_solid(til_a.vertices, til_a.faces, "lattice negative (all cells)", manifold=nm)
             res = Lm - nm

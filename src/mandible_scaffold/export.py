@@ -1,0 +1,291 @@
+"""Files for selective laser sintering (paper §4.3): binary STL and 3MF, millimetres.
+
+The paper prints the scaffold and the solid prosthesis side by side (the pair gives the physical
+porosity by weighing). :func:`export_for_printing` writes, for a case id ``C``:
+
+* ``C_scaffold.stl``, ``C_prosthesis.stl`` (one per part): binary STL, float32 millimetres in the
+  patient frame (LPS); the 80-byte header names the project, case, part and unit (it never starts
+  with ``solid``, so no reader takes it for ASCII STL).
+* ``C.3mf``: one 3MF package (3MF core specification 1.3) holding every part as a named object,
+  ``<model unit="millimeter">`` with the core metadata Title, Application, Description and the case
+  id (``msc:CaseId``, in the project's own metadata namespace). Object vertices are the patient
+  coordinates written with shortest round-trip decimals (exact float64); the build items carry a
+  translation that lays the parts side by side on the build plate (``gap_mm`` apart along x,
+  resting on z = 0), so a slicer does not see them overlap. ``gap_mm=None`` keeps patient
+  coordinates (identity items; the scaffold then sits inside the prosthesis).
+
+trimesh's 3MF exporter is not used: it writes random UUIDs and the current time into the zip
+(different bytes on every run) and has no place for non-core metadata. The package here is written
+with fixed zip timestamps and attributes and no UUIDs, so the same meshes give the same bytes.
+
+Every part is checked before anything is written (non-empty, finite, closed, consistently
+oriented, positive volume, manifold3d status): an open or empty part is not printable and raises
+:class:`~mandible_scaffold.errors.InputError` naming it. Files are written to a temporary name and
+renamed, so a failure leaves no half-written file.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import tempfile
+import zipfile
+from pathlib import Path
+from typing import Mapping, Optional
+from xml.sax.saxutils import escape, quoteattr
+
+import numpy as np
+import trimesh
+
+from . import __version__
+from .config import CASE_ID_PATTERN
+from .errors import ConfigError, InputError, QAError
+from .lattice import _to_manifold, check_solid
+
+#: Parts written first, in this order; other part names follow in the order given.
+PART_ORDER = ("scaffold", "prosthesis")
+APPLICATION = f"mandible-scaffold {__version__}"
+#: Namespace of the project's own 3MF metadata (case id).
+METADATA_NS = "urn:mandible-scaffold:3mf:metadata:1"
+CORE_NS = "http://schemas.microsoft.com/3dmanufacturing/core/2015/02"
+_MODEL_PATH = "3D/3dmodel.model"
+_REL_TYPE = "http://schemas.microsoft.com/3dmanufacturing/2013/01/3dmodel"
+_ZIP_TIME = (1980, 1, 1, 0, 0, 0)        # earliest zip date: fixed, so bytes are reproducible
+_PART_PATTERN = r"^[a-z][a-z0-9_-]*$"
+_BATCH = 65536
+
+_CONTENT_TYPES = (
+    '<?xml version="1.0" encoding="UTF-8"?>\n'
+    '<Types xmlns="http://schemas.openxmlformats.org/package/2006/content-types">'
+    '<Default Extension="rels" ContentType="application/vnd.openxmlformats-package.relationships+xml"/>'
+    '<Default Extension="model" ContentType="application/vnd.ms-package.3dmanufacturing-3dmodel+xml"/>'
+    '</Types>\n')
+_RELS = (
+    '<?xml version="1.0" encoding="UTF-8"?>\n'
+    '<Relationships xmlns="http://schemas.openxmlformats.org/package/2006/relationships">'
+    f'<Relationship Target="/{_MODEL_PATH}" Id="rel0" Type="{_REL_TYPE}"/>'
+    '</Relationships>\n')
+
+
+# --------------------------------------------------------------------------- checks
+
+
+def check_printable(mesh: trimesh.Trimesh, part: str) -> dict:
+    """Check one part is a printable solid; :class:`InputError` naming ``part`` when it is not.
+
+    Non-empty, finite, watertight, consistently wound, positive volume (trimesh ``is_volume`` for
+    meshes up to ``LATTICE_FULL_CHECK_MAX_TRIANGLES``, the equivalent edge-pairing test above) and
+    manifold3d ``status()``. Returns the check summary (triangles, volume, checks run).
+    """
+    if not isinstance(mesh, trimesh.Trimesh):
+        raise InputError(f"part '{part}': expected a trimesh.Trimesh, got {type(mesh).__name__}")
+    V = np.asarray(mesh.vertices, np.float64)
+    F = np.asarray(mesh.faces, np.int64)
+    where = f"part '{part}' is not printable"
+    if len(F) == 0:
+        raise InputError(f"{where}: empty mesh (no triangles); the stage that made it produced nothing")
+    if not np.isfinite(V).all():
+        raise InputError(f"{where}: non-finite vertex coordinates")
+    if F.min() < 0 or F.max() >= len(V):
+        raise InputError(f"{where}: triangle indices outside the {len(V)} vertices")
+    if np.any((F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 0] == F[:, 2])):
+        raise InputError(f"{where}: triangles with a repeated vertex index (3MF forbids them)")
+    try:
+        return check_solid(V, F, f"part '{part}'", error=InputError, manifold=_to_manifold(V, F), use_trimesh=True)
+    except InputError as err:
+        raise InputError(f"{err}: not printable, SLS needs a closed solid; repair it or re-run the stage that "
+                         f"made it") from None
+
+
+def _check_case_id(case_id: str) -> None:
+    if not isinstance(case_id, str) or not re.match(CASE_ID_PATTERN, case_id) or len(case_id) > 80:
+        raise ConfigError(f"export: case id {case_id!r} is not usable in file names: letters, digits, '_' and '-' "
+                          f"only (pattern {CASE_ID_PATTERN}, at most 80 characters)")
+
+
+def _ordered_parts(meshes: Mapping[str, trimesh.Trimesh]) -> list[str]:
+    if not meshes:
+        raise InputError("export: no meshes given; expected at least 'scaffold' and 'prosthesis'")
+    for name in meshes:
+        if not isinstance(name, str) or not re.match(_PART_PATTERN, name):
+            raise ConfigError(f"export: part name {name!r} must match {_PART_PATTERN} (it becomes part of a file name)")
+    return [p for p in PART_ORDER if p in meshes] + [p for p in meshes if p not in PART_ORDER]
+
+
+# --------------------------------------------------------------------------- STL
+
+
+def stl_header(case_id: str, part: str) -> bytes:
+    """80-byte binary STL header: project, case, part, unit, frame (ASCII, space padded)."""
+    text = f"mandible-scaffold case={case_id} part={part} unit=mm frame=LPS"
+    raw = text.encode("ascii")[:80]
+    return raw.ljust(80, b" ")
+
+
+def stl_bytes(mesh: trimesh.Trimesh, case_id: str, part: str) -> bytes:
+    """Binary STL of ``mesh`` (trimesh's writer) with :func:`stl_header`.
+
+    Raises :class:`QAError` when rounding to float32 (the STL format) would merge distinct vertices:
+    the file would then not read back as a closed solid (write the 3MF, or fix the mesh).
+    """
+    V = np.asarray(mesh.vertices, np.float64)
+    used = np.unique(np.asarray(mesh.faces).reshape(-1))
+    v32 = np.ascontiguousarray(V[used].astype(np.float32) + np.float32(0.0))   # -0.0 -> 0.0
+    n32 = len(np.unique(v32.view(np.dtype((np.void, 12))).reshape(-1)))
+    n64 = len(np.unique(np.ascontiguousarray(V[used] + 0.0).view(np.dtype((np.void, 24))).reshape(-1)))
+    if n32 != n64:
+        raise QAError(f"part '{part}' of case {case_id}: {n64 - n32} vertex pair(s) become identical when rounded "
+                      f"to float32 for STL, so the STL would not be a closed solid; use the 3MF file or merge "
+                      f"the near-duplicate vertices")
+    data = trimesh.exchange.stl.export_stl(mesh)
+    return stl_header(case_id, part) + data[80:]
+
+
+# --------------------------------------------------------------------------- 3MF
+
+
+def _fmt_transform(shift: np.ndarray) -> str:
+    return "1 0 0 0 1 0 0 0 1 " + " ".join(repr(float(x) + 0.0) for x in shift)
+
+
+def layout_side_by_side(meshes: list[trimesh.Trimesh], gap_mm: Optional[float]) -> list[np.ndarray]:
+    """Translations placing the parts along +x, ``gap_mm`` apart, each with its box minimum at
+    (x_i, 0, 0); ``None``: zero translations (patient coordinates)."""
+    if gap_mm is None:
+        return [np.zeros(3) for _ in meshes]
+    if not gap_mm >= 0:
+        raise ConfigError(f"export: gap_mm must be >= 0 (got {gap_mm})")
+    shifts, x = [], 0.0
+    for m in meshes:
+        lo, hi = np.asarray(m.bounds, float)
+        shifts.append(np.array([x - lo[0], -lo[1], -lo[2]]))
+        x += (hi[0] - lo[0]) + float(gap_mm)
+    return shifts
+
+
+def _model_chunks(case_id: str, names: list[str], meshes: list[trimesh.Trimesh], shifts: list[np.ndarray],
+                  metadata: Mapping[str, str]):
+    """The 3D/3dmodel.model XML as a stream of str chunks."""
+    yield ('<?xml version="1.0" encoding="UTF-8"?>\n'
+           f'<model unit="millimeter" xml:lang="en-US" xmlns="{CORE_NS}" xmlns:msc="{METADATA_NS}">\n')
+    for key, value in metadata.items():
+        yield f' <metadata name={quoteattr(key)}>{escape(value)}</metadata>\n'
+    yield ' <resources>\n'
+    for oid, (name, m) in enumerate(zip(names, meshes), start=1):
+        yield f'  <object id="{oid}" type="model" name={quoteattr(f"{case_id}_{name}")} partnumber={quoteattr(name)}>\n'
+        yield '   <mesh>\n    <vertices>\n'
+        V = np.asarray(m.vertices, np.float64) + 0.0
+        for s in range(0, len(V), _BATCH):
+            b = V[s:s + _BATCH]
+            yield ('     <vertex x="{!r}" y="{!r}" z="{!r}"/>\n' * len(b)).format(*b.reshape(-1).tolist())
+        yield '    </vertices>\n    <triangles>\n'
+        F = np.asarray(m.faces, np.int64)
+        for s in range(0, len(F), _BATCH):
+            b = F[s:s + _BATCH]
+            yield ('     <triangle v1="{}" v2="{}" v3="{}"/>\n' * len(b)).format(*b.reshape(-1).tolist())
+        yield '    </triangles>\n   </mesh>\n  </object>\n'
+    yield ' </resources>\n <build>\n'
+    for oid, (name, sh) in enumerate(zip(names, shifts), start=1):
+        yield f'  <item objectid="{oid}" transform="{_fmt_transform(sh)}" partnumber={quoteattr(name)}/>\n'
+    yield ' </build>\n</model>\n'
+
+
+def _zipinfo(name: str) -> zipfile.ZipInfo:
+    zi = zipfile.ZipInfo(name, date_time=_ZIP_TIME)
+    zi.compress_type = zipfile.ZIP_DEFLATED
+    zi.create_system = 3                      # fixed (the default depends on the platform)
+    zi.external_attr = 0o100644 << 16
+    return zi
+
+
+def default_metadata(case_id: str, names: list[str], description: Optional[str] = None) -> dict[str, str]:
+    """Deterministic 3MF model metadata (no dates): Title, Application, Description, msc:CaseId."""
+    return {"Title": f"{case_id}: {' and '.join(names)}",
+            "Application": APPLICATION,
+            "Description": description or (f"Case {case_id}: {', '.join(names)} for selective laser sintering, "
+                                           f"millimetres; object vertices in patient LPS coordinates, build items "
+                                           f"laid out side by side"),
+            "msc:CaseId": case_id}
+
+
+def write_3mf(path: str | os.PathLike, case_id: str, parts: Mapping[str, trimesh.Trimesh], *,
+              gap_mm: Optional[float] = 10.0, description: Optional[str] = None, check: bool = True) -> Path:
+    """Write the parts as one 3MF package (millimetre units, case metadata), atomically.
+
+    Part order: :data:`PART_ORDER` first, then the others in the order given. Deterministic: the same
+    meshes and arguments give the same bytes (fixed zip entry times, no UUIDs, no dates).
+    """
+    _check_case_id(case_id)
+    names = _ordered_parts(parts)
+    meshes = [parts[n] for n in names]
+    if check:
+        for n, m in zip(names, meshes):
+            check_printable(m, n)
+    shifts = layout_side_by_side(meshes, gap_mm)
+    meta = default_metadata(case_id, names, description)
+    size_estimate = sum(90 * len(m.vertices) + 60 * len(m.faces) for m in meshes)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        with zipfile.ZipFile(tmp, "w") as z:
+            z.writestr(_zipinfo("[Content_Types].xml"), _CONTENT_TYPES.encode("utf-8"))
+            z.writestr(_zipinfo("_rels/.rels"), _RELS.encode("utf-8"))
+            with z.open(_zipinfo(_MODEL_PATH), "w", force_zip64=size_estimate > 2 ** 31 - 2 ** 26) as f:
+                for chunk in _model_chunks(case_id, names, meshes, shifts, meta):
+                    f.write(chunk.encode("utf-8"))
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+# --------------------------------------------------------------------------- all together
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    tmp = Path(tmp_name)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def export_for_printing(case_id: str, meshes: Mapping[str, trimesh.Trimesh], out_dir: str | os.PathLike, *,
+                        gap_mm: Optional[float] = 10.0, description: Optional[str] = None,
+                        require: tuple[str, ...] = PART_ORDER) -> dict[str, Path]:
+    """Write ``{case_id}_{part}.stl`` for every part and ``{case_id}.3mf`` holding them all.
+
+    ``meshes`` maps part names (``scaffold``, ``prosthesis``, optionally more) to closed solids in
+    patient mm; the parts in ``require`` must be present. Every part is validated and every STL
+    encoded before the first file is written, so bad input leaves nothing behind. Returns
+    ``{part: stl path, ..., "3mf": 3mf path}``.
+    """
+    _check_case_id(case_id)
+    missing = [p for p in require if p not in meshes]
+    if missing:
+        raise InputError(f"export of case {case_id}: missing part(s) {missing}; the paper prints "
+                         f"{' and '.join(require)} side by side (got {sorted(meshes)})")
+    names = _ordered_parts(meshes)
+    for n in names:
+        check_printable(meshes[n], n)
+    stl = {n: stl_bytes(meshes[n], case_id, n) for n in names}
+    out_dir = Path(out_dir)
+    out: dict[str, Path] = {}
+    for n in names:
+        p = out_dir / f"{case_id}_{n}.stl"
+        _write_atomic(p, stl[n])
+        out[n] = p
+    out["3mf"] = write_3mf(out_dir / f"{case_id}.3mf", case_id, {n: meshes[n] for n in names},
+                           gap_mm=gap_mm, description=description, check=False)
+    return out
