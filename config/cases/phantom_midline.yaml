@@ -10,3 +10,17 @@ input:
     defect:
       side: midline
       length_mm: 40
+# Resection planes (LPS mm) matching the phantom's ground truth (tests/test_sample_cases.py).
+defect:
+  side: midline
+  planes:
+    - point: [-18.306309, -39.129555, -25.333333]
+      normal: [0.751203, -0.660071, 0.0]
+    - point: [18.306309, -39.129555, -25.333333]
+      normal: [-0.751203, -0.660071, 0.0]
+repair:
+  method: auto
+lattice:
+  radius_mm: 1.0
+  spacing_mm: 3.0
+  segments: 32

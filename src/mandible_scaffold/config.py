@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 from typing import Annotated, Any, Literal, Optional, Union
 
+import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
@@ -178,15 +179,302 @@ class SegmentationSettings(StrictModel):
         return self
 
 
+# --------------------------------------------------------------------------- defect and repair (§3.2)
+
+
+def _unit(v, what: str) -> tuple[float, float, float]:
+    a = np.asarray(v, dtype=float)
+    n = float(np.linalg.norm(a))
+    if not np.all(np.isfinite(a)) or n < 1e-9:
+        raise ValueError(f"{what} must be a finite non-zero vector, got {tuple(v)}")
+    return tuple((a / n).tolist())
+
+
+class PlaneSpec(StrictModel):
+    """A plane given by a point and a normal (LPS mm); the normal is normalised on reading."""
+
+    point: Vec3 = Field(description="A point on the plane, LPS mm.")
+    normal: Vec3 = Field(description="Plane normal (any length but zero), LPS.")
+
+    @field_validator("point")
+    @classmethod
+    def _finite(cls, v):
+        if not np.all(np.isfinite(v)):
+            raise ValueError(f"point must be finite, got {v}")
+        return v
+
+    @field_validator("normal")
+    @classmethod
+    def _normal_ok(cls, v):
+        return _unit(v, "normal")
+
+
+class ResectionPlane(PlaneSpec):
+    """One resection plane, as planned for a segmental resection.
+
+    ``point`` lies on the bone (on or inside the mandible, where the saw cuts); the
+    direction of ``normal`` does not matter: the segment to rebuild is taken on the side
+    of each plane where the other plane's point lies.
+    """
+
+
+class BoxRegion(StrictModel):
+    """An axis-aligned box (LPS mm) as the defect region, instead of resection planes."""
+
+    min_mm: Vec3
+    max_mm: Vec3
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        lo, hi = np.asarray(self.min_mm, float), np.asarray(self.max_mm, float)
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            raise ValueError("box corners must be finite")
+        if not np.all(hi > lo):
+            raise ValueError(f"box max_mm {self.max_mm} must exceed min_mm {self.min_mm} on every axis")
+        return self
+
+
+class DefectSettings(StrictModel):
+    """The segment of mandible to rebuild: two resection planes, or a box."""
+
+    planes: Optional[tuple[ResectionPlane, ResectionPlane]] = Field(
+        None, description="The two resection planes bounding the segment to rebuild.")
+    box: Optional[BoxRegion] = Field(None, description="Alternative to planes: an axis-aligned box region.")
+    side: Optional[Literal["left", "right", "midline"]] = Field(
+        None, description="Expected side of the defect; derived from the region and the symmetry plane, "
+                          "and an error is raised when it disagrees.")
+    envelope_scale: float = Field(
+        tol.DEFECT_ENVELOPE_SCALE, ge=1.0, le=3.0,
+        description="The region is restricted to a swept envelope of the stump cross-sections between the "
+                    "two plane points, scaled by this factor about their centroid ...")
+    envelope_margin_mm: float = Field(
+        tol.DEFECT_ENVELOPE_MARGIN_MM, ge=0.0, le=30.0,
+        description="... and grown by this margin (mm), so bone between the planes next to the segment is "
+                    "inside, bone elsewhere in the slab (other side of the arch, opposite ramus) is not.")
+    max_point_distance_mm: float = Field(
+        tol.DEFECT_MAX_POINT_DISTANCE_MM, gt=0, le=50,
+        description="A plane's point must lie within this distance of the bone cross-section it cuts.")
+    max_volume_fraction: float = Field(
+        tol.DEFECT_MAX_VOLUME_FRACTION, gt=0, lt=1,
+        description="Refuse a region holding more than this fraction of the mandible's volume (or of its "
+                    "mirror's), a sign of misplaced planes.")
+
+    @model_validator(mode="after")
+    def _one_kind(self):
+        if (self.planes is None) == (self.box is None):
+            raise ValueError("give exactly one of 'planes' (two resection planes) or 'box'")
+        if self.planes is not None:
+            a, b = self.planes
+            d = float(np.linalg.norm(np.subtract(a.point, b.point)))
+            if d < tol.DEFECT_MIN_LENGTH_MM:
+                raise ValueError(f"the two plane points are {d:.2f} mm apart; a resection needs at least "
+                                 f"{tol.DEFECT_MIN_LENGTH_MM} mm between them")
+        return self
+
+
+class SymmetrySettings(StrictModel):
+    """Automatic mid-sagittal plane: reflect, trimmed ICP onto the healthy parts, bisecting plane."""
+
+    n_samples: int = Field(6000, ge=500, le=100000, description="Surface points used for the registration.")
+    trim_fraction: float = Field(0.85, gt=0.3, le=1.0,
+                                 description="Fraction of closest correspondences kept in each ICP step.")
+    max_iterations: int = Field(60, ge=5, le=500)
+    inlier_distance_mm: float = Field(2.0, gt=0, le=10,
+                                      description="A reflected healthy point within this distance of the "
+                                                  "surface counts as an inlier (confidence).")
+    min_inlier_fraction: float = Field(
+        tol.SYMMETRY_MIN_INLIER_FRACTION, gt=0, le=1,
+        description="Stop with an error when fewer healthy points than this fraction are inliers.")
+    exclude_margin_mm: float = Field(3.0, ge=0, le=30,
+                                     description="Points this close to the defect region are ignored too.")
+    seed: int = Field(0, ge=0, description="Random seed of the surface sampling.")
+
+
+class HoleFillSettings(StrictModel):
+    """Bridging the part of a midline defect that the mirror cannot cover."""
+
+    method: Literal["loft", "poisson"] = Field(
+        "loft", description="loft: cross-sections of the stumps lofted along a C1 spline of the arch; "
+                            "poisson: screened Poisson surface on stump and loft points (see benchmarks/eval_repair.py).")
+    n_sections: int = Field(40, ge=4, le=400, description="Cross-sections of the loft.")
+    n_points: int = Field(96, ge=16, le=1024, description="Points per loft cross-section.")
+    tangent_length_mm: float = Field(12.0, gt=0, le=40,
+                                     description="Length of stump behind each cut used to estimate the arch tangent.")
+    poisson_depth: int = Field(9, ge=5, le=12)
+
+
+class RepairSettings(StrictModel):
+    """Repair model: mirror substitution (Positions 1, 2), hole filling (Position 3)."""
+
+    method: Literal["auto", "mirror", "hole_fill"] = Field(
+        "auto", description="auto: mirror for a one-sided defect (Position 1 or 2), hole filling for one "
+                            "crossing the mid-sagittal plane (Position 3).")
+    plane: Optional[PlaneSpec] = Field(None, description="Mid-sagittal plane; default: found automatically.")
+    symmetry: SymmetrySettings = SymmetrySettings()
+    hole_fill: HoleFillSettings = HoleFillSettings()
+    local_registration_mm: float = Field(
+        30.0, ge=0, le=200,
+        description="Refine the mirror registration on the healthy bone within this distance of the defect "
+                    "(0: use the global fit only).")
+    seam_width_mm: float = Field(3.0, ge=0, le=15, description="Vertices this close to a seam are smoothed.")
+    seam_iterations: int = Field(10, ge=0, le=200, description="Taubin passes at the seams.")
+    overlap_mm: float = Field(0.3, gt=0, le=2, description="Overlap of substitute and stump at each seam.")
+
+
+# --------------------------------------------------------------------------- prosthesis (§3.3)
+
+
+class TeethHUSettings(StrictModel):
+    """Teeth found by HU in the CT mirrored across the symmetry plane (``teeth: hu``).
+
+    Enamel is the densest tissue of the head (about 2500-3000+ HU; the phantom's is 2850);
+    dentine (about 1600-2200 HU) overlaps dense cortical bone (up to about 2000 HU on real
+    scans). So teeth are *seeded* by enamel, grown through voxels above ``dentine_min_hu``
+    connected to the seeds, but only up to ``reach_mm`` from the enamel (the crown and the
+    neck; a grown region cannot run along the cortex), and only the part above the local
+    alveolar crest is removed: the crest is taken from the repair model's bone surface next
+    to the teeth.
+    """
+
+    enamel_min_hu: float = Field(tol.TEETH_ENAMEL_MIN_HU, ge=1000, le=6000,
+                                 description="Voxels at or above this are enamel (tooth seeds), HU.")
+    dentine_min_hu: float = Field(tol.TEETH_DENTINE_MIN_HU, ge=500, le=6000,
+                                  description="Voxels at or above this connected to enamel are tooth, HU. Keep it "
+                                              "above the cancellous bone and soft tissue; above the cortex where "
+                                              "the scan allows.")
+    reach_mm: float = Field(tol.TEETH_REACH_MM, gt=0, le=20,
+                            description="Tooth voxels lie at most this far from enamel (crown half-width + neck).")
+    mirror: bool = Field(True, description="Use the CT reflected across the symmetry plane (the healthy side's "
+                                           "teeth land in the defect); false: the CT as given (pre-operative scan "
+                                           "with the teeth still in place).")
+    crest_exclusion_mm: float = Field(tol.TEETH_CREST_EXCLUSION_MM, gt=0, le=5,
+                                      description="Repair-surface points closer than this to the teeth are tooth "
+                                                  "surface, not alveolar bone.")
+    crest_shell_mm: float = Field(tol.TEETH_CREST_SHELL_MM, gt=0, le=15,
+                                  description="Alveolar bone points are taken up to this far from the teeth.")
+    crest_radius_mm: float = Field(tol.TEETH_CREST_RADIUS_MM, gt=0, le=15,
+                                   description="The crest under a tooth column is the highest alveolar bone point "
+                                               "within this distance across the occlusal direction.")
+    clearance_mm: float = Field(tol.TEETH_CLEARANCE_MM, ge=0, le=3,
+                                description="The removed crown solid is grown by this (sideways and up, never "
+                                            "below the crest), so it clears the tooth surface in the Boolean.")
+
+    @model_validator(mode="after")
+    def _order(self):
+        if self.dentine_min_hu > self.enamel_min_hu:
+            raise ValueError(f"dentine_min_hu ({self.dentine_min_hu}) must not exceed enamel_min_hu "
+                             f"({self.enamel_min_hu})")
+        if self.crest_shell_mm <= self.crest_exclusion_mm:
+            raise ValueError(f"crest_shell_mm ({self.crest_shell_mm}) must exceed crest_exclusion_mm "
+                             f"({self.crest_exclusion_mm})")
+        return self
+
+
+class ProsthesisSettings(StrictModel):
+    """The regeneration part: repair model ∩ defect region (+ margin), solid, without teeth."""
+
+    margin_mm: float = Field(0.0, ge=0, le=10,
+                             description="Overlap into each stump beyond the resection planes, mm.")
+    teeth: Literal["auto", "hu", "plane", "none"] = Field(
+        "auto", description="auto: hu when the case has a CT, none for a ready mask; hu: remove the crowns found by HU in the mirrored CT above the local alveolar crest; "
+                          "plane: remove everything on the occlusal side of occlusal_plane (estimated from the "
+                          "alveolar crest in the CT when not given); none: keep the teeth.")
+    teeth_hu: TeethHUSettings = TeethHUSettings()
+    occlusal_plane: Optional[PlaneSpec] = Field(
+        None, description="Cut plane for teeth: plane, LPS mm; its normal points to the occlusal side (removed). "
+                          "With teeth: hu its normal, if given, is the occlusal direction.")
+    crest_offset_mm: float = Field(0.0, ge=-10, le=10,
+                                   description="teeth: plane with an estimated plane: shift it by this along its "
+                                               "normal (positive: keep more bone).")
+    min_fragment_mm3: float = Field(tol.PROSTHESIS_MIN_FRAGMENT_MM3, ge=0,
+                                    description="Separate pieces smaller than this are dropped, mm³.")
+    max_shells: int = Field(1, ge=1, le=10, description="Refuse a prosthesis with more solid pieces than this.")
+
+
+# --------------------------------------------------------------------------- lattice and fabrication (§4)
+
+
+class LatticeSettings(StrictModel):
+    """Cartesian lattice of three orthogonal families of n-gonal cylinders (channels)."""
+
+    radius_mm: float = Field(1.0, gt=0, description="Channel (cylinder) radius r, mm; pore size is 2r.")
+    spacing_mm: float = Field(3.0, gt=0, description="Centre-to-centre spacing t of parallel channels, mm; "
+                                                     "strut width is t - 2r.")
+    segments: int = Field(32, ge=8, le=512, description="Segments n per circle (the channels are n-gonal prisms; "
+                                                        "at least 8).")
+    frame: Literal["world", "principal", "rotation"] = Field(
+        "world", description="Lattice axes: the world (LPS) axes, the prosthesis' principal axes of inertia, "
+                             "or the world axes turned by rotation_deg.")
+    rotation_deg: Vec3 = Field((0.0, 0.0, 0.0), description="With frame 'rotation': rotation of the lattice about "
+                                                           "the world x, y, z axes (deg), applied x then y then z.")
+    origin_mm: Optional[Vec3] = Field(
+        None, description="A lattice node (crossing of three channels), in lattice-frame mm; default: the centre "
+                          "of the prosthesis' bounding box in the lattice frame.")
+    max_triangles: int = Field(tol.LATTICE_MAX_TRIANGLES, gt=0,
+                               description="Refuse to build a negative or scaffold estimated above this many triangles.")
+
+    @model_validator(mode="after")
+    def _struts_exist(self):
+        r, t = self.radius_mm, self.spacing_mm
+        if not r < t / 2:
+            raise ValueError(
+                f"radius_mm ({r}) must be below spacing_mm/2 ({t / 2}): with 2r >= t neighbouring parallel channels "
+                f"touch or merge, the struts between them vanish and the scaffold falls apart. Use a smaller "
+                f"radius or a larger spacing (strut width t - 2r = {t - 2 * r:g} mm)")
+        if self.frame != "rotation" and any(self.rotation_deg):
+            raise ValueError(f"rotation_deg {self.rotation_deg} is only used with frame 'rotation' "
+                             f"(frame is '{self.frame}'); set frame: rotation or drop rotation_deg")
+        return self
+
+
+class FabricationSettings(StrictModel):
+    """Measurements of the printed parts and the printer, for the physical porosity (§4.2)."""
+
+    mass_prosthesis_g: Optional[float] = Field(None, gt=0, description="Mass of the solid (non-porous) printed "
+                                                                       "prosthesis, g (paper: 11.9 g).")
+    mass_scaffold_g: Optional[float] = Field(None, gt=0, description="Mass of the printed scaffold, g (paper: 4.5 g).")
+    beam_diameter_mm: float = Field(0.4, gt=0, description="SLS laser beam (spot) diameter, mm; struts thinner "
+                                                          "than this are flagged as not printable.")
+    target_physical_porosity: Optional[float] = Field(
+        None, gt=0, lt=1, description="Physical porosity (fraction) the compensated design should reach.")
+    material_density_g_cm3: Optional[float] = Field(
+        None, gt=0, description="Density of the sintered material, g/cm^3; gives the solid mass from the mesh "
+                                "volume when mass_prosthesis_g is not measured.")
+
+    @model_validator(mode="after")
+    def _masses(self):
+        if (self.mass_prosthesis_g is not None and self.mass_scaffold_g is not None
+                and not self.mass_scaffold_g < self.mass_prosthesis_g):
+            raise ValueError(f"mass_scaffold_g ({self.mass_scaffold_g}) must be below mass_prosthesis_g "
+                             f"({self.mass_prosthesis_g}): the scaffold is the prosthesis with pores removed")
+        return self
+
+
 # --------------------------------------------------------------------------- case and study
 
 
 class CaseConfig(StrictModel):
-    """One patient case: the whole pipeline's settings."""
+    """One patient case: the whole pipeline's settings.
+
+    Without ``defect`` the workflow stops at the reconstructed mandible (``original.stl``);
+    with it, it goes on to the repair model, prosthesis, scaffold and metrics.
+    """
 
     case: CaseInfo
     input: InputSettings
     segmentation: SegmentationSettings = SegmentationSettings()
+    defect: Optional[DefectSettings] = Field(None, description="The segment to rebuild; none: reconstruction only.")
+    repair: RepairSettings = RepairSettings()
+    prosthesis: ProsthesisSettings = ProsthesisSettings()
+    lattice: LatticeSettings = LatticeSettings()
+    fabrication: FabricationSettings = FabricationSettings()
+
+    @model_validator(mode="after")
+    def _teeth_need_ct(self):
+        if self.input.kind == "mask" and self.prosthesis.teeth == "hu":
+            raise ValueError("prosthesis.teeth = hu finds the teeth in the CT, but input.kind = mask has no CT: "
+                             "use teeth: auto (none for a mask), plane with prosthesis.occlusal_plane, or none")
+        return self
 
 
 CaseEntry = Union[str, dict[str, Any]]

@@ -7,6 +7,7 @@ atomically, so a failed stage leaves nothing half-written.
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 
@@ -101,3 +102,67 @@ def _volume_report(volume) -> dict:
         "warnings": list(volume.meta.get("warnings", [])),
         "meta": meta,
     }
+
+
+def _load_mesh(path: str | Path, stage: str):
+    import trimesh
+
+    mesh = trimesh.load(path, force="mesh", process=True)
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise InputError(f"{path}: no triangle mesh in the file ({stage} input)")
+    return mesh
+
+
+def run_repair(defect, repair, original_path: str | Path, out_repair: str | Path, out_mirror: str | Path,
+               out_plane: str | Path, out_qa: str | Path) -> None:
+    """Repair model (paper §3.2): mirror substitution or hole filling → ``repair.stl``.
+
+    ``plane.json`` holds the mid-sagittal plane (LPS), its asymmetry and confidence, the defect
+    position (1 left, 2 right, 3 across the midline) and the method chosen.
+    """
+    from .meshqa import require_qa, write_json, write_mesh
+    from .repair import repair_model
+
+    original = _load_mesh(original_path, "repair")
+    repaired, mirror, report = repair_model(original, defect, repair)
+    qa = require_qa(repaired, stage="repair (repair.stl)")
+    plane = dict(report["plane"])
+    plane.pop("candidates", None)
+    plane.update(frame="LPS", position=report["position"], side=report["side"], method=report["method"])
+    log.info("defect position %s (%s), method %s; plane normal %s, RMS asymmetry %.2f mm",
+             report["position"], report["side"], report["method"], np.round(plane["normal"], 4).tolist(),
+             plane.get("rms_mm", float("nan")))
+    write_mesh(mirror, out_mirror)
+    write_mesh(repaired, out_repair)
+    write_json(plane, out_plane)
+    write_json({**qa, "report": report}, out_qa)
+
+
+def run_prosthesis(defect, settings, repair_path: str | Path, plane_path: str | Path,
+                   out_prosthesis: str | Path, out_qa: str | Path, ct_path: str | Path | None = None) -> None:
+    """Prosthesis (paper §3.3): the repair model inside the resection border, solid, no teeth."""
+    from .defect import defect_region
+    from .meshqa import write_json, write_mesh
+    from .prosthesis import make_prosthesis
+
+    repaired = _load_mesh(repair_path, "prosthesis")
+    plane = json.loads(Path(plane_path).read_text())
+    region = defect_region(repaired, defect, plane)
+    ct = load_nrrd(ct_path) if ct_path else None
+    mesh, report = make_prosthesis(repaired, region, settings, ct=ct, plane=plane)
+    write_mesh(mesh, out_prosthesis)
+    write_json({**report.pop("qa"), "report": report}, out_qa)
+
+
+def run_scaffold(settings, prosthesis_path: str | Path, out_negative: str | Path, out_scaffold: str | Path,
+                 out_qa: str | Path) -> None:
+    """Scaffold (paper §4.1): prosthesis − Cartesian lattice negative → ``scaffold.stl``."""
+    from .lattice import make_scaffold
+    from .meshqa import mesh_qa, require_qa, write_json, write_mesh
+
+    prosthesis = _load_mesh(prosthesis_path, "scaffold")
+    scaffold, negative, report = make_scaffold(prosthesis, settings)
+    qa = require_qa(scaffold, stage="scaffold (scaffold.stl)")
+    write_mesh(negative, out_negative)
+    write_mesh(scaffold, out_scaffold)
+    write_json({"scaffold": qa, "negative": mesh_qa(negative), "report": report}, out_qa)

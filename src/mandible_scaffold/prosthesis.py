@@ -313,6 +313,9 @@ def make_prosthesis(repair: trimesh.Trimesh, region: DefectRegion, settings: Pro
     import manifold3d as m3
 
     s = settings or ProsthesisSettings()
+    if s.teeth == "auto":
+        s = s.model_copy(update={"teeth": "hu" if ct is not None else "none"})
+        log.info("prosthesis.teeth = auto: %s (%s)", s.teeth, "CT given" if ct is not None else "no CT")
     if s.teeth == "hu" and ct is None:
         raise InputError("prosthesis.teeth = hu needs the CT (HU volume) to find the teeth; pass ct=, or use "
                          "teeth: plane with prosthesis.occlusal_plane, or teeth: none")
