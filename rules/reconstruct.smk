@@ -31,6 +31,7 @@ rule reconstruct:
         qa="results/{case}/original.qa.json",
     params:
         settings=lambda w: STUDY.section(w.case, "segmentation.surface"),
+        max_shells=lambda w: STUDY.max_pieces(w.case),
         code=code_hash("reconstruct"),
     log:
         "logs/{case}/reconstruct.log",

@@ -8,7 +8,7 @@ from mandible_scaffold.report import artefact_paths, write_study_summary
 rule report_case:
     input:
         unpack(lambda w: artefact_paths(w.case, STUDY.report_artefacts(w.case))),
-        source=lambda w: STUDY.ct_source(w.case) or list(STUDY.mask_source(w.case).values()),
+        source=lambda w: STUDY.input_files(w.case),
     output:
         provenance="results/{case}/provenance.json",
         figures=report(

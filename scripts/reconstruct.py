@@ -6,4 +6,4 @@ from mandible_scaffold.workflow import stage_logging
 sm = snakemake  # noqa: F821 (injected by Snakemake)
 with stage_logging(sm.log[0], "reconstruct", sm.wildcards.case):
     run_reconstruct(SurfaceSettings.model_validate(sm.params.settings), sm.input.mask,
-                    sm.output.mesh, sm.output.qa)
+                    sm.output.mesh, sm.output.qa, max_shells=sm.params.max_shells)

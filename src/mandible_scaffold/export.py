@@ -263,8 +263,10 @@ def _write_atomic(path: Path, data: bytes) -> None:
 
 def export_for_printing(case_id: str, meshes: Mapping[str, trimesh.Trimesh], out_dir: str | os.PathLike, *,
                         gap_mm: Optional[float] = 10.0, description: Optional[str] = None,
-                        require: tuple[str, ...] = PART_ORDER) -> dict[str, Path]:
-    """Write ``{case_id}_{part}.stl`` for every part and ``{case_id}.3mf`` holding them all.
+                        require: tuple[str, ...] = PART_ORDER,
+                        three_mf_path: str | os.PathLike | None = None) -> dict[str, Path]:
+    """Write ``{case_id}_{part}.stl`` for every part and ``{case_id}.3mf`` holding them all
+    (or the 3MF at ``three_mf_path``).
 
     ``meshes`` maps part names (``scaffold``, ``prosthesis``, optionally more) to closed solids in
     patient mm; the parts in ``require`` must be present. Every part is validated and every STL
@@ -286,6 +288,7 @@ def export_for_printing(case_id: str, meshes: Mapping[str, trimesh.Trimesh], out
         p = out_dir / f"{case_id}_{n}.stl"
         _write_atomic(p, stl[n])
         out[n] = p
-    out["3mf"] = write_3mf(out_dir / f"{case_id}.3mf", case_id, {n: meshes[n] for n in names},
+    three_mf = Path(three_mf_path) if three_mf_path is not None else out_dir / f"{case_id}.3mf"
+    out["3mf"] = write_3mf(three_mf, case_id, {n: meshes[n] for n in names},
                            gap_mm=gap_mm, description=description, check=False)
     return out

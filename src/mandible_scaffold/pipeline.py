@@ -75,15 +75,17 @@ def run_segment(inp: InputSettings | dict, settings: SegmentationSettings, out_m
 
 
 def run_reconstruct(settings: SurfaceSettings, mask_path: str | Path, out_mesh: str | Path,
-                    out_qa: str | Path) -> None:
-    """Marching cubes of the mandible mask → ``original.stl`` (LPS mm) and its QA."""
+                    out_qa: str | Path, max_shells: int = 1) -> None:
+    """Marching cubes of the mandible mask → ``original.stl`` (LPS mm) and its QA.
+
+    ``max_shells`` is 2 when a segmental defect has split the mandible into two stumps."""
     from .meshqa import require_qa, write_json, write_mesh
     from .surface import mask_to_mesh
 
     mask = load_nrrd(mask_path)
     mask = mask.with_data(mask.data > 0)
     mesh = mask_to_mesh(mask, settings)
-    qa = require_qa(mesh, stage="reconstruct (original.stl)")
+    qa = require_qa(mesh, stage="reconstruct (original.stl)", max_shells=max_shells)
     qa["mask_volume_mm3"] = float(np.count_nonzero(mask.data) * mask.voxel_volume)
     qa["volume_vs_mask"] = qa["volume_mm3"] / qa["mask_volume_mm3"] - 1.0
     write_mesh(mesh, out_mesh)
@@ -166,3 +168,53 @@ def run_scaffold(settings, prosthesis_path: str | Path, out_negative: str | Path
     write_mesh(negative, out_negative)
     write_mesh(scaffold, out_scaffold)
     write_json({"scaffold": qa, "negative": mesh_qa(negative), "report": report}, out_qa)
+
+
+def run_export(case_id: str, scaffold_path: str | Path, prosthesis_path: str | Path, out_dir: str | Path,
+               out_3mf: str | Path) -> dict:
+    """SLS print files (paper §4.3): binary STL of scaffold and prosthesis named by case, one 3MF (mm)."""
+    from .export import export_for_printing
+
+    meshes = {"scaffold": _load_mesh(scaffold_path, "export"), "prosthesis": _load_mesh(prosthesis_path, "export")}
+    return export_for_printing(case_id, meshes, out_dir, three_mf_path=out_3mf)
+
+
+def run_metrics(case_id: str, lattice, fabrication, paths: dict, out_metrics: str | Path) -> dict:
+    """``metrics.json``: porosities (paper, exact, polygonal, mesh, print), pores, SLS checks,
+    and the key figures of every earlier stage, read from their QA and report files."""
+    from .analysis import scaffold_metrics
+    from .meshqa import write_json
+
+    def read(name):
+        return json.loads(Path(paths[name]).read_text()) if name in paths else None
+
+    prosthesis_qa, scaffold_qa = read("prosthesis_qa"), read("scaffold_qa")
+    metrics = {"case": case_id, "frame": "LPS", "units": {"length": "mm", "volume": "mm^3", "porosity": "fraction"}}
+    metrics.update(scaffold_metrics(lattice, fabrication, prosthesis_qa["volume_mm3"],
+                                    scaffold_qa["scaffold"]["volume_mm3"], scaffold_qa.get("report")))
+    volumes = {"prosthesis": prosthesis_qa["volume_mm3"], "scaffold": scaffold_qa["scaffold"]["volume_mm3"]}
+    for name in ("original", "repair"):
+        qa = read(f"{name}_qa")
+        if qa is not None:
+            volumes[name] = qa["volume_mm3"]
+    metrics["volumes_mm3"] = volumes
+    plane = read("plane")
+    if plane is not None:
+        metrics["repair"] = {k: plane.get(k) for k in ("position", "side", "method", "point", "normal",
+                                                        "rms_mm", "confidence", "inlier_fraction")}
+    metrics["prosthesis"] = {k: v for k, v in prosthesis_qa.get("report", {}).items() if k != "qa"}
+    for w in metrics.get("warnings", []):
+        log.warning("%s", w)
+    write_json(metrics, out_metrics)
+    return metrics
+
+
+def run_report_case(case_id: str, case_config: dict, artefacts: dict, input_files: list, benchmark_dir: str | Path,
+                    out_provenance: str | Path, out_html: str | Path) -> None:
+    """Provenance record and the case report (figures, tables, ``index.html``)."""
+    from .provenance import benchmark_files, write_provenance
+    from .report import write_case_report
+
+    record = write_provenance(out_provenance, case_config, list(input_files), benchmark_files(benchmark_dir),
+                              case_id=case_id)
+    write_case_report(case_id, artefacts, Path(out_html).parent, provenance=record)

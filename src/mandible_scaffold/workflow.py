@@ -31,15 +31,16 @@ STAGE_MODULES: dict[str, tuple[str, ...]] = {
     "import_ct": ("ctio", "dicom", "volume"),
     "segment": ("segmentation", "ctio", "volume"),
     "reconstruct": ("surface", "meshqa", "volume"),
+    "repair": ("repair", "defect", "symmetry", "surface", "meshqa"),
+    "prosthesis": ("prosthesis", "defect", "symmetry", "surface", "meshqa", "volume"),
+    "scaffold": ("lattice", "meshqa"),
+    "metrics": ("analysis", "porosity"),
+    "export": ("export",),
+    "report_case": ("report", "render", "provenance", "meshqa"),
 }
 
 #: The entry point in :mod:`mandible_scaffold.pipeline` of each stage.
-STAGE_ENTRY = {
-    "phantom": "run_phantom",
-    "import_ct": "run_import_ct",
-    "segment": "run_segment",
-    "reconstruct": "run_reconstruct",
-}
+STAGE_ENTRY = {stage: f"run_{stage}" for stage in STAGE_MODULES}
 
 WILDCARD_CASE = r"[A-Za-z0-9_-]+"
 
@@ -128,6 +129,61 @@ class Study:
         if not Path(inp.path).is_file():
             raise ConfigError(f"case '{case_id}': input.path = '{inp.path}' not found")
         return [str(inp.path)]
+
+    def has_defect(self, case_id: str) -> bool:
+        return self.cases[case_id].defect is not None
+
+    def max_pieces(self, case_id: str) -> int:
+        """Shells the reconstructed mandible may have: a segmental defect leaves two stumps."""
+        case = self.cases[case_id]
+        phantom_defect = case.input.kind == "phantom" and case.input.phantom.defect is not None
+        return 2 if (case.defect is not None or phantom_defect) else 1
+
+    def targets(self) -> list[str]:
+        """Final files of every case: the reconstruction, and with a defect the scaffold, its
+        print files and metrics; each case's report."""
+        out = []
+        for cid in self.cases:
+            base = f"results/{cid}"
+            out += [f"{base}/original.stl", f"{base}/report/index.html"]
+            if self.has_defect(cid):
+                out += [f"{base}/metrics.json", f"{base}/scaffold.3mf"]
+        return out
+
+    def prosthesis_inputs(self, case_id: str) -> dict[str, str]:
+        """The repair model and plane, and the CT when the teeth are found by HU in it."""
+        case = self.cases[case_id]
+        base = f"results/{case_id}"
+        inputs = {"repair": f"{base}/repair.stl", "plane": f"{base}/plane.json"}
+        if case.input.kind != "mask" and case.prosthesis.teeth in ("auto", "hu", "plane"):
+            inputs["ct"] = f"{base}/ct.nrrd"
+        return inputs
+
+    def metrics_inputs(self, case_id: str) -> dict[str, str]:
+        base = f"results/{case_id}"
+        return {name: f"{base}/{name.replace('_qa', '')}.qa.json"
+                for name in ("original_qa", "repair_qa", "prosthesis_qa", "scaffold_qa")} | {
+            "plane": f"{base}/plane.json"}
+
+    def report_artefacts(self, case_id: str) -> list[str]:
+        """Names of :data:`mandible_scaffold.report.ARTEFACTS` this case produces."""
+        names = ["original", "original_qa", "mask", "segmentation"]
+        if self.cases[case_id].input.kind != "mask":
+            names.append("ct")
+        if self.has_defect(case_id):
+            names += ["mirror", "repair", "repair_qa", "plane", "prosthesis", "prosthesis_qa",
+                      "scaffold", "scaffold_qa", "metrics"]
+        return names
+
+    def input_files(self, case_id: str) -> list[str]:
+        """The case's input data files (for the provenance hash)."""
+        return self.ct_source(case_id) or list(self.mask_source(case_id).values())
+
+    def scaffold_mem_mb(self, case_id: str) -> int:
+        """Memory to ask a cluster for: grows with the number of lattice cells (fine lattices)."""
+        lat = self.cases[case_id].lattice
+        cells_per_cm3 = 1000.0 / lat.spacing_mm ** 3
+        return int(min(4000 + 0.25 * cells_per_cm3 * lat.segments, 16000))
 
     def mask_source(self, case_id: str) -> dict[str, str]:
         """Input of the segmentation stage: the imported CT, or a ready mask file."""

@@ -1,0 +1,23 @@
+# Paper step 4: Cartesian lattice negative, subtracted from the prosthesis -> scaffold.stl.
+
+
+rule scaffold:
+    input:
+        prosthesis="results/{case}/prosthesis.stl",
+    output:
+        negative="results/{case}/negative.stl",
+        scaffold="results/{case}/scaffold.stl",
+        qa="results/{case}/scaffold.qa.json",
+    params:
+        settings=lambda w: STUDY.section(w.case, "lattice"),
+        code=code_hash("scaffold"),
+    log:
+        "logs/{case}/scaffold.log",
+    benchmark:
+        "logs/{case}/scaffold.benchmark.tsv"
+    threads: 1
+    resources:
+        mem_mb=lambda w: STUDY.scaffold_mem_mb(w.case),
+        runtime=60,
+    script:
+        "../scripts/scaffold.py"

@@ -1,0 +1,10 @@
+"""Snakemake adapter: rule prosthesis -> pipeline.run_prosthesis."""
+from mandible_scaffold.config import DefectSettings, ProsthesisSettings
+from mandible_scaffold.pipeline import run_prosthesis
+from mandible_scaffold.workflow import stage_logging
+
+sm = snakemake  # noqa: F821 (injected by Snakemake)
+with stage_logging(sm.log[0], "prosthesis", sm.wildcards.case):
+    run_prosthesis(DefectSettings.model_validate(sm.params.defect),
+                   ProsthesisSettings.model_validate(sm.params.settings), sm.input.repair, sm.input.plane,
+                   sm.output.mesh, sm.output.qa, ct_path=sm.input.get("ct"))

@@ -1,0 +1,9 @@
+"""Snakemake adapter: rule scaffold -> pipeline.run_scaffold."""
+from mandible_scaffold.config import LatticeSettings
+from mandible_scaffold.pipeline import run_scaffold
+from mandible_scaffold.workflow import stage_logging
+
+sm = snakemake  # noqa: F821 (injected by Snakemake)
+with stage_logging(sm.log[0], "scaffold", sm.wildcards.case):
+    run_scaffold(LatticeSettings.model_validate(sm.params.settings), sm.input.prosthesis,
+                 sm.output.negative, sm.output.scaffold, sm.output.qa)
