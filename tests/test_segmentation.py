@@ -88,7 +88,8 @@ def test_cthead_mandible_alone(cthead_array):
     mesh = mask_to_mesh(mask)
     qa = require_qa(mesh, "cthead mandible")
     assert qa["shells"] == 1
-    assert 40e3 <= qa["volume_mm3"] <= 56e3          # seen 48.2 cm^3
+    assert qa["genus"][0] <= 70                        # seen 127 before the mask closing, 55 after
+    assert 40e3 <= qa["volume_mm3"] <= 56e3          # seen 49.9 cm^3 (48.2 before the closing)
     w, d, h = qa["extent_mm"]
     assert 110 <= w <= 132 and 78 <= d <= 96 and 70 <= h <= 86   # seen 122 x 87 x 78 mm
     v = mesh.vertices
@@ -131,12 +132,79 @@ def test_phantom_isolation_dice(phantom_isolation):
     lab, mask, _ = phantom_isolation
     truth = np.isin(lab, [1, 2])  # mandible and lower teeth
     dice = 2 * np.count_nonzero(truth & mask) / (truth.sum() + mask.sum())
-    assert dice >= 0.9  # seen 0.919
+    assert dice >= 0.93  # seen 0.919 before the occlusal split, 0.944 after
     assert not np.isin(lab[mask], [3, 5, 6]).any()  # no maxilla, skull or spine
 
 
-@pytest.mark.xfail(strict=True, reason="known limitation: upper teeth in occlusion are flooded into the "
-                   "mandible (seen 6712 voxels = 4.3 cm^3 of label 4 on this grid)")
+def _truth_counts(lab, mask, truth=None):
+    truth = np.isin(lab, [1, 2]) if truth is None else truth  # mandible and lower teeth
+    dice = 2 * np.count_nonzero(truth & mask) / (truth.sum() + mask.sum())
+    upper = np.count_nonzero(lab[mask] == 4) / mask.sum()
+    return dice, upper
+
+
 def test_phantom_isolation_leaves_upper_teeth(phantom_isolation):
-    lab, mask, _ = phantom_isolation
-    assert not np.isin(lab[mask], [4]).any()
+    # Upper and lower crowns overlap by 0.5 mm in occlusion: the dentition is split at the
+    # occlusal plane found from the facing enamel (seen 6712 upper-teeth voxels before, 0 after).
+    lab, mask, rep = phantom_isolation
+    dice, upper = _truth_counts(lab, mask)
+    assert dice >= 0.93            # seen 0.944
+    assert upper < 0.01            # seen 0
+    assert np.count_nonzero(mask & (lab == 2)) >= 0.95 * np.count_nonzero(lab == 2)  # lower teeth kept
+    occ = rep["occlusal_plane"]
+    assert abs(occ["point_mm"][2]) < 1.5 and occ["normal"][2] > 0.98  # the phantom's plane: z = 0
+
+
+def _phantom(**kw):
+    phantom = pytest.importorskip("mandible_scaffold.phantom")
+    from mandible_scaffold.config import PhantomSettings
+
+    return phantom.make_phantom(PhantomSettings(**kw))
+
+
+def test_phantom_coarse_grid_finds_mandible():
+    # The end-to-end grid: 1.25 mm pixels, 1.6 mm slices. The rami vanish under the erosion
+    # before the mandible comes free at the joints, so rami are judged after growing back.
+    ph = _phantom(shape=(160, 160, 70), pixel_spacing_mm=1.25, slice_spacing_mm=1.6, seed=3)
+    mask, rep = isolate_mandible(ph.ct, SegmentationSettings())
+    lab, m = ph.labels.data, mask.data
+    dice, upper = _truth_counts(lab, m)
+    assert dice >= 0.85            # seen 0.932
+    assert upper < 0.02            # seen 0
+    assert not np.isin(lab[m], [3, 5, 6]).any()
+    assert rep["chosen"]["grown_back"]["ramus_rise_mm"] >= 15
+
+
+def test_phantom_rotated_head():
+    ph = _phantom(shape=(256, 256, 124), pixel_spacing_mm=0.8, slice_spacing_mm=1.0, rotation_deg=(5, 0, 10))
+    mask, rep = isolate_mandible(ph.ct, SegmentationSettings())
+    lab, m = ph.labels.data, mask.data
+    dice, upper = _truth_counts(lab, m)
+    assert dice >= 0.92            # seen 0.939
+    assert upper < 0.01            # seen 0.18 %
+    assert not np.isin(lab[m], [3, 5, 6]).any()
+    assert rep["midsagittal_plane"]["turn_deg"] == pytest.approx(10, abs=2)
+
+
+def test_phantom_segmental_defect_keeps_both_pieces():
+    # A 40 mm left body defect splits the mandible: right body + symphysis + right ramus, and the
+    # left ramus stump. Both are mandible (the repair needs the stump).
+    from scipy import ndimage as ndi
+    from mandible_scaffold.config import PhantomDefect
+
+    ph = _phantom(shape=(256, 256, 124), pixel_spacing_mm=0.8, slice_spacing_mm=1.0,
+                  defect=PhantomDefect(side="left", length_mm=40))
+    mask, rep = isolate_mandible(ph.ct, SegmentationSettings())
+    lab, m = ph.labels.data, mask.data
+    truth = np.isin(lab, [1, 2]) & ~ph.defect_mask.data
+    dice, upper = _truth_counts(lab, m, truth)
+    assert dice >= 0.9             # seen 0.932
+    assert upper < 0.01
+    assert not np.isin(lab[m], [3, 5, 6]).any()
+    assert rep["chosen"]["one_sided_arch"]
+    assert len(rep["other_fragments"]) == 1 and rep["pieces"] == 2
+    pieces, n = ndi.label(m, np.ones((3, 3, 3)))
+    assert n == 2
+    # the stump is on the patient's left, behind the defect
+    xs = [mask.index_to_world(np.argwhere(pieces == i))[:, 0].mean() for i in (1, 2)]
+    assert max(xs) > 30

@@ -19,29 +19,45 @@ Method (:func:`isolate_mandible`), chosen to work on CTs it was not tuned to:
 3. **Islands** below ``min_island_mm3`` are removed; with ``fill_cavities``, enclosed axial
    holes up to ``CANCELLOUS_HOLE_MAX_MM2`` (cancellous bone inside cortical rings) are filled so
    that the erosion sees the real thickness of the ramus and condylar neck.
-4. **Progressive erosion**: the Euclidean distance to the background (in mm, so anisotropic
+4. **Mid-sagittal frame**: the plane of mirror symmetry of the bone (reflection search over head
+   turn and roll); the anatomical tests below are made in this frame.
+5. **Progressive erosion**: the Euclidean distance to the background (in mm, so anisotropic
    voxels are handled exactly) is computed once; ``distance > r`` is the bone eroded by ``r``.
    ``r`` grows in small steps up to ``max_separation_mm`` until one eroded component looks like
-   a mandible in the patient frame: left-right, antero-posterior and supero-inferior extents
-   and volume in the ranges of ``tolerances.MANDIBLE_*`` and a U-shaped arch open posteriorly
-   (bone across the midline in front, two separate rami behind, nothing on the midline behind
-   — the skull, the vertebrae and the palate all have bone there) whose back rises at least
-   ``MANDIBLE_RAMUS_RISE_MM`` above its front (rami; rejects the maxilla). Among several, the lowest
-   one wins (the mandible lies below the skull base; the hyoid is rejected by its size). With
-   ``seed_mm`` the component holding the seed is followed instead and only its size is checked.
-   Fine scans are searched on a coarse grid (``tolerances.SEPARATION_GRID_MM``).
-5. **Geodesic reconstruction**: a marker-based watershed of the negated distance map, inside
-   the original bone mask, grows every large eroded component back. Fronts meet where the
-   bone is narrowest — the joint space, the occlusal plane — so the cut follows the contact.
-   Small eroded fragments (loose teeth, coronoid tips) carry no marker and are flooded from
-   the neighbour with the widest bone connection: lower teeth stay with the mandible (their
-   roots sit in it), upper teeth with the maxilla — unless an upper tooth is joined to the
-   maxilla more thinly than to the lower teeth (known limitation: on the phantom a few upper
-   teeth in tight occlusion end up in the mandible). Small regions left over are merged into the
-   neighbour they share most surface with. On a coarse search the watershed is repeated at full
-   resolution around the mandible.
-6. **Cavities** enclosed by the mandible (cancellous bone below ``hu_min``) are filled, and the
-   largest connected piece is kept.
+   a mandible: extents (the left-right one symmetric about the mid-sagittal plane) and volume in
+   the ranges of ``tolerances.MANDIBLE_*`` and an arch open posteriorly: bone across the midline
+   in front, nothing on the midline behind (the skull, the vertebrae and the palate all have bone
+   there), and behind it two separate sides (U), or one (J: a segmental defect of the body).
+   The thin rami often vanish under the erosion before the mandible separates from the skull at
+   the joints (coarse scans), so the lowest such components are first grown back (step 6) and
+   only then asked for rami: the back of the arch must rise ``MANDIBLE_RAMUS_RISE_MM`` above its
+   front (rejects the maxilla). With ``seed_mm`` the component holding the seed is followed
+   instead and only its size is checked. Fine scans are searched on a coarse grid
+   (``tolerances.SEPARATION_GRID_MM``).
+6. **Geodesic reconstruction**: a marker-based watershed of the negated distance map, inside
+   the original bone mask, grows every eroded component back; fronts meet where the bone is
+   narrowest (the joint space). The regions of small components (loose teeth, coronoid tips)
+   then join, smallest first, the region they share most faces with; regions below
+   ``SEPARATION_MERGE_FRACTION`` of the mandible whose largest contact is the mandible join it.
+7. **Segmental defect**: another separate piece of at least ``MANDIBLE_FRAGMENT_MIN_MM3`` whose
+   mirror image across the mid-sagittal plane lies on the kept mandible (a ramus stump, or the
+   other half) is mandible too.
+8. **Occlusal split**: crowns in occlusion touch or overlap, and a molar contact can be wider
+   than the tooth's neck, so neither the erosion nor contact areas separate the arches. The
+   occlusal plane is found from the enamel (``TEETH_ENAMEL_MIN_HU``, and fillings): lower crowns'
+   occlusal enamel faces up just below it, upper crowns' faces down just above it. In the dental
+   zone (the crowns' columns near the plane) a one-voxel layer along the plane is cut, markers
+   above it cannot be mandible and below it are, and the full-resolution watershed runs on the
+   cut mask; the cut layer on the lower side goes back to the mandible. Without facing enamel
+   (edentulous, mouth open) nothing is cut. Known limitation: a plane, not the curved occlusal
+   surface (curve of Spee), and upper incisors overlapping the lower ones (overbite) below it.
+9. **Closing and cavities**: a closing of the mandible mask by ``MASK_CLOSING_MM`` (tunnels and
+   slits from streak leftovers and a porous alveolar crest make surface handles), then the
+   cavities it encloses are filled, and its largest piece (and that of each accepted defect
+   piece) is kept.
+
+Known limitation: where the joint space is thinner than the voxels (the phantom's 0.3 mm
+condyle-to-fossa gap) the condyle is fused to the skull and the cut falls at the condylar neck.
 
 All anatomical criteria are in the patient frame (LPS: x to the patient's left, y posterior,
 z superior), whatever the voxel axes, spacing or direction cosines of the scan.
@@ -209,12 +225,23 @@ def _remove_islands(mask: np.ndarray, min_voxels: int) -> tuple[np.ndarray, int]
 # --------------------------------------------------------------------------- anatomy
 
 
-def _features(points_mm: np.ndarray, r: float, volume_mm3: float) -> dict:
-    """Extents (grown back by the erosion radius), volume and the U-shape test in LPS."""
+def _features(points_mm: np.ndarray, r: float, volume_mm3: float, frame=None) -> dict:
+    """Extents (grown back by the erosion radius), volume and the arch test.
+
+    ``frame`` is ``(origin, R)`` of the mid-sagittal frame (rows of ``R``: left, posterior,
+    superior unit vectors; the origin on the mid-sagittal plane): the points are expressed in
+    it, the left-right extent is measured symmetrically about the plane (twice the farthest
+    lateral reach, so a mandible missing a segment on one side keeps its width) and the
+    midline is the plane. Without a frame: LPS, the component's own box centre as midline.
+    """
+    if frame is not None:
+        points_mm = (points_mm - frame[0]) @ frame[1].T
     lo, hi = points_mm.min(axis=0), points_mm.max(axis=0)
     ext = hi - lo + 2 * r
+    xc = 0.0 if frame is not None else 0.5 * (lo[0] + hi[0])
+    if frame is not None:
+        ext[0] = 2 * max(abs(lo[0]), abs(hi[0])) + 2 * r
     width, depth, height = (float(e) for e in ext)
-    xc = 0.5 * (lo[0] + hi[0])
     x, y = points_mm[:, 0], points_mm[:, 1]
     d = max(hi[1] - lo[1], 1e-6)
     half = 0.15 * width
@@ -224,25 +251,29 @@ def _features(points_mm: np.ndarray, r: float, volume_mm3: float) -> dict:
     f_back_mid = float(np.mean(np.abs(x[back] - xc) < half)) if back.any() else 1.0
     f_back_l = float(np.mean(x[back] > xc + 0.25 * width)) if back.any() else 0.0
     f_back_r = float(np.mean(x[back] < xc - 0.25 * width)) if back.any() else 0.0
-    u_shape = f_front_mid >= 0.2 and f_back_mid <= 0.05 and min(f_back_l, f_back_r) >= 0.15
-    # Rami: the back of the arch rises well above its front (condyles and coronoids above the
-    # chin and incisors); the maxilla and the palate do not.
+    front_ok = f_front_mid >= 0.2 and f_back_mid <= 0.05
+    u_shape = front_ok and min(f_back_l, f_back_r) >= 0.15
+    # A segmental defect of the body leaves the symphysis and one side (a J, not a U): only
+    # with a mid-sagittal frame, which tells the midline and the symmetric width.
+    one_sided = (frame is not None and front_ok and not u_shape and max(f_back_l, f_back_r) >= 0.15)
     z = points_mm[:, 2]
-    rise = float(z[back].max() - z[front].max()) + 0.0 if back.any() and front.any() else 0.0
+    rise = float(z[back].max() - z[front].max()) if back.any() and front.any() else 0.0
     return {
         "width_mm": round(width, 1), "depth_mm": round(depth, 1), "height_mm": round(height, 1),
         "volume_mm3": round(float(volume_mm3), 0),
         "centroid_mm": [round(float(c), 1) for c in points_mm.mean(axis=0)],
         "z_min_mm": round(float(lo[2]), 1),
         "u_shape": bool(u_shape),
+        "one_sided_arch": bool(one_sided),
         "ramus_rise_mm": round(rise, 1),
         "u_metrics": {"front_midline": round(f_front_mid, 3), "back_midline": round(f_back_mid, 3),
                       "back_left": round(f_back_l, 3), "back_right": round(f_back_r, 3)},
     }
 
 
-def _mandible_reasons(f: dict, seeded: bool) -> list[str]:
-    """Why a component is *not* mandible-like (empty list: it is)."""
+def _mandible_reasons(f: dict, seeded: bool, check_rise: bool = True) -> list[str]:
+    """Why a component is *not* mandible-like (empty list: it is). ``check_rise``: also ask for
+    rami (judged on the grown-back component: thin rami vanish under the erosion)."""
     out = []
     checks = [("width_mm", tol.MANDIBLE_WIDTH_MM, "left-right extent"),
               ("depth_mm", tol.MANDIBLE_DEPTH_MM, "antero-posterior extent"),
@@ -253,9 +284,9 @@ def _mandible_reasons(f: dict, seeded: bool) -> list[str]:
             lo = 0.0  # a seeded search only has to be small enough to be separated
         if not lo <= f[key] <= hi:
             out.append(f"{name} {f[key]:g} outside {lo:g}..{hi:g}")
-    if not seeded and not f["u_shape"]:
+    if not seeded and not (f["u_shape"] or f.get("one_sided_arch")):
         out.append("not a U-shaped arch open posteriorly")
-    if not seeded and f["ramus_rise_mm"] < tol.MANDIBLE_RAMUS_RISE_MM:
+    if check_rise and not seeded and f["ramus_rise_mm"] < tol.MANDIBLE_RAMUS_RISE_MM:
         out.append(f"back of the arch rises {f['ramus_rise_mm']:g} mm above its front, less than "
                    f"{tol.MANDIBLE_RAMUS_RISE_MM:g} mm (no rami)")
     return out
@@ -307,6 +338,241 @@ def _merge_small(labels: np.ndarray, target: int, max_voxels: int) -> tuple[np.n
             labels[region] = target
             merged.append(int(l))
     return labels, merged
+
+
+def _rot_z_y(theta_deg: float, phi_deg: float) -> np.ndarray:
+    t, p = np.deg2rad(theta_deg), np.deg2rad(phi_deg)
+    rz = np.array([[np.cos(t), -np.sin(t), 0], [np.sin(t), np.cos(t), 0], [0, 0, 1.0]])
+    ry = np.array([[np.cos(p), 0, np.sin(p)], [0, 1.0, 0], [-np.sin(p), 0, np.cos(p)]])
+    return rz @ ry
+
+
+def _midsagittal_frame(mask: np.ndarray, affine: np.ndarray, rng_seed: int = 0):
+    """Mid-sagittal plane of the bone in ``mask`` (skull, jaws and spine are near mirror-symmetric).
+
+    Reflection search: for plane normals turned from LPS +x about z (head turned) and about y
+    (head rolled), planes through the bone centroid (then the offset refined), the fraction of
+    reflected bone samples landing in bone. Returns ``(origin, R, score)`` with ``R`` rows the
+    left, posterior and superior unit vectors of the head frame, or ``None`` when the bone is
+    not symmetric enough to tell (score below ``MIDSAGITTAL_MIN_SCORE``).
+    """
+    idx = np.argwhere(mask)
+    if len(idx) < 100:
+        return None
+    rng = np.random.default_rng(rng_seed)
+    idx = idx[rng.choice(len(idx), min(len(idx), 12000), replace=False)]
+    pts = idx @ affine[:3, :3].T + affine[:3, 3]
+    inv = np.linalg.inv(affine)
+    shape = np.array(mask.shape)
+    c0 = pts.mean(axis=0)
+
+    def score(n, d):
+        q = pts - 2.0 * ((pts @ n) - d)[:, None] * n
+        ijk = np.rint(q @ inv[:3, :3].T + inv[:3, 3]).astype(int)
+        ok = np.all((ijk >= 0) & (ijk < shape), axis=1)
+        hit = np.zeros(len(q), bool)
+        hit[ok] = mask[tuple(ijk[ok].T)]
+        return float(hit.mean())
+
+    best = (-1.0, 0.0, 0.0, 0.0)
+    for step, span, th0, ph0 in ((6.0, 30.0, 0.0, 0.0), (1.5, 6.0, None, None)):
+        if th0 is None:
+            th0, ph0 = best[1], best[2]
+        for th in np.arange(th0 - span, th0 + span + 1e-6, step):
+            for ph in np.arange(ph0 - span * 0.6, ph0 + span * 0.6 + 1e-6, step):
+                n = _rot_z_y(th, ph)[:, 0]
+                d0 = float(c0 @ n)
+                for dd in ((0.0,) if th0 == 0.0 and step == 6.0 else (-3.0, -1.5, 0.0, 1.5, 3.0)):
+                    sc = score(n, d0 + dd)
+                    if sc > best[0]:
+                        best = (sc, float(th), float(ph), dd)
+    sc, th, ph, dd = best
+    if sc < tol.MIDSAGITTAL_MIN_SCORE:
+        return None
+    R = _rot_z_y(th, ph).T  # rows: left (plane normal), posterior, superior
+    n = R[0]
+    origin = c0 - (c0 @ n - (c0 @ n + dd)) * n
+    return origin, R, {"score": round(sc, 3), "turn_deg": th, "roll_deg": ph,
+                       "point_mm": [round(float(v), 1) for v in origin],
+                       "normal": [round(float(v), 4) for v in n]}
+
+
+def _merge_graph(labels: np.ndarray, fixed: set[int], target: int, target_fraction: float):
+    """Merge watershed regions by their shared faces (in place on ``labels``).
+
+    1. Every region not in ``fixed`` (the large markers) goes, smallest first, to the region it
+       shares most faces with: a tooth crown goes to the jaw holding its root (the widest bone
+       contact: root and neck in the alveolar bone) rather than to the opposing crown (a cusp
+       contact), whatever the order in which the watershed fronts reached it.
+    2. Remaining regions below ``target_fraction`` of the target's size whose largest contact
+       is the target join it (loose fragments of the mandible).
+    Returns the labels merged into the target.
+    """
+    n = int(labels.max()) + 1
+    sizes = np.bincount(labels.ravel(), minlength=n).astype(np.int64)
+    pairs = []
+    for ax in range(3):
+        a = np.moveaxis(labels, ax, 0)
+        u, v = a[:-1].ravel(), a[1:].ravel()
+        sel = (u != v) & (u > 0) & (v > 0)
+        u, v = u[sel].astype(np.int64), v[sel].astype(np.int64)
+        pairs.append(np.minimum(u, v) * n + np.maximum(u, v))
+    keys, counts = np.unique(np.concatenate(pairs), return_counts=True)
+    adj: dict[int, dict[int, int]] = {}
+    for k, c in zip(keys.tolist(), counts.tolist()):
+        a, b = divmod(k, n)
+        adj.setdefault(a, {})[b] = c
+        adj.setdefault(b, {})[a] = c
+    parent = np.arange(n)
+
+    def merge(src, dst):
+        parent[src] = dst
+        sizes[dst] += sizes[src]
+        for nb, c in adj.pop(src, {}).items():
+            adj[nb].pop(src, None)
+            if nb == dst:
+                continue
+            adj[dst][nb] = adj[dst].get(nb, 0) + c
+            adj[nb][dst] = adj[nb].get(dst, 0) + c
+
+    order = sorted((l for l in np.flatnonzero(sizes) if l > 0 and l not in fixed), key=lambda l: sizes[l])
+    for l in order:
+        nb = adj.get(l)
+        if nb:
+            merge(l, max(nb, key=nb.get))
+    into_target = []
+    limit = target_fraction * sizes[target]
+    changed = True
+    while changed:
+        changed = False
+        for l in [l for l in list(adj) if l != target and 0 < sizes[l] < limit]:
+            nb = adj.get(l)
+            if nb and max(nb, key=nb.get) == target:
+                merge(l, target)
+                into_target.append(int(l))
+                changed = True
+    # resolve chains and relabel
+    root = parent.copy()
+    for _ in range(64):
+        nxt = root[root]
+        if np.array_equal(nxt, root):
+            break
+        root = nxt
+    labels[...] = root[labels]
+    return into_target
+
+
+def _occlusal_plane(bone: np.ndarray, dense: np.ndarray, affine: np.ndarray, frame) -> dict | None:
+    """Occlusal plane where the two dentitions meet (upper and lower crowns in occlusion).
+
+    Occlusal surfaces are enamel: the lower crowns' face up, the upper crowns' face down, and in
+    occlusion both lie on one surface. Up-facing (bone above is background) and down-facing dense
+    voxels (enamel, fillings) are binned by height above candidate planes (tilted up to
+    ``OCCLUSAL_MAX_TILT_DEG`` in the mid-sagittal frame); the plane with the largest area of
+    both facing each other within one bin wins. ``None`` when there is no such surface
+    (edentulous, mouth open: the surfaces do not meet).
+
+    Returns ``height`` (signed distance of every voxel of the box above the plane, mm),
+    ``layer_mm`` (the slab thickness that cuts 6-connectivity across the plane), ``dense`` and a
+    ``report``.
+    """
+    origin, R = frame
+    n_up = R[2]
+    lin = affine[:3, :3]
+    sp = np.linalg.norm(lin, axis=0)
+    up_axis = int(np.argmax(np.abs(n_up @ lin) / sp))
+    step_sign = 1 if (n_up @ lin[:, up_axis]) > 0 else -1
+    shifted_up = np.zeros_like(bone)
+    shifted_dn = np.zeros_like(bone)
+    src = [slice(None)] * 3
+    dst = [slice(None)] * 3
+    src[up_axis], dst[up_axis] = slice(1, None), slice(None, -1)
+    shifted_up[tuple(dst)] = bone[tuple(src)]      # bone at index + 1
+    shifted_dn[tuple(src)] = bone[tuple(dst)]      # bone at index - 1
+    above, below = (shifted_up, shifted_dn) if step_sign > 0 else (shifted_dn, shifted_up)
+    up_idx = np.argwhere(dense & ~above)
+    dn_idx = np.argwhere(dense & ~below)
+    del shifted_up, shifted_dn
+    face_area = float(np.prod(sp) / sp[up_axis])
+    if min(len(up_idx), len(dn_idx)) * face_area < tol.OCCLUSAL_MIN_AREA_MM2:
+        return None
+    qu = (up_idx @ lin.T + affine[:3, 3] - origin) @ R.T
+    qd = (dn_idx @ lin.T + affine[:3, 3] - origin) @ R.T
+    bw = tol.OCCLUSAL_BIN_MM
+    zlo = min(qu[:, 2].min(), qd[:, 2].min()) - 20
+    zhi = max(qu[:, 2].max(), qd[:, 2].max()) + 20
+    edges = np.arange(zlo, zhi + bw, bw)
+    cx, cy = np.mean(np.concatenate([qu[:, :2], qd[:, :2]]), axis=0)
+    nw = max(1, int(round(tol.OCCLUSAL_WINDOW_MM / bw)))
+
+    def plane_score(b, c):
+        hu_ = np.histogram(qu[:, 2] - b * (qu[:, 0] - cx) - c * (qu[:, 1] - cy), edges)[0]
+        hd_ = np.histogram(qd[:, 2] - b * (qd[:, 0] - cx) - c * (qd[:, 1] - cy), edges)[0]
+        cu = np.concatenate([[0], np.cumsum(hu_)])
+        cd = np.concatenate([[0], np.cumsum(hd_)])
+        k = np.arange(nw, len(edges) - nw)
+        # lower occlusal enamel faces up just below the plane, upper faces down just above it
+        good = (cu[k] - cu[k - nw]) + (cd[k + nw] - cd[k])
+        bad = (cu[k + nw] - cu[k]) + (cd[k] - cd[k - nw])
+        sc = good - bad
+        j = int(sc.argmax())
+        return int(sc[j]), int(min(cu[k[j]] - cu[k[j] - nw], cd[k[j] + nw] - cd[k[j]])), float(edges[k[j]])
+
+    best = None
+    mt = tol.OCCLUSAL_MAX_TILT_DEG
+    for step, span, a0, c0 in ((3.0, mt, 0.0, 0.0), (1.0, 2.0, None, None)):
+        if a0 is None:
+            a0, c0 = best[4], best[5]
+        for ta in np.arange(a0 - span, a0 + span + 1e-6, step):
+            for tc in np.arange(c0 - span, c0 + span + 1e-6, step):
+                if max(abs(ta), abs(tc)) > mt + 1e-6:
+                    continue
+                b_, c_ = np.tan(np.deg2rad(ta)), np.tan(np.deg2rad(tc))
+                sc, both, z_ = plane_score(b_, c_)
+                if best is None or sc > best[0]:
+                    best = (sc, both, float(b_), float(c_), float(ta), float(tc), z_)
+    _, score, b, c, _, _, z0 = best
+    if score * face_area < tol.OCCLUSAL_MIN_AREA_MM2:
+        return None
+    # plane: z = z0 + b (x - cx) + c (y - cy) in the head frame; signed height of every voxel
+    normal_h = np.array([-b, -c, 1.0]) / np.sqrt(1 + b * b + c * c)
+    normal = normal_h @ R  # LPS
+    p_plane = origin + np.array([cx, cy, z0]) @ R
+    ii = [np.arange(nn, dtype=np.float32) for nn in bone.shape]
+    g = normal @ lin  # height change per index step
+    off = float(normal @ (affine[:3, 3] - p_plane))
+    height = (off + g[0] * ii[0][:, None, None] + g[1] * ii[1][None, :, None]
+              + g[2] * ii[2][None, None, :]).astype(np.float32)
+    layer = float(np.max(np.abs(g))) + 1e-3
+    # Dental zone: bone near the plane in the columns (along the plane normal) of the crowns.
+    near = bone & (np.abs(height) <= tol.OCCLUSAL_ZONE_HALF_MM)
+    e1 = R[0] - (R[0] @ normal) * normal
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(normal, e1)
+    cell = 1.0
+
+    def uv(idx):
+        p = idx @ lin.T + affine[:3, 3] - p_plane
+        return np.floor(np.stack([p @ e1, p @ e2], axis=1) / cell).astype(np.int64)
+
+    d_idx = np.argwhere(dense & (np.abs(height) <= tol.OCCLUSAL_ZONE_HALF_MM))
+    zone = np.zeros_like(bone)
+    if len(d_idx):
+        duv = uv(d_idx)
+        lo_uv = duv.min(axis=0) - 8
+        grid = np.zeros(tuple(duv.max(axis=0) - lo_uv + 9), bool)
+        grid[tuple((duv - lo_uv).T)] = True
+        grid = ndi.distance_transform_edt(~grid, sampling=cell) <= tol.OCCLUSAL_TEETH_REACH_MM
+        n_idx = np.argwhere(near)
+        nuv = uv(n_idx) - lo_uv
+        ok = np.all((nuv >= 0) & (nuv < np.array(grid.shape)), axis=1)
+        hit = np.zeros(len(n_idx), bool)
+        hit[ok] = grid[tuple(nuv[ok].T)]
+        zone[tuple(n_idx[hit].T)] = True
+    return {"height": height, "layer_mm": layer, "dense": dense, "zone": zone,
+            "report": {"point_mm": [round(float(v), 2) for v in p_plane],
+                       "normal": [round(float(v), 4) for v in normal],
+                       "facing_area_mm2": round(score * face_area, 1)}}
 
 
 # --------------------------------------------------------------------------- isolation
@@ -366,6 +632,7 @@ def isolate_mandible(hu: Volume, settings: SegmentationSettings | None = None) -
     crop_affine = hu.affine.copy()
     crop_affine[:3, 3] = hu.index_to_world(np.array([lo], float))[0]
 
+    _tick = _Timer(report)
     report["streaks"] = _remove_streaks(B, M, spacing)
     B, n_islands = _remove_islands(B, int(np.ceil(s.min_island_mm3 / vv)))
     report["islands_removed"] = n_islands
@@ -405,6 +672,7 @@ def isolate_mandible(hu: Volume, settings: SegmentationSettings | None = None) -
                              f"the mandible")
         seed_idx = local
 
+    _tick("clean-up")
     # Coarse grid for the erosion search.
     Bc = _block_reduce(B, f)
     sp_c = spacing * np.array(f)
@@ -429,9 +697,25 @@ def isolate_mandible(hu: Volume, settings: SegmentationSettings | None = None) -
         d = ndi.distance_transform_edt(~cm, sampling=sp_c)
         return float(np.count_nonzero((d <= r) & Bc[big])) * vv_c
 
+    _tick("coarse grid")
+    frame_info = _midsagittal_frame(Bc, c_affine)
+    frame = None if frame_info is None else frame_info[:2]
+    report["midsagittal_plane"] = None if frame_info is None else frame_info[2]
+
+    def grow(lab, lab_id, sizes):
+        """Watershed every eroded component back into the bone, merge regions by contact."""
+        big = sizes * vv_c >= tol.SEPARATION_MARKER_MIN_MM3
+        big[lab_id] = True
+        big[0] = False
+        labels = _watershed(dist, lab.astype(np.int32), Bc)
+        into = _merge_graph(labels, set(np.flatnonzero(big).tolist()), lab_id, tol.SEPARATION_MERGE_FRACTION)
+        return labels, int(np.count_nonzero(big)), into
+
+    _tick("mid-sagittal plane")
     radii = np.arange(0.0, s.max_separation_mm + 1e-6, tol.SEPARATION_STEP_MM)
     history = []
     chosen = None
+    grown = None
     for r in radii:
         eroded = dist > r
         lab, n = ndi.label(eroded, _CONN6)
@@ -451,33 +735,54 @@ def isolate_mandible(hu: Volume, settings: SegmentationSettings | None = None) -
         for l in cand_ids:
             sl = objs[l - 1]
             comp = lab[sl] == l
-            pts = world(np.argwhere(comp) + np.array([a.start for a in sl]))
-            # Shape first (cheap); the grown-back volume only for components that pass it.
-            feat = _features(pts, float(r), comp.sum() * vv_c)
-            reasons = _mandible_reasons(feat, seed_c is not None)
+            idx = np.argwhere(comp)
+            # Shape measures from at most ~40k voxels (every k-th in raster order: the extremes of
+            # large components are found to within a voxel or two).
+            pts = world(idx[::max(1, len(idx) // 40000)] + np.array([a.start for a in sl]))
+            del idx
+            # Shape first (cheap); the grown-back volume only for components that pass it. Rami
+            # are judged after growing back (thin rami vanish under the erosion on coarse scans).
+            feat = _features(pts, float(r), comp.sum() * vv_c, frame)
+            reasons = _mandible_reasons(feat, seed_c is not None, check_rise=False)
             if not [x for x in reasons if not x.startswith("volume ")]:
                 feat["volume_mm3"] = round(orig_volume(lab == l, sl, float(r)), 0)
-                reasons = _mandible_reasons(feat, seed_c is not None)
+                reasons = _mandible_reasons(feat, seed_c is not None, check_rise=False)
             else:
                 feat["volume_note"] = "eroded volume (shape already rules it out)"
             feat["label"] = int(l)
             feat["reasons_not_mandible"] = reasons
             cands.append(feat)
         n_big = int(np.count_nonzero(sizes * vv_c >= tol.SEPARATION_MARKER_MIN_MM3))
-        history.append({"erosion_mm": float(r), "components": int(n), "components_over_marker_size": n_big,
-                        "largest": [{k: v for k, v in c.items() if k != "u_metrics"} for c in cands[:4]]})
-        ok = [c for c in cands if not c["reasons_not_mandible"]]
+        entry = {"erosion_mm": float(r), "components": int(n), "components_over_marker_size": n_big,
+                 "largest": [{k: v for k, v in c.items() if k != "u_metrics"} for c in cands[:4]]}
+        history.append(entry)
         if seed_c is not None and not cand_ids:
             raise InputError(f"segmentation.seed_mm {list(s.seed_mm)}: the bone at the seed vanished at "
                              f"{r:g} mm erosion before the mandible came free; move the seed into a thicker "
                              f"part of the mandible (the body near the chin) or lower max_separation_mm")
-        if ok:
-            chosen = min(ok, key=lambda c: c["centroid_mm"][2])  # the lowest mandible-like bone
+        ok = sorted((c for c in cands if not c["reasons_not_mandible"]), key=lambda c: c["centroid_mm"][2])
+        for c in ok[:2]:  # the lowest mandible-like bones; rami judged on the grown-back region
+            labels, n_markers, into = grow(lab, c["label"], sizes)
+            region = labels == c["label"]
+            pts = world(np.argwhere(region))
+            gfeat = _features(pts, 0.0, np.count_nonzero(region) * vv_c, frame)
+            c["grown_back"] = {k: gfeat[k] for k in ("width_mm", "depth_mm", "height_mm", "volume_mm3",
+                                                     "u_shape", "one_sided_arch", "ramus_rise_mm")}
+            why = _mandible_reasons(gfeat, seed_c is not None)
+            c["reasons_not_mandible"] = [f"grown back: {w}" for w in why]
+            if not why:
+                chosen, grown = c, (labels, n_markers, into)
+                break
+            del labels
+        entry["largest"] = [{k: v for k, v in c.items() if k != "u_metrics"} for c in cands[:4]]
+        if chosen is not None:
             chosen["why"] = ("component holding segmentation.seed_mm, small enough to be separate"
                              if seed_c is not None else
                              "lowest component with mandible-like extents, volume and a posteriorly open "
-                             f"U-shaped arch ({len(ok)} such)")
+                             "arch (U, or J for a segmental defect), rami rising behind once grown back "
+                             f"({len(ok)} candidates)")
             break
+    _tick("erosion search")
     report["erosion_search"] = history
     if chosen is None:
         last = history[-1]
@@ -495,45 +800,112 @@ def isolate_mandible(hu: Volume, settings: SegmentationSettings | None = None) -
     r = chosen["erosion_mm"] = float(r)
     report["erosion_mm"] = r
     report["chosen"] = chosen
-
-    # Markers: the mandible plus every other large eroded component; fragments get flooded.
-    lab_id = chosen["label"]
-    sizes = np.bincount(lab.ravel())
-    sizes[0] = 0
-    big = sizes * vv_c >= tol.SEPARATION_MARKER_MIN_MM3
-    big[lab_id] = True
-    relabel = np.zeros(sizes.size, np.int32)
-    ids = np.flatnonzero(big)
-    relabel[ids] = np.arange(1, ids.size + 1)
-    target = int(relabel[lab_id])
-    markers = relabel[lab]
+    target = chosen["label"]
+    labels, n_markers, into = grown
     del lab
-    labels = _watershed(dist, markers, Bc)
-    del markers
-    labels, merged = _merge_small(labels, target,
-                                  int(tol.SEPARATION_MERGE_FRACTION * np.count_nonzero(labels == target)))
-    report["markers"] = int(ids.size)
-    report["merged_fragments"] = len(merged)
+    report["markers"] = n_markers
+    report["merged_fragments"] = len(into)
 
-    if f != (1, 1, 1):
-        mand_c = labels == target
-        # Full-resolution watershed in the box of the mandible (plus a margin).
-        box = ndi.find_objects(mand_c.astype(np.uint8))[0]
-        m = [int(np.ceil(6.0 / sp)) for sp in sp_c]
-        box = tuple(slice(max(b.start - mi, 0), min(b.stop + mi, n)) for b, mi, n in zip(box, m, Bc.shape))
-        fine = tuple(slice(b.start * fi, b.stop * fi) for b, fi in zip(box, f))
-        Bf = B[fine]
-        dist_f = ndi.distance_transform_edt(Bf, sampling=spacing).astype(np.float32)
-        core = _upsample(np.where(dist[box] > r + 0.5 * sp_c.max(), labels[box], 0), f)
-        core[~Bf] = 0
-        lab_f = _watershed(dist_f, core.astype(np.int32), Bf)
-        del core, dist_f
-        mand = np.zeros_like(B)
-        mand[fine] = lab_f == target
-        del lab_f
-    else:
-        mand = labels == target
+    # A segmental defect splits the mandible: the other piece (a ramus stump, or the other half)
+    # is the mirror image of part of the kept mandible across the mid-sagittal plane.
+    keep_ids = [target]
+    report["other_fragments"] = []
+    if frame is not None and seed_c is None:
+        tgt = labels == target
+        # Distance to the kept mandible, in its box grown by the mirror tolerance.
+        pad = [int(np.ceil(tol.MANDIBLE_FRAGMENT_MIRROR_MM / sp)) + 1 for sp in sp_c]
+        tbox = tuple(slice(max(b.start - p, 0), min(b.stop + p, nn))
+                     for b, p, nn in zip(ndi.find_objects(tgt.astype(np.uint8))[0], pad, tgt.shape))
+        d_tgt = np.full(tgt.shape, np.inf, np.float32)
+        d_tgt[tbox] = ndi.distance_transform_edt(~tgt[tbox], sampling=sp_c)
+        rs = np.bincount(labels.ravel())
+        n_vec = frame[1][0]
+        p0 = frame[0]
+        inv = np.linalg.inv(c_affine)
+        for l in np.flatnonzero(rs * vv_c >= tol.MANDIBLE_FRAGMENT_MIN_MM3):
+            if l in (0, target) or rs[l] > rs[target]:
+                continue
+            pts = world(np.argwhere(labels == l))
+            refl = pts - 2.0 * ((pts - p0) @ n_vec)[:, None] * n_vec
+            ijk = np.rint(refl @ inv[:3, :3].T + inv[:3, 3]).astype(int)
+            inside = np.all((ijk >= 0) & (ijk < np.array(labels.shape)), axis=1)
+            near = np.zeros(len(ijk), bool)
+            near[inside] = d_tgt[tuple(ijk[inside].T)] <= tol.MANDIBLE_FRAGMENT_MIRROR_MM
+            side = float(np.mean((pts - p0) @ n_vec))
+            frac = float(near.mean())
+            info = {"label": int(l), "volume_mm3": round(float(rs[l] * vv_c), 0),
+                    "mirror_fraction": round(frac, 3), "mean_lateral_mm": round(side, 1)}
+            if frac >= tol.MANDIBLE_FRAGMENT_MIRROR_FRACTION and abs(side) > 15.0:
+                info["kept"] = True
+                keep_ids.append(int(l))
+                report["other_fragments"].append(info)
+        del d_tgt, tgt
+
+    _tick("other fragments")
+    mand_c = np.isin(labels, keep_ids)
+    # Full-resolution watershed in the box of the mandible (plus a margin), with the upper and
+    # lower dentition split at the occlusal plane.
+    box = ndi.find_objects(mand_c.astype(np.uint8))[0]
+    del mand_c
+    m = [int(np.ceil(6.0 / sp)) for sp in sp_c]
+    box = tuple(slice(max(b.start - mi, 0), min(b.stop + mi, n)) for b, mi, n in zip(box, m, Bc.shape))
+    fine = tuple(slice(b.start * fi, b.stop * fi) for b, fi in zip(box, f))
+    Bf = B[fine].copy()
+    core = _upsample(np.where(dist[box] > r + 0.5 * sp_c.max(), labels[box], 0), f).astype(np.int32)
+    f_affine = crop_affine.copy()
+    f_affine[:3, 3] = crop_affine[:3, :3] @ np.array([b.start for b in fine], float) + crop_affine[:3, 3]
+    occ = None
+    if frame is not None:
+        dense = (data[crop][fine] >= tol.TEETH_ENAMEL_MIN_HU) | M[fine]
+        occ = _occlusal_plane(Bf, dense & Bf, f_affine, frame)
+        report["occlusal_plane"] = None if occ is None else occ["report"]
+    cut = None
+    if occ is not None:
+        zq = occ["height"]
+        zone = occ["zone"]
+        cut = zone & (np.abs(zq) <= 0.5 * occ["layer_mm"])
+        # In the dental zone the crowns belong to the jaw on their side of the occlusal plane.
+        above = zone & (zq > 0)
+        core[above & (core == target)] = 0
+        core[zone & (zq <= 0) & (core > 0)] = target
+        core[cut] = 0
+        Bf &= ~cut
+        report["occlusal_plane"]["cut_voxels"] = int(np.count_nonzero(cut))
+        del zone, above, zq
+    core[~Bf] = 0
+    _tick("occlusal split")
+    dist_f = ndi.distance_transform_edt(Bf, sampling=spacing).astype(np.float32)
+    lab_f = _watershed(dist_f, core, Bf)
+    del core, dist_f
+    if cut is not None:
+        # Give the cut layer back to the mandible where it touches the lower side.
+        below = cut & (occ["height"] <= 0)
+        grown = ndi.binary_dilation(lab_f == target, _CONN6) & below
+        lab_f[grown] = target
+    mand_lab = np.zeros(B.shape, np.int32)
+    mand_lab[fine] = np.where(np.isin(lab_f, keep_ids), lab_f, 0)
+    del lab_f, occ, cut
     del labels, dist
+    mand = mand_lab > 0
+
+    _tick("watershed")
+    # Tunnels and slits narrower than about twice MASK_CLOSING_MM (streak leftovers, pores of a
+    # rough alveolar crest, interdental gaps) make handles in the surface: a morphological
+    # closing of the mandible mask alone (Euclidean ball, in mm) fills them.
+    if tol.MASK_CLOSING_MM > 0 and mand.any():
+        rc = tol.MASK_CLOSING_MM
+        pad = [int(np.ceil(2 * rc / sp)) + 1 for sp in spacing]
+        mb = ndi.find_objects(mand.astype(np.uint8))[0]
+        mb = tuple(slice(max(b.start - p, 0), min(b.stop + p, nn)) for b, p, nn in zip(mb, pad, mand.shape))
+        sub = np.pad(mand[mb], [(p, p) for p in pad])
+        dil = ndi.distance_transform_edt(~sub, sampling=spacing) <= rc
+        clo = ndi.distance_transform_edt(dil, sampling=spacing) > rc
+        del dil
+        clo = clo[tuple(slice(p, -p) for p in pad)]
+        before = int(np.count_nonzero(mand[mb]))
+        mand[mb] |= clo
+        report["closing_voxels_added"] = int(np.count_nonzero(mand[mb])) - before
+        del clo, sub
 
     # Cavities and fragments.
     if s.fill_cavities and mand.any():
@@ -547,12 +919,21 @@ def isolate_mandible(hu: Volume, settings: SegmentationSettings | None = None) -
                          f"check the HU window and segmentation.seed_mm")
     sizes = np.bincount(lab.ravel())
     sizes[0] = 0
-    keep = int(sizes.argmax())
-    report["pieces_dropped"] = int(n - 1)
-    report["pieces_dropped_mm3"] = float((sizes.sum() - sizes[keep]) * vv)
-    mand = lab == keep
-    del lab
-
+    # Keep the largest piece of the mandible and of each accepted other fragment.
+    keep = {int(sizes.argmax())}
+    for l in keep_ids[1:]:
+        pieces = np.bincount(lab[mand_lab == l], minlength=sizes.size)
+        pieces[0] = 0
+        if pieces.any():
+            keep.add(int(pieces.argmax()))
+    kept = np.zeros(sizes.size, bool)
+    kept[list(keep)] = True
+    report["pieces"] = len(keep)
+    report["pieces_dropped"] = int(n - len(keep))
+    report["pieces_dropped_mm3"] = float(sizes[~kept].sum() * vv)
+    mand = kept[lab]
+    del lab, mand_lab
+    _tick("final pieces")
     out = np.zeros(hu.shape, bool)
     out[crop] = mand
     voxels = int(np.count_nonzero(out))
@@ -565,6 +946,22 @@ def isolate_mandible(hu: Volume, settings: SegmentationSettings | None = None) -
             f"{hi_v / 1000:g} cm^3")
     log.info("mandible: erosion %.2f mm, %d voxels, %.0f mm^3", r, voxels, report["volume_mm3"])
     return hu.with_data(out, segmentation="mandible"), report
+
+
+class _Timer:
+    """Wall time of each stage into ``report["timing_s"]``."""
+
+    def __init__(self, report: dict):
+        import time
+
+        self._now = time.perf_counter
+        self._t = self._now()
+        self._out = report.setdefault("timing_s", {})
+
+    def __call__(self, name: str):
+        t = self._now()
+        self._out[name] = round(t - self._t, 3)
+        self._t = t
 
 
 def _seed_label(lab: np.ndarray, seed: np.ndarray, r: float, sp: np.ndarray) -> int:

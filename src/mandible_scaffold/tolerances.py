@@ -161,3 +161,27 @@ MIDSAGITTAL_MIN_SCORE = 0.5
 MANDIBLE_FRAGMENT_MIRROR_FRACTION = 0.6
 MANDIBLE_FRAGMENT_MIRROR_MM = 5.0
 MANDIBLE_FRAGMENT_MIN_MM3 = 1500.0
+#: Occlusal plane: up- and down-facing enamel meeting over at least this area (mm^2), within
+#: height bins of this size (mm), planes tilted at most this much (deg) in the mid-sagittal frame.
+OCCLUSAL_MIN_AREA_MM2 = 20.0
+OCCLUSAL_BIN_MM = 0.5
+OCCLUSAL_MAX_TILT_DEG = 12.0
+#: The dental zone split at the occlusal plane: bone within this distance (mm) of enamel or
+#: fillings and within this height (mm) of the plane (crowns are 7-11 mm high).
+OCCLUSAL_TEETH_REACH_MM = 3.0
+OCCLUSAL_ZONE_HALF_MM = 12.0
+#: Height window (mm) on either side of a candidate occlusal plane in which the occlusal enamel of
+#: the lower (facing up, below) and upper crowns (facing down, above) is counted.
+OCCLUSAL_WINDOW_MM = 3.0
+#: Radius (mm) of the closing of the isolated mandible mask: tunnels and slits narrower than about
+#: twice this (streak leftovers, alveolar pores) are filled so the surface has few handles.
+MASK_CLOSING_MM = 1.5
+
+# --------------------------------------------------------------------------- repair model, refinements
+
+#: Trimmed ICP of the mirror on the healthy bone next to the defect keeps this fraction of the
+#: closest correspondences per step (natural asymmetry and cut faces near a defect).
+REPAIR_LOCAL_TRIM_FRACTION = 0.85
+#: Loft sections across a midline gap: planar rings turning from one resection plane to the other
+#: (True), or rings perpendicular to the arch curve (False); see ``defect.sweep_sections``.
+LOFT_PLANE_FRAMES = True
