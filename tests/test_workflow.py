@@ -22,11 +22,22 @@ pytestmark = pytest.mark.workflow
 SMALL_PHANTOM = {"shape": [160, 160, 70], "pixel_spacing_mm": 1.25, "slice_spacing_mm": 1.6, "seed": 3}
 
 
-def small_case(case_id="tiny", **over):
-    case = {"case": {"id": case_id}, "input": {"kind": "phantom", "phantom": dict(SMALL_PHANTOM)}}
+SAMPLE = yaml.safe_load((ROOT / "config" / "cases" / "phantom_left.yaml").read_text())
+
+
+def small_case(case_id="tiny", defect=False, **over):
+    """A small phantom case; with ``defect`` the sample case's 40 mm left defect and its planes."""
+    phantom = dict(SMALL_PHANTOM)
+    case = {"case": {"id": case_id}, "input": {"kind": "phantom", "phantom": phantom}}
+    if defect:
+        phantom["defect"] = SAMPLE["input"]["phantom"]["defect"]
+        case["defect"] = SAMPLE["defect"]
     for key, val in over.items():
         case[key] = val
     return case
+
+
+DOWNSTREAM = {"repair", "prosthesis", "scaffold", "metrics", "export", "report_case", "all"}
 
 
 @pytest.fixture(scope="module")
@@ -67,26 +78,39 @@ def write_yaml(path, data):
 
 
 def test_run_then_cache_then_rerun_only_what_changed(project):
-    cfg = write_yaml(project / "tiny.yaml", small_case())
+    cfg = write_yaml(project / "tiny.yaml", small_case(defect=True))
     snakemake(project, cfg)
     out = project / "results" / "tiny"
     qa = json.loads((out / "original.qa.json").read_text())
-    assert qa["watertight"] and qa["shells"] == 1 and qa["volume_mm3"] > 30_000
-    for log in ("phantom", "import_ct", "segment", "reconstruct"):
-        assert (project / "logs" / "tiny" / f"{log}.log").is_file()
-        assert (project / "logs" / "tiny" / f"{log}.benchmark.tsv").is_file()
+    assert qa["watertight"] and qa["shells"] <= 2 and qa["volume_mm3"] > 30_000
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert 0.5 < metrics["porosity"]["practical"]["value"] < 0.75
+    assert metrics["repair"]["position"] == 1 and metrics["repair"]["method"] == "mirror"
+    for name in ("repair.stl", "prosthesis.stl", "negative.stl", "scaffold.stl", "scaffold.3mf",
+                 "print/tiny_scaffold.stl", "print/tiny_prosthesis.stl", "report/index.html", "provenance.json"):
+        assert (out / name).is_file(), name
+    for stage in ("phantom", "import_ct", "segment", "reconstruct", "repair", "prosthesis", "scaffold"):
+        assert (project / "logs" / "tiny" / f"{stage}.log").is_file()
+        assert (project / "logs" / "tiny" / f"{stage}.benchmark.tsv").is_file()
 
     assert planned_jobs(project, cfg) == {}, "an unchanged rerun must do nothing"
 
-    write_yaml(cfg, small_case(segmentation={"surface": {"smoothing_iterations": 4}}))
-    assert set(planned_jobs(project, cfg)) == {"reconstruct", "all"}
+    write_yaml(cfg, small_case(defect=True, lattice={"radius_mm": 0.9, "spacing_mm": 3.0}))
+    assert set(planned_jobs(project, cfg)) == {"scaffold", "metrics", "export", "report_case", "all"}
 
-    write_yaml(cfg, small_case(segmentation={"hu_min": 600}))
-    assert set(planned_jobs(project, cfg)) == {"segment", "reconstruct", "all"}
+    write_yaml(cfg, small_case(defect=True, fabrication={"mass_prosthesis_g": 10.0, "mass_scaffold_g": 4.0}))
+    assert set(planned_jobs(project, cfg)) == {"metrics", "report_case", "all"}
 
-    changed = dict(SMALL_PHANTOM, seed=4)
-    write_yaml(cfg, {"case": {"id": "tiny"}, "input": {"kind": "phantom", "phantom": changed}})
-    assert set(planned_jobs(project, cfg)) == {"phantom", "import_ct", "segment", "reconstruct", "all"}
+    write_yaml(cfg, small_case(defect=True, segmentation={"surface": {"smoothing_iterations": 4}}))
+    assert set(planned_jobs(project, cfg)) == {"reconstruct"} | DOWNSTREAM
+
+    write_yaml(cfg, small_case(defect=True, segmentation={"hu_min": 600}))
+    assert set(planned_jobs(project, cfg)) == {"segment", "reconstruct"} | DOWNSTREAM
+
+    changed = small_case(defect=True)
+    changed["input"]["phantom"]["seed"] = 4
+    write_yaml(cfg, changed)
+    assert set(planned_jobs(project, cfg)) == {"phantom", "import_ct", "segment", "reconstruct"} | DOWNSTREAM
 
 
 def test_code_change_invalidates_its_stage(monkeypatch, tmp_path):
