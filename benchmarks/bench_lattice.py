@@ -8,7 +8,7 @@ one ``batch_boolean`` Subtract) runs in full for the coarse lattice; for the fin
 a sub-block (the prosthesis clipped to a slab) and is extrapolated by the slab's share of the
 prosthesis volume (labelled "extrapolated").
 
-    python benchmarks/bench_lattice.py [--runs 3] [--skip-fine] [--plain-fine-slab-mm 5]
+    python benchmarks/bench_lattice.py [--runs 3] [--skip-fine] [--plain-fine-slab-mm 5] [--prosthesis STL]
 
 Targets: coarse <= 1 s; fine <= 30 s and <= 4 GiB.
 """
@@ -26,7 +26,11 @@ import json, resource, sys, time
 import numpy as np
 from mandible_scaffold import lattice as L
 mode, r, t, n, slab = sys.argv[1], float(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4]), float(sys.argv[5])
-P = L.bone_like_solid()
+if sys.argv[6]:
+    import trimesh
+    P = trimesh.load(sys.argv[6], force="mesh")
+else:
+    P = L.bone_like_solid()
 s = {"radius_mm": r, "spacing_mm": t, "segments": n}
 out = {}
 t0 = time.perf_counter()
@@ -57,8 +61,11 @@ print(json.dumps(out))
 """
 
 
+PROSTHESIS = ""  # STL path; empty: the bone-like sample solid
+
+
 def run(mode, r, t, n, slab=0.0, timeout=1800):
-    p = subprocess.run([sys.executable, "-c", CHILD, mode, str(r), str(t), str(n), str(slab)],
+    p = subprocess.run([sys.executable, "-c", CHILD, mode, str(r), str(t), str(n), str(slab), PROSTHESIS],
                        capture_output=True, text=True, timeout=timeout)
     if p.returncode != 0:
         raise RuntimeError(p.stderr[-2000:])
@@ -79,7 +86,11 @@ def main(argv=None):
     ap.add_argument("--skip-fine", action="store_true")
     ap.add_argument("--plain-fine-slab-mm", type=float, default=5.0)
     ap.add_argument("--json", help="write all results to this file")
+    ap.add_argument("--prosthesis", default="", help="an STL to use instead of the sample solid, e.g. "
+                                                     "results/phantom_left/prosthesis.stl")
     a = ap.parse_args(argv)
+    global PROSTHESIS
+    PROSTHESIS = a.prosthesis
     rows = []
     cases = [("coarse", 1.0, 3.0, 32)] + ([] if a.skip_fine else [("fine", 0.2, 0.6, 16)])
     for name, r, t, n in cases:
