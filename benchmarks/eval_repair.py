@@ -15,7 +15,13 @@ intact mandible inside the same region: symmetric mean surface distance, HD95 (m
 directed 95th percentiles) and the region's volume error. Midline defects are repaired by both
 hole-filling methods (loft, poisson) for the comparison.
 
-Usage:  python benchmarks/eval_repair.py [--cases N] [--png DIR] [--json OUT]
+Phantom (exact ground truth, mandible_scaffold.phantom): left and midline 40 mm defects, head
+upright and posed (rotation 5, 0, 10 deg); the defect mandible is meshed from the labels (two
+shells: main part and separated stump), repaired with the truth resection planes and compared
+with the intact phantom mandible; the automatic plane is compared with the truth mid-sagittal
+plane.
+
+Usage:  python benchmarks/eval_repair.py [--cases N] [--png DIR] [--json OUT] [--phantom full|coarse|none]
 """
 
 from __future__ import annotations
@@ -134,8 +140,15 @@ def section_centroid(mesh, origin, normal, near):
 
 
 def defects_for(mesh, plane, side_sign):
-    """Three DefectSettings dicts: lateral, angle, midline."""
+    """Three DefectSettings dicts: lateral, angle, midline.
+
+    Lateral and midline cuts are vertical osteotomies: the plane normal is the arch tangent
+    projected onto the axial plane of the mandible (a centreline rising into the ramus would
+    otherwise tilt the posterior cut of a lateral defect by 35-65 deg).
+    """
     s, cs, tan = arch_centreline(mesh, plane)
+    e_si = frame(plane)[2]
+    tan = unit(tan - (tan @ e_si)[:, None] * e_si)
     out = {}
     pa, ta = at(s, cs, tan, side_sign * 25.0)
     pb, tb = at(s, cs, tan, side_sign * 60.0)
@@ -219,24 +232,92 @@ def render(meshes, titles, path, region=None):
     plt.close(fig)
 
 
+# --------------------------------------------------------------------------- phantom (exact truth)
+
+PHANTOM_GRIDS = {"full": dict(shape=(512, 512, 124), pixel_spacing_mm=0.4, slice_spacing_mm=1.0),
+                 "coarse": dict(shape=(256, 256, 124), pixel_spacing_mm=0.8, slice_spacing_mm=1.0)}
+PHANTOM_CASES = (("phantom_left40", "left", (0.0, 0.0, 0.0)),
+                 ("phantom_midline40", "midline", (0.0, 0.0, 0.0)),
+                 ("phantom_left40_pose", "left", (5.0, 0.0, 10.0)),
+                 ("phantom_midline40_pose", "midline", (5.0, 0.0, 10.0)))
+
+
+def phantom_meshes(ph):
+    """(defect mandible mesh, intact mandible mesh) of a phantom, from its labels.
+
+    The defect mandible is {mandible, lower teeth} minus the defect mask: a segmental defect
+    leaves two shells (the main part and the separated stump), both kept.
+    """
+    from mandible_scaffold.phantom import LOWER_TEETH, MANDIBLE
+    from mandible_scaffold.surface import mask_to_mesh
+
+    lab = ph.labels.data
+    bone = ((lab == MANDIBLE) | (lab == LOWER_TEETH)) & ~np.asarray(ph.defect_mask.data, bool)
+    return mask_to_mesh(ph.labels.with_data(bone)), mask_to_mesh(ph.intact_mandible)
+
+
+def plane_angle_deg(n1, n2) -> float:
+    return float(np.degrees(np.arccos(min(1.0, abs(float(np.dot(unit(n1), unit(n2))))))))
+
+
+def eval_phantom(grid: str, png: str):
+    """Repair of phantom defects with the truth resection planes; truth: the intact phantom mandible."""
+    from mandible_scaffold.config import PhantomDefect, PhantomSettings
+    from mandible_scaffold.phantom import make_phantom
+
+    rows = []
+    for name, side, rot in PHANTOM_CASES:
+        t0 = time.time()
+        ph = make_phantom(PhantomSettings(defect=PhantomDefect(side=side, length_mm=40), rotation_deg=rot,
+                                          **PHANTOM_GRIDS[grid]))
+        cut, intact = phantom_meshes(ph)
+        n_shells = len(cut.split(only_watertight=False))
+        truth = ph.truth
+        planes = [dict(point=p["point"], normal=p["normal"]) for p in truth["defect"]["resection_planes"]]
+        ds = DefectSettings(planes=planes, side=side)
+        tplane = truth["mid_sagittal_plane"]
+        region = defect_region(intact, ds, tplane)
+        t1 = time.time()
+        try:
+            rep, mir, rpt = repair_model(cut, ds, RepairSettings())
+            met = surface_metrics(rep, intact, region)
+            intact_plane = find_symmetry_plane(intact)
+            row = dict(case=f"{name}_{grid}", defect="lateral" if side != "midline" else "midline",
+                       method=rpt["method"] + ("/" + rpt["hole_fill_method"] if "hole_fill_method" in rpt else ""),
+                       position=rpt["position"], plane_rms=rpt["plane"]["rms_mm"],
+                       plane_dev_deg=plane_angle_deg(rpt["plane"]["normal"], tplane["normal"]),
+                       intact_plane_dev_deg=plane_angle_deg(intact_plane["normal"], tplane["normal"]),
+                       original_shells=n_shells, seconds=time.time() - t1, phantom_seconds=t1 - t0, **met)
+            render([cut, mir, rep, intact], ["cut + region", "mirror", "repair", "intact"],
+                   Path(png) / f"eval_{name}_{grid}.png", region=region.mesh)
+        except ScaffoldError as e:
+            row = dict(case=f"{name}_{grid}", defect=side, method="", error=str(e)[:160])
+        rows.append(row)
+        print({k: (round(v, 3) if isinstance(v, float) else v) for k, v in row.items()}, flush=True)
+    return rows
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--cases", type=int, default=0, help="only the first N masks (0: all)")
     ap.add_argument("--only", default="", help="comma list of defect kinds")
     ap.add_argument("--png", default="/tmp/repair_png")
     ap.add_argument("--json", default="")
+    ap.add_argument("--phantom", choices=["full", "coarse", "none"], default="full",
+                    help="phantom cases (exact truth) on the default 0.4 mm grid, a 0.8 mm grid, or none")
+    ap.add_argument("--masks", action=argparse.BooleanOptionalAction, default=True,
+                    help="evaluate the real masks (default) or only the phantom")
     ap.add_argument("--poisson-cases", type=int, default=4,
                     help="compare the poisson hole filling on the first N masks only (it is slow)")
     args = ap.parse_args(argv)
-    files = sorted(glob.glob(str(MASKS / "*.nrrd")))
-    if not files:
-        print(f"no masks in {MASKS}: nothing to evaluate")
-        return 0
+    files = sorted(glob.glob(str(MASKS / "*.nrrd"))) if args.masks else []
+    if not files and args.masks:
+        print(f"no masks in {MASKS}: only the phantom is evaluated")
     if args.cases:
         files = files[: args.cases]
     kinds = args.only.split(",") if args.only else ["lateral", "angle", "midline"]
     Path(args.png).mkdir(parents=True, exist_ok=True)
-    rows = []
+    rows = eval_phantom(args.phantom, args.png) if args.phantom != "none" else []
     for ci, f in enumerate(files):
         name = Path(f).stem.replace("validation_", "")
         t0 = time.time()
@@ -290,15 +371,22 @@ def main(argv=None):
                   f"{r['hd95_mm']:.2f} | {r['vol_err_pct']:+.1f} | {r['plane_rms']:.2f} | {r['seconds']:.0f} |")
     print("\nsummary (median over cases; targets: lateral mirror mean <= 1.0, HD95 <= 2.5; "
           "midline hole fill mean <= 1.5, HD95 <= 3.5):")
+    for r in rows:
+        if r["case"].startswith("phantom") and "error" not in r:
+            print(f"  {r['case']:30s} mean {r['mean_mm']:.3f} HD95 {r['hd95_mm']:.3f} vol err "
+                  f"{r['vol_err_pct']:+.2f} %  plane {r['plane_dev_deg']:.3f} deg (intact: "
+                  f"{r['intact_plane_dev_deg']:.3f} deg)  original shells {r['original_shells']}  "
+                  f"(targets: lateral mean <= 0.3 mm, plane <= 1 deg)")
+    real = [r for r in rows if not r["case"].startswith("phantom")]
     for kind in kinds:
-        for meth in sorted({r.get("method") for r in rows if r["defect"] == kind and "error" not in r}):
-            sel = [r for r in rows if r["defect"] == kind and r.get("method") == meth and "error" not in r]
+        for meth in sorted({r.get("method") for r in real if r["defect"] == kind and "error" not in r}):
+            sel = [r for r in real if r["defect"] == kind and r.get("method") == meth and "error" not in r]
             if sel:
                 print(f"  {kind:8s} {meth:22s} n={len(sel):2d}  mean {np.median([r['mean_mm'] for r in sel]):.2f} "
                       f"(max {max(r['mean_mm'] for r in sel):.2f})  HD95 {np.median([r['hd95_mm'] for r in sel]):.2f} "
                       f"(max {max(r['hd95_mm'] for r in sel):.2f})  |vol err| "
                       f"{np.median([abs(r['vol_err_pct']) for r in sel]):.1f} %")
-        nerr = sum(1 for r in rows if r["defect"] == kind and "error" in r)
+        nerr = sum(1 for r in real if r["defect"] == kind and "error" in r)
         if nerr:
             print(f"  {kind:8s} errors: {nerr}")
     if args.json:

@@ -115,3 +115,41 @@ def test_open_mesh_refused(mandible):
     open_mesh.update_faces(np.arange(len(open_mesh.faces)) > 10)
     with pytest.raises(InputError, match="not a closed"):
         repair_model(open_mesh, d, FAST)
+
+
+# --------------------------------------------------------------------------- phantom (exact truth)
+
+PHANTOM_GRID = dict(shape=(160, 160, 70), pixel_spacing_mm=1.25, slice_spacing_mm=1.6)
+
+
+def test_phantom_lateral_defect_from_labels():
+    """Left 40 mm segmental defect of the phantom, meshed from its labels (two shells: the main
+    part and the separated ramus stump), repaired with the truth resection planes and the
+    automatic mid-sagittal plane, compared with the intact phantom mandible.
+
+    Measured on this 1.25 x 1.25 x 1.6 mm grid: mean 0.03 mm, HD95 0.1 mm, plane 0.002 deg;
+    bounds: mean 0.15 mm, HD95 0.5 mm, plane 0.5 deg, region volume 2 %.
+    """
+    from mandible_scaffold.config import PhantomDefect, PhantomSettings
+    from mandible_scaffold.phantom import LOWER_TEETH, MANDIBLE, make_phantom
+    from mandible_scaffold.surface import mask_to_mesh
+
+    ph = make_phantom(PhantomSettings(defect=PhantomDefect(side="left", length_mm=40), metal=False,
+                                      **PHANTOM_GRID))
+    lab = ph.labels.data
+    bone = ((lab == MANDIBLE) | (lab == LOWER_TEETH)) & ~ph.defect_mask.data
+    cut = mask_to_mesh(ph.labels.with_data(bone))
+    intact = mask_to_mesh(ph.intact_mandible)
+    assert len(cut.split(only_watertight=False)) == 2          # main part + separated ramus stump
+    planes = [dict(point=p["point"], normal=p["normal"]) for p in ph.truth["defect"]["resection_planes"]]
+    d = DefectSettings(planes=planes, side="left")
+    rep, _, report = repair_model(cut, d, RepairSettings())
+    assert report["position"] == 1 and report["method"] == "mirror"
+    assert rep.is_volume and len(rep.split(only_watertight=False)) == 1   # the stump is reattached
+    truth_n = np.asarray(ph.truth["mid_sagittal_plane"]["normal"])
+    angle = np.degrees(np.arccos(min(1.0, abs(np.dot(report["plane"]["normal"], truth_n)))))
+    assert angle < 0.5
+    region = defect_region(intact, d, ph.truth["mid_sagittal_plane"])
+    dist = _distances_in_region(rep, intact, region)
+    assert dist.mean() < 0.15 and np.percentile(dist, 95) < 0.5
+    assert abs(_region_volume(rep, region) / _region_volume(intact, region) - 1) < 0.02

@@ -208,3 +208,36 @@ def test_phantom_segmental_defect_keeps_both_pieces():
     # the stump is on the patient's left, behind the defect
     xs = [mask.index_to_world(np.argwhere(pieces == i))[:, 0].mean() for i in (1, 2)]
     assert max(xs) > 30
+
+
+def _condyle_recall(ph, m):
+    """Recall of the phantom's condyle heads: mandible voxels above the condyle centre behind
+    the sigmoid notch (y > 18 mm, the notch floor), and of the mandible above z = 30 mm."""
+    phantom = pytest.importorskip("mandible_scaffold.phantom")
+    lab = ph.labels.data
+    ijk = np.argwhere(lab == phantom.MANDIBLE)
+    xyz = ph.labels.index_to_world(ijk.astype(float))
+    hit = m[tuple(ijk.T)]
+    head = (xyz[:, 2] > phantom.CONDYLE_C[2]) & (xyz[:, 1] > 18.0)
+    top = xyz[:, 2] > 30.0
+    return float(hit[head].mean()), float(hit[top].mean())
+
+
+@pytest.mark.parametrize("grid", ["fine", "coarse"])
+def test_phantom_condyles_stay_with_the_mandible(grid):
+    # The phantom's joint space is 0.3 mm at the roof of the glenoid fossa: the threshold fuses
+    # condyle and skull, and without the joint-space valley the cut fell at the condylar neck
+    # (seen recall 0 of the heads and of z > 30 mm on both grids).
+    if grid == "fine":
+        ph = _phantom(shape=(256, 256, 124), pixel_spacing_mm=0.8, slice_spacing_mm=1.0)
+    else:
+        ph = _phantom(shape=(160, 160, 70), pixel_spacing_mm=1.25, slice_spacing_mm=1.6, seed=3)
+    mask, rep = isolate_mandible(ph.ct, SegmentationSettings())
+    lab, m = ph.labels.data, mask.data
+    head, top = _condyle_recall(ph, m)
+    assert head >= 0.8                           # seen 0.926 (fine), 0.874 (coarse)
+    # z > 30 mm is the top 3 mm of the heads; at 1.6 mm slices the apex voxel layer shows no
+    # valley and stays with the skull (seen 0.870 fine, 0.667 coarse)
+    assert top >= (0.8 if grid == "fine" else 0.6)
+    assert not np.isin(lab[m], [3, 5, 6]).any()  # no maxilla, skull or spine
+    assert rep["joint_space"]["voxels"] > 0

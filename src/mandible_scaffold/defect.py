@@ -269,13 +269,20 @@ class Sweep:
 
 
 def sweep_sections(sec_a: StumpSection, sec_b: StumpSection, n_sections=40, n_points=96,
-                   extend=(0.0, 0.0), scale=1.0, margin=0.0, shrink_ends=0.0) -> Sweep:
+                   extend=(0.0, 0.0), scale=1.0, margin=0.0, shrink_ends=0.0, plane_frames=False) -> Sweep:
     """Blend the two stump loops along a C1 Hermite curve of the arch from a to b.
 
     ``extend`` continues the sweep this many mm beyond each stump (into it) along the end
     tangents, with constant section. ``scale``/``margin`` grow every section about its centre;
     ``shrink_ends`` (mm) shrinks the sections beyond the stumps so a loft end lies strictly inside.
     Section shapes are blended with a C1 smoothstep, so they meet the stumps' shapes exactly.
+
+    Section frames: by default rotation-minimising frames of the curve (each ring perpendicular
+    to the curve; a stump loop, planar in its resection plane, is carried with its offsets along
+    the curve). With ``plane_frames`` every ring is planar, its plane turning from the first
+    resection plane to the second (normals blended with the same smoothstep) and its in-plane
+    axis kept "up" (superior, projected): the loops are blended as the 2-D sections they are, so
+    a curve pitched against the resection planes does not tilt and shorten the blended sections.
     """
     p0, p1 = sec_a.centroid, sec_b.centroid
     t0, t1 = sec_a.tangent, -sec_b.tangent   # the curve leaves a into the region, enters b leaving it
@@ -294,6 +301,18 @@ def sweep_sections(sec_a: StumpSection, sec_b: StumpSection, n_sections=40, n_po
     cb = _local_coords(sec_b.loop, curve[i1], T[i1], u[i1], w[i1], n_points)
     sc = np.clip(s, 0, 1)
     h = 3 * sc**2 - 2 * sc**3
+    if plane_frames:
+        na, nb = unit(sec_a.normal), -unit(sec_b.normal)       # both along the travel from a to b
+        zup = np.array([0.0, 0.0, 1.0])
+        N = unit((1 - h)[:, None] * na + h[:, None] * nb)
+        ref = np.where(np.abs(N @ zup)[:, None] > 0.9, np.array([0.0, -1.0, 0.0]), zup)
+        u = unit(ref - np.sum(ref * N, axis=1, keepdims=True) * N)
+        w = np.cross(N, u)
+        T = N
+        ca = _local_coords(sec_a.loop, curve[i0], T[i0], u[i0], w[i0], n_points)
+        cb = _local_coords(sec_b.loop, curve[i1], T[i1], u[i1], w[i1], n_points)
+        ca[:, 2] = 0.0
+        cb[:, 2] = 0.0
     rings = []
     for k in range(len(s)):
         c = (1 - h[k]) * ca + h[k] * cb

@@ -128,9 +128,10 @@ def local_register(mirror, original, region: DefectRegion, radius: float, settin
     if near_t.sum() < 200 or near_s.sum() < 200:
         return np.eye(4), {"local_registration": "skipped (too little healthy bone near the defect)"}
     tree = cKDTree(tp[near_t])
-    _, r0 = trimmed_icp(sp[near_s], tree, tp[near_t], tn[near_t], trim=s.trim_fraction, iters=0)
-    T, r1 = trimmed_icp(sp[near_s], tree, tp[near_t], tn[near_t], trim=s.trim_fraction, iters=s.max_iterations)
-    k = int(s.trim_fraction * len(r0))
+    trim = tol.REPAIR_LOCAL_TRIM_FRACTION
+    _, r0 = trimmed_icp(sp[near_s], tree, tp[near_t], tn[near_t], trim=trim, iters=0)
+    T, r1 = trimmed_icp(sp[near_s], tree, tp[near_t], tn[near_t], trim=trim, iters=s.max_iterations)
+    k = int(trim * len(r0))
     rms0 = float(np.sqrt(np.mean(np.sort(r0)[:k] ** 2)))
     rms1 = float(np.sqrt(np.mean(np.sort(r1)[:k] ** 2)))
     if rms1 > rms0:
@@ -216,7 +217,9 @@ def repair_model(original: trimesh.Trimesh, defect_settings, repair_settings=Non
     if not original.is_volume:
         raise InputError("repair: the original mandible mesh is not a closed, consistently oriented volume "
                          f"(watertight={original.is_watertight}); repair the surface stage first")
-    report: dict = {}
+    # A segmental defect leaves two shells (main part and the separated stump); every shell is kept
+    # and must be reattached by the substitute (else _largest_shell stops with an error).
+    report: dict = {"original_shells": int(len(original.split(only_watertight=False)))}
     region0 = build_region(original, defect_settings, None, hole_fill=rs.hole_fill)
     if rs.plane is not None:
         plane = plane_dict(rs.plane.point, rs.plane.normal)
@@ -281,7 +284,7 @@ def repair_model(original: trimesh.Trimesh, defect_settings, repair_settings=Non
                 seams.append(_seam(secs[-1]))
         hf = rs.hole_fill
         sw = sweep_sections(secs[0], secs[1], n_sections=hf.n_sections, n_points=hf.n_points,
-                            extend=(1.5, 1.5), shrink_ends=0.2)
+                            extend=(1.5, 1.5), shrink_ends=0.2, plane_frames=tol.LOFT_PLANE_FRAMES)
         loft = loft_mesh(sw)
         report["loft"] = {"length_mm": float(np.sum(np.linalg.norm(np.diff(sw.curve, axis=0), axis=1))),
                           "watertight": bool(loft.is_volume), "volume_mm3": float(loft.volume)}

@@ -56,8 +56,15 @@ Method (:func:`isolate_mandible`), chosen to work on CTs it was not tuned to:
    cavities it encloses are filled, and its largest piece (and that of each accepted defect
    piece) is kept.
 
-Known limitation: where the joint space is thinner than the voxels (the phantom's 0.3 mm
-condyle-to-fossa gap) the condyle is fused to the skull and the cut falls at the condylar neck.
+Joint spaces thinner than the voxels (the phantom's 0.3 mm condyle-to-fossa gap; real joint
+spaces at thick slices) fuse the condyle to the skull in the threshold. Before step 5 the thin
+low-HU layers between bright cortex that open onto soft tissue (:func:`_joint_space`) are cut out
+of the bone, so the erosion and both watersheds see the joint; the full-resolution watershed
+also raises dark voxels (``JOINT_HU_WEIGHT_MM``) so fronts meet on the partial-volume bridges at
+the rim of the fossa. Cut voxels touching only the mandible are given back to it at the end.
+Known limitation: where no valley is visible at all (the apex of the condyle at 1.6 mm slices,
+and on 0.4 mm pixels with 1 mm slices, where the sheet is found only in patches) the top voxel
+layer, or the whole head, still goes to the skull.
 
 All anatomical criteria are in the patient frame (LPS: x to the patient's left, y posterior,
 z superior), whatever the voxel axes, spacing or direction cosines of the scan.
@@ -220,6 +227,65 @@ def _remove_islands(mask: np.ndarray, min_voxels: int) -> tuple[np.ndarray, int]
     keep = sizes >= max(min_voxels, 1)
     keep[0] = False
     return keep[lab], int(n - np.count_nonzero(keep[1:]))
+
+
+def _joint_space(data: np.ndarray, raw: np.ndarray, bone: np.ndarray, hu_max: float,
+                 spacing: np.ndarray) -> tuple[np.ndarray, dict]:
+    """Joint spaces thinner than the voxels: thin low-HU layers between bright cortex, open to soft tissue.
+
+    Where two bones meet across a gap thinner than a voxel (the temporomandibular joint space at
+    the roof of the glenoid fossa, 1.5-3 mm in life and 0.3 mm in the phantom; crowns in
+    occlusion) partial volume puts the gap voxels in the bone window, and the threshold fuses the
+    bones. The gap still shows as an intensity valley: along some axis, a run of voxels (one or
+    two, or up to ``JOINT_VALLEY_MAX_MM`` on fine grids) darker by at least
+    ``JOINT_VALLEY_DEPTH_FRACTION`` than the bone on both sides, both sides at least ``JOINT_CORTEX_FRACTION`` of the cortical HU (the ``JOINT_CORTEX_PERCENTILE``
+    of the bone's HU). Cancellous bone inside a thin cortical plate looks the same on one line;
+    it is told apart by where the layer leads: a joint space continues the soft tissue of the
+    joint where the gap widens (the valley voxels, 18-connected, reach a voxel next to
+    non-bone), the marrow of a plate is enclosed by its cortex. ``raw`` is the bone window
+    (valleys are only looked for there), ``bone`` the mask with the cancellous holes filled
+    (its complement is the soft tissue).
+    """
+    info = {"voxels": 0}
+    if min(data.shape) < 4 or not raw.any():
+        return np.zeros(data.shape, bool), info
+    d = np.minimum(data, hu_max).astype(np.float32)
+    cortex = float(np.percentile(d[raw], tol.JOINT_CORTEX_PERCENTILE))
+    ref = tol.JOINT_CORTEX_FRACTION * cortex
+    keep = 1.0 - tol.JOINT_VALLEY_DEPTH_FRACTION
+    info.update(cortex_hu=round(cortex, 0), side_min_hu=round(ref, 0))
+    val = np.zeros(d.shape, bool)
+    for ax in range(3):
+        a = np.moveaxis(d, ax, 0)
+        v = np.moveaxis(val, ax, 0)
+        n = a.shape[0]
+        # runs of w = 1 .. JOINT_VALLEY_MAX_MM (at least 2 voxels): a[i:i+w] all darker than
+        # a[i-1] and a[i+w] (an oblique gap crosses several fine pixels)
+        n_w = min(max(2, int(np.ceil(tol.JOINT_VALLEY_MAX_MM / spacing[ax] - 1e-6))), n - 2)
+        run = a[1:n - 1].copy()
+        for w in range(1, n_w + 1):
+            if w > 1:
+                np.maximum(run[:n - 1 - w], a[w:n - 1], out=run[:n - 1 - w])
+            m = n - 1 - w  # starts i = 1 .. m
+            side = np.minimum(a[:m], a[w + 1:])
+            hit = (side >= ref) & (run[:m] <= keep * side)
+            for o in range(w):
+                v[1 + o:1 + o + m] |= hit
+            del side, hit
+    del run
+    del d
+    val &= raw
+    if not val.any():
+        return val, info
+    touch = val & ndi.binary_dilation(~bone, _CONN6)
+    lab, n = ndi.label(val, ndi.generate_binary_structure(3, 2))
+    hit = np.zeros(n + 1, bool)
+    hit[np.unique(lab[touch])] = True
+    hit[0] = False
+    out = hit[lab]
+    info["voxels"] = int(np.count_nonzero(out))
+    info["valley_voxels_enclosed"] = int(np.count_nonzero(val)) - info["voxels"]
+    return out, info
 
 
 # --------------------------------------------------------------------------- anatomy
@@ -649,8 +715,17 @@ def isolate_mandible(hu: Volume, settings: SegmentationSettings | None = None) -
     Bfill = _fill_small_holes_2d(B, zaxis, int(tol.CANCELLOUS_HOLE_MAX_MM2 / px_area))
     report["cancellous_voxels_filled"] = int(np.count_nonzero(Bfill) - np.count_nonzero(B))
     if s.fill_cavities:
+        raw = B
         B = Bfill
+    else:
+        raw = B.copy()
     del Bfill
+    # Joint spaces thinner than the voxels (the condyle fused to the glenoid fossa) are cut out of
+    # the bone for the separation, and given back to the mandible at the end where they touch
+    # nothing else.
+    joint, report["joint_space"] = _joint_space(data[crop], raw, B, s.hu_max, spacing)
+    del raw
+    B &= ~joint
 
     # Seed point.
     seed_idx = None
@@ -857,7 +932,10 @@ def isolate_mandible(hu: Volume, settings: SegmentationSettings | None = None) -
     occ = None
     if frame is not None:
         dense = (data[crop][fine] >= tol.TEETH_ENAMEL_MIN_HU) | M[fine]
-        occ = _occlusal_plane(Bf, dense & Bf, f_affine, frame)
+        # the bone with its joint spaces: cut-out contacts must not look like occlusal surfaces
+        Bj = Bf | joint[fine]
+        occ = _occlusal_plane(Bj, dense & Bj, f_affine, frame)
+        del Bj
         report["occlusal_plane"] = None if occ is None else occ["report"]
     cut = None
     if occ is not None:
@@ -875,6 +953,14 @@ def isolate_mandible(hu: Volume, settings: SegmentationSettings | None = None) -
     core[~Bf] = 0
     _tick("occlusal split")
     dist_f = ndi.distance_transform_edt(Bf, sampling=spacing).astype(np.float32)
+    # Intensity-aware landscape: partial-volume voxels bridging two bones (a joint space at the
+    # rim of a fossa, where the gap is about a voxel and the valley test above does not see two
+    # bright sides) are darker than the cortex on either side, so they are raised into ridges.
+    cortex = report["joint_space"].get("cortex_hu")
+    if cortex and tol.JOINT_HU_WEIGHT_MM > 0:
+        dark = np.clip(1.0 - np.minimum(data[crop][fine], s.hu_max).astype(np.float32) / cortex, 0.0, 1.0)
+        dist_f -= np.float32(tol.JOINT_HU_WEIGHT_MM) * dark
+        del dark
     lab_f = _watershed(dist_f, core, Bf)
     del core, dist_f
     if cut is not None:
@@ -887,6 +973,30 @@ def isolate_mandible(hu: Volume, settings: SegmentationSettings | None = None) -
     del lab_f, occ, cut
     del labels, dist
     mand = mand_lab > 0
+    cortex = report["joint_space"].get("cortex_hu")
+    if cortex and mand.any():
+        # Partial-volume bridges: where the mandible touches other bone, contact voxels darker
+        # than the cortex by the valley depth are the joint space (or a rim of the fossa in it),
+        # not mandible.
+        mb = ndi.find_objects(mand.astype(np.uint8))[0]
+        mb = tuple(slice(max(b.start - 1, 0), b.stop + 1) for b in mb)
+        mm = mand[mb]
+        dark = data[crop][mb] < (1.0 - tol.JOINT_VALLEY_DEPTH_FRACTION) * cortex
+        trim = mm & dark & ndi.binary_dilation(B[mb] & ~mm, _CONN6)
+        mm &= ~trim
+        report["joint_space"]["contact_voxels_trimmed"] = int(np.count_nonzero(trim))
+        del mm, dark, trim
+    if joint.any() and mand.any():
+        # The mandible's side of a joint space: joint voxels next to the mandible and to no other
+        # bone (the middle of a one-voxel gap touches both and stays out).
+        mb = ndi.find_objects(mand.astype(np.uint8))[0]
+        mb = tuple(slice(max(b.start - 2, 0), b.stop + 2) for b in mb)
+        mm = mand[mb]
+        back = joint[mb] & ndi.binary_dilation(mm, _CONN6) & ~ndi.binary_dilation(B[mb] & ~mm, _CONN6)
+        mm |= back
+        report["joint_space"]["returned_to_mandible"] = int(np.count_nonzero(back))
+        del mm, back
+    del joint
 
     _tick("watershed")
     # Tunnels and slits narrower than about twice MASK_CLOSING_MM (streak leftovers, pores of a

@@ -181,7 +181,22 @@ MASK_CLOSING_MM = 1.5
 
 #: Trimmed ICP of the mirror on the healthy bone next to the defect keeps this fraction of the
 #: closest correspondences per step (natural asymmetry and cut faces near a defect).
-REPAIR_LOCAL_TRIM_FRACTION = 0.85
+REPAIR_LOCAL_TRIM_FRACTION = 0.6
 #: Loft sections across a midline gap: planar rings turning from one resection plane to the other
 #: (True), or rings perpendicular to the arch curve (False); see ``defect.sweep_sections``.
 LOFT_PLANE_FRAMES = True
+
+# --------------------------------------------------------------------------- joint spaces (isolation)
+
+#: A joint space thinner than the voxels (condyle in the glenoid fossa) is a run of one or two
+#: voxels (on fine grids, as many as make up JOINT_VALLEY_MAX_MM) at most (1 - this fraction)
+#: as bright as the bone on both sides along an axis ...
+JOINT_VALLEY_DEPTH_FRACTION = 0.25
+JOINT_VALLEY_MAX_MM = 1.2
+#: ... both sides being cortex: at least this fraction of the cortical HU, estimated as this
+#: percentile of the HU in the bone window (metal clipped to the window's top).
+JOINT_CORTEX_FRACTION = 0.7
+JOINT_CORTEX_PERCENTILE = 90.0
+#: Weight (mm of distance per unit of relative darkness, 1 - HU / cortical HU) of the HU term in
+#: the landscape of the full-resolution watershed: dark bridges between bones become ridges.
+JOINT_HU_WEIGHT_MM = 2.0
