@@ -227,7 +227,8 @@ RAMUS_DX_DZ = 0.08       # and upward
 CONDYLE_C = (49.5, 27.5, 27.8)
 CONDYLE_R = (10.0, 4.6, 5.5)
 CONDYLE_TURN_DEG = 15.0  # long axis turned so the medial pole lies posterior
-JOINT_GAP_TOP = 0.3      # condyle top to glenoid fossa roof, mm (a plain threshold joins them)
+JOINT_GAP_TOP = 1.0      # condyle top to fossa roof, mm: thinner than a real joint space (1.5-3 mm), thin
+                         # enough that partial volume at 1 mm slices joins them under a plain threshold
 JOINT_GAP_SIDE = 1.6
 
 #: Lower teeth from the central incisor back: (kind, mesiodistal, buccolingual, crown height, root length)
