@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import shutil
 import time
@@ -915,7 +916,8 @@ def make_phantom(settings: PhantomSettings, *, chunk_slices: int = 8) -> Phantom
     truth = _truth(settings, pose, affine, labels, dmask, seg, removed_teeth, vv)
     if truth["defect"] is not None:
         truth["defect"]["removed_envelope_mm3"] = round(envelope_voxels * vv, 1)
-    truth["generation_seconds"] = round(time.perf_counter() - t_start, 2)
+    # Timing goes to the log, not into truth.json: the truth is an input and must hash the same.
+    logging.getLogger(__name__).info("phantom generated in %.1f s", time.perf_counter() - t_start)
     return Phantom(ct_vol, lab_vol, dm_vol, truth)
 
 

@@ -9,7 +9,9 @@ the DICOM and NRRD convention. NIfTI (RAS) is converted on reading.
 
 from __future__ import annotations
 
+import io
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -112,8 +114,12 @@ def save_volume(path: str | os.PathLike, volume: Volume) -> None:
         "kinds": ["domain", "domain", "domain"],
     }
     tmp = path.with_name(path.name + ".part")
+    buf = io.BytesIO()
+    nrrd.write(buf, np.ascontiguousarray(data), header, compression_level=1)
+    # pynrrd stamps the write time into the header; drop it so equal volumes give equal files.
+    raw = re.sub(rb"^# on [^\n]*\(GMT\)\.\n", b"", buf.getvalue(), count=1, flags=re.M)
     try:
-        nrrd.write(str(tmp), np.ascontiguousarray(data), header, compression_level=1)
+        tmp.write_bytes(raw)
         os.replace(tmp, path)
     finally:
         if tmp.exists():
