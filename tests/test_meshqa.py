@@ -80,3 +80,20 @@ def test_writers_are_atomic_and_binary_stl(tmp_path, monkeypatch):
         write_mesh(trimesh.creation.box(), out)
     assert out.read_bytes() == raw
     assert sorted(p.name for p in out.parent.iterdir()) == ["m.stl"]
+
+
+def test_snap_to_stl_precision_welds_float32_duplicates():
+    import trimesh
+
+    from mandible_scaffold.meshqa import snap_to_stl_precision
+
+    box = trimesh.creation.box((10, 10, 10))
+    assert snap_to_stl_precision(box) is box  # nothing to weld: unchanged
+    # split one corner into two vertices 1e-9 mm apart, joined by a sliver face
+    v = np.vstack([box.vertices, box.vertices[:1] + 1e-9])
+    f = np.vstack([box.faces, [[0, 8, 1]]])
+    mesh = trimesh.Trimesh(v, f, process=False)
+    snapped = snap_to_stl_precision(mesh)
+    assert len(snapped.vertices) == 8 and len(snapped.faces) == 12
+    assert snapped.metadata["snapped_to_float32"] == {"vertices_welded": 1, "faces_dropped": 1}
+    assert snapped.is_volume

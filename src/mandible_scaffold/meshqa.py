@@ -151,6 +151,26 @@ def _atomic_target(path: str | os.PathLike) -> tuple[Path, Path]:
     return path, Path(tmp)
 
 
+def snap_to_stl_precision(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """The mesh as a binary STL will hold it: vertices rounded to float32 and welded.
+
+    Distinct float64 vertices closer than float32 resolution become one, and a sliver face
+    whose corners then coincide is dropped. Checking this mesh (not the float64 one) means the
+    QA written next to an STL is true of the STL. Returns ``mesh`` itself when nothing changes.
+    """
+    v32 = np.asarray(mesh.vertices, dtype=np.float32)
+    uniq, inverse = np.unique(v32, axis=0, return_inverse=True)
+    if len(uniq) == len(v32):
+        return mesh
+    faces = inverse.reshape(-1)[np.asarray(mesh.faces)]
+    keep = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
+    snapped = trimesh.Trimesh(uniq.astype(np.float64), faces[keep], process=False)
+    snapped.remove_unreferenced_vertices()
+    snapped.metadata["snapped_to_float32"] = {"vertices_welded": int(len(v32) - len(uniq)),
+                                             "faces_dropped": int((~keep).sum())}
+    return snapped
+
+
 def write_mesh(mesh: trimesh.Trimesh, path: str | os.PathLike) -> None:
     """Write ``mesh`` as binary STL (millimetres, LPS), atomically."""
     path, tmp = _atomic_target(path)

@@ -79,12 +79,12 @@ def run_reconstruct(settings: SurfaceSettings, mask_path: str | Path, out_mesh: 
     """Marching cubes of the mandible mask → ``original.stl`` (LPS mm) and its QA.
 
     ``max_shells`` is 2 when a segmental defect has split the mandible into two stumps."""
-    from .meshqa import require_qa, write_json, write_mesh
+    from .meshqa import require_qa, snap_to_stl_precision, write_json, write_mesh
     from .surface import mask_to_mesh
 
     mask = load_nrrd(mask_path)
     mask = mask.with_data(mask.data > 0)
-    mesh = mask_to_mesh(mask, settings)
+    mesh = snap_to_stl_precision(mask_to_mesh(mask, settings))
     qa = require_qa(mesh, stage="reconstruct (original.stl)", max_shells=max_shells)
     qa["mask_volume_mm3"] = float(np.count_nonzero(mask.data) * mask.voxel_volume)
     qa["volume_vs_mask"] = qa["volume_mm3"] / qa["mask_volume_mm3"] - 1.0
@@ -122,11 +122,12 @@ def run_repair(defect, repair, original_path: str | Path, out_repair: str | Path
     ``plane.json`` holds the mid-sagittal plane (LPS), its asymmetry and confidence, the defect
     position (1 left, 2 right, 3 across the midline) and the method chosen.
     """
-    from .meshqa import require_qa, write_json, write_mesh
+    from .meshqa import require_qa, snap_to_stl_precision, write_json, write_mesh
     from .repair import repair_model
 
     original = _load_mesh(original_path, "repair")
     repaired, mirror, report = repair_model(original, defect, repair)
+    repaired, mirror = snap_to_stl_precision(repaired), snap_to_stl_precision(mirror)
     qa = require_qa(repaired, stage="repair (repair.stl)")
     plane = dict(report["plane"])
     plane.pop("candidates", None)
@@ -144,7 +145,7 @@ def run_prosthesis(defect, settings, repair_path: str | Path, plane_path: str | 
                    out_prosthesis: str | Path, out_qa: str | Path, ct_path: str | Path | None = None) -> None:
     """Prosthesis (paper §3.3): the repair model inside the resection border, solid, no teeth."""
     from .defect import defect_region
-    from .meshqa import write_json, write_mesh
+    from .meshqa import require_qa, snap_to_stl_precision, write_json, write_mesh
     from .prosthesis import make_prosthesis
 
     repaired = _load_mesh(repair_path, "prosthesis")
@@ -152,18 +153,22 @@ def run_prosthesis(defect, settings, repair_path: str | Path, plane_path: str | 
     region = defect_region(repaired, defect, plane)
     ct = load_nrrd(ct_path) if ct_path else None
     mesh, report = make_prosthesis(repaired, region, settings, ct=ct, plane=plane)
+    mesh = snap_to_stl_precision(mesh)
+    report.pop("qa")
+    qa = require_qa(mesh, stage="prosthesis (prosthesis.stl)", max_shells=settings.max_shells)
     write_mesh(mesh, out_prosthesis)
-    write_json({**report.pop("qa"), "report": report}, out_qa)
+    write_json({**qa, "report": report}, out_qa)
 
 
 def run_scaffold(settings, prosthesis_path: str | Path, out_negative: str | Path, out_scaffold: str | Path,
                  out_qa: str | Path) -> None:
     """Scaffold (paper §4.1): prosthesis − Cartesian lattice negative → ``scaffold.stl``."""
     from .lattice import make_scaffold
-    from .meshqa import mesh_qa, require_qa, write_json, write_mesh
+    from .meshqa import mesh_qa, require_qa, snap_to_stl_precision, write_json, write_mesh
 
     prosthesis = _load_mesh(prosthesis_path, "scaffold")
     scaffold, negative, report = make_scaffold(prosthesis, settings)
+    scaffold, negative = snap_to_stl_precision(scaffold), snap_to_stl_precision(negative)
     qa = require_qa(scaffold, stage="scaffold (scaffold.stl)")
     write_mesh(negative, out_negative)
     write_mesh(scaffold, out_scaffold)
