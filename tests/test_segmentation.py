@@ -223,21 +223,60 @@ def _condyle_recall(ph, m):
     return float(hit[head].mean()), float(hit[top].mean())
 
 
-@pytest.mark.parametrize("grid", ["fine", "coarse"])
+@pytest.mark.parametrize("grid", ["full", "fine", "coarse"])
 def test_phantom_condyles_stay_with_the_mandible(grid):
-    # The phantom's joint space is 0.3 mm at the roof of the glenoid fossa: the threshold fuses
-    # condyle and skull, and without the joint-space valley the cut fell at the condylar neck
-    # (seen recall 0 of the heads and of z > 30 mm on both grids).
-    if grid == "fine":
+    # The phantom's joint space is 1.0 mm at the roof of the glenoid fossa (1.6 mm at the sides):
+    # partial volume at 1 mm slices still bridges condyle and fossa in the threshold. Without the
+    # joint-space valley the cut fell at the condylar neck (seen recall 0 of the heads with a
+    # 0.3 mm gap); with valleys looked for only in the raw bone window, the axial hole filling
+    # closed the gap ring around the head (below hu_min) and fused it again (seen head recall 0
+    # on the full and fine grids, 0.58 coarse, with the 1.0 mm gap).
+    if grid == "full":  # the sample cases' grid: 512 x 512 x 124, 0.4 mm pixels
+        ph = _phantom()
+    elif grid == "fine":
         ph = _phantom(shape=(256, 256, 124), pixel_spacing_mm=0.8, slice_spacing_mm=1.0)
     else:
         ph = _phantom(shape=(160, 160, 70), pixel_spacing_mm=1.25, slice_spacing_mm=1.6, seed=3)
     mask, rep = isolate_mandible(ph.ct, SegmentationSettings())
     lab, m = ph.labels.data, mask.data
     head, top = _condyle_recall(ph, m)
-    assert head >= 0.8                           # seen 0.926 (fine), 0.874 (coarse)
-    # z > 30 mm is the top 3 mm of the heads; at 1.6 mm slices the apex voxel layer shows no
-    # valley and stays with the skull (seen 0.870 fine, 0.667 coarse)
-    assert top >= (0.8 if grid == "fine" else 0.6)
+    assert head >= 0.8                           # seen 0.998 (full), 0.980 (fine), 0.919 (coarse)
+    # z > 30 mm is the top 3 mm of the heads; at 1.6 mm slices the apex voxel layer is partly
+    # lost to the skull (seen 1.0 full, 0.964 fine, 0.807 coarse)
+    assert top >= (0.8 if grid != "coarse" else 0.6)
     assert not np.isin(lab[m], [3, 5, 6]).any()  # no maxilla, skull or spine
     assert rep["joint_space"]["voxels"] > 0
+
+
+@pytest.mark.parametrize("grid", ["full", "coarse"])
+def test_phantom_midline_defect_keeps_both_halves(grid):
+    # A 40 mm defect across the symphysis (the sample case phantom_midline) leaves two mirror-image
+    # halves, body + ramus each: neither is an arch by itself (seen "no mandible-like bone
+    # component found" on both grids before the mirror-pair search). Both are the mandible.
+    from scipy import ndimage as ndi
+    from mandible_scaffold.config import PhantomDefect
+
+    defect = PhantomDefect(side="midline", length_mm=40)
+    if grid == "full":  # config/cases/phantom_midline.yaml: default grid, seed 2
+        ph = _phantom(seed=2, defect=defect)
+    else:
+        ph = _phantom(shape=(160, 160, 70), pixel_spacing_mm=1.25, slice_spacing_mm=1.6, seed=3, defect=defect)
+    mask, rep = isolate_mandible(ph.ct, SegmentationSettings())
+    lab, m = ph.labels.data, mask.data
+    truth = np.isin(lab, [1, 2]) & ~ph.defect_mask.data
+    dice, upper = _truth_counts(lab, m, truth)
+    assert dice >= (0.9 if grid == "full" else 0.85)   # seen 0.966 (full), 0.936 (coarse)
+    assert upper < 0.01                                 # seen 0
+    assert not np.isin(lab[m], [3, 5, 6]).any()         # no maxilla, skull or spine
+    assert rep["mirror_halves"] and rep["pieces"] == 2
+    assert rep["chosen"]["grown_back"]["arch"]["ok"]
+    pieces, n = ndi.label(m, np.ones((3, 3, 3)))
+    assert n == 2
+    # one half on each side, each holding most of its side's mandible (condyle included)
+    for side in (1, -1):
+        half = (lab == 1) & ~ph.defect_mask.data
+        xyz = ph.labels.index_to_world(np.argwhere(half).astype(float))
+        on = np.argwhere(half)[xyz[:, 0] * side > 0]
+        assert m[tuple(on.T)].mean() >= 0.9             # seen >= 0.95
+    head, _ = _condyle_recall(ph, m)
+    assert head >= 0.8

@@ -39,9 +39,16 @@ Method (:func:`isolate_mandible`), chosen to work on CTs it was not tuned to:
    narrowest (the joint space). The regions of small components (loose teeth, coronoid tips)
    then join, smallest first, the region they share most faces with; regions below
    ``SEPARATION_MERGE_FRACTION`` of the mandible whose largest contact is the mandible join it.
+   **Defect across the symphysis**: the mandible is two halves (body + ramus each, an L seen
+   from above), neither an arch. When no single component passes at an erosion, pairs of
+   components are tried (:func:`_pair_search`): each on its own side of the mid-sagittal plane,
+   mirror images of each other across it, together of mandible-like extents and volume, an arch
+   open posteriorly with a gap at the front (:func:`_pair_arch`), below and in front of the
+   largest other bone (skull with spine); rami are judged on the grown-back pair. Both are kept.
 7. **Segmental defect**: another separate piece of at least ``MANDIBLE_FRAGMENT_MIN_MM3`` whose
    mirror image across the mid-sagittal plane lies on the kept mandible (a ramus stump, or the
-   other half) is mandible too.
+   other half) and which reaches the lower half of the mandible's height
+   (``MANDIBLE_FRAGMENT_LOW_FRACTION``: crowns and maxilla do not) is mandible too.
 8. **Occlusal split**: crowns in occlusion touch or overlap, and a molar contact can be wider
    than the tooth's neck, so neither the erosion nor contact areas separate the arches. The
    occlusal plane is found from the enamel (``TEETH_ENAMEL_MIN_HU``, and fillings): lower crowns'
@@ -56,15 +63,16 @@ Method (:func:`isolate_mandible`), chosen to work on CTs it was not tuned to:
    cavities it encloses are filled, and its largest piece (and that of each accepted defect
    piece) is kept.
 
-Joint spaces thinner than the voxels (the phantom's 0.3 mm condyle-to-fossa gap; real joint
-spaces at thick slices) fuse the condyle to the skull in the threshold. Before step 5 the thin
-low-HU layers between bright cortex that open onto soft tissue (:func:`_joint_space`) are cut out
-of the bone, so the erosion and both watersheds see the joint; the full-resolution watershed
-also raises dark voxels (``JOINT_HU_WEIGHT_MM``) so fronts meet on the partial-volume bridges at
-the rim of the fossa. Cut voxels touching only the mandible are given back to it at the end.
-Known limitation: where no valley is visible at all (the apex of the condyle at 1.6 mm slices,
-and on 0.4 mm pixels with 1 mm slices, where the sheet is found only in patches) the top voxel
-layer, or the whole head, still goes to the skull.
+Joint spaces about as thin as the voxels (the phantom's 1.0 mm condyle-to-fossa gap at 1 mm
+slices; real joint spaces at thick slices) fuse the condyle to the skull in the threshold, and
+the axial hole filling of step 3 closes the ring of the gap around the head where it is below
+``hu_min``. Before step 5 the thin low-HU layers between bright cortex that open onto soft
+tissue (:func:`_joint_space`, looked for in the filled bone, so the filled gap is found too)
+are cut out of the bone, so the erosion and both watersheds see the joint; the
+full-resolution watershed also raises dark voxels (``JOINT_HU_WEIGHT_MM``) so fronts meet on the
+partial-volume bridges at the rim of the fossa. Cut voxels touching only the mandible are given
+back to it at the end. Known limitation: where no valley is visible at all (the apex of the
+condyle at 1.6 mm slices) the top voxel layer still goes to the skull.
 
 All anatomical criteria are in the patient frame (LPS: x to the patient's left, y posterior,
 z superior), whatever the voxel axes, spacing or direction cosines of the scan.
@@ -200,23 +208,43 @@ def _remove_streaks(bone: np.ndarray, metal: np.ndarray, spacing: np.ndarray) ->
     return info
 
 
+def _ball(radius_mm: float, spacing: np.ndarray) -> np.ndarray:
+    """Structuring element: the voxel offsets within ``radius_mm`` (anisotropic spacing)."""
+    r = np.floor(radius_mm / np.asarray(spacing, float) + 1e-9).astype(int)
+    g = np.mgrid[tuple(slice(-k, k + 1) for k in r)]
+    return np.sqrt(sum((gi * sp) ** 2 for gi, sp in zip(g, spacing))) <= radius_mm + 1e-9
+
+
 def _fill_small_holes_2d(mask: np.ndarray, axis: int, max_pixels: int) -> np.ndarray:
-    """Fill enclosed in-plane holes up to ``max_pixels`` in every slice along ``axis``."""
-    out = mask.copy()
-    for k in range(mask.shape[axis]):
-        idx = [slice(None)] * 3
-        idx[axis] = k
-        sl = mask[tuple(idx)]
-        if not sl.any():
+    """Fill enclosed in-plane holes up to ``max_pixels`` in every slice along ``axis``.
+
+    One labelling of the background with in-plane (4-) connectivity gives every slice's
+    background components at once; a hole is a component not touching the slice's border
+    (what ``binary_fill_holes`` fills, slice by slice).
+    """
+    st = np.zeros((3, 3, 3), bool)
+    st[1, 1, 1] = True
+    for a in range(3):
+        if a != axis:
+            idx = [1, 1, 1]
+            for o in (0, 2):
+                idx[a] = o
+                st[tuple(idx)] = True
+            idx[a] = 1
+    lab, n = ndi.label(~mask, st)
+    if n == 0:
+        return mask.copy()
+    sizes = np.bincount(lab.ravel(), minlength=n + 1)
+    small = sizes <= max_pixels
+    small[0] = False
+    for a in range(3):
+        if a == axis:
             continue
-        holes = ndi.binary_fill_holes(sl) & ~sl
-        if not holes.any():
-            continue
-        hl, _ = ndi.label(holes)
-        small = np.bincount(hl.ravel()) <= max_pixels
-        small[0] = False
-        out[tuple(idx)] = sl | small[hl]
-    return out
+        for end in (0, -1):
+            idx = [slice(None)] * 3
+            idx[a] = end
+            small[np.unique(lab[tuple(idx)])] = False
+    return mask | small[lab]
 
 
 def _remove_islands(mask: np.ndarray, min_voxels: int) -> tuple[np.ndarray, int]:
@@ -234,7 +262,7 @@ def _joint_space(data: np.ndarray, raw: np.ndarray, bone: np.ndarray, hu_max: fl
     """Joint spaces thinner than the voxels: thin low-HU layers between bright cortex, open to soft tissue.
 
     Where two bones meet across a gap thinner than a voxel (the temporomandibular joint space at
-    the roof of the glenoid fossa, 1.5-3 mm in life and 0.3 mm in the phantom; crowns in
+    the roof of the glenoid fossa, 1.5-3 mm in life and 1.0 mm in the phantom; crowns in
     occlusion) partial volume puts the gap voxels in the bone window, and the threshold fuses the
     bones. The gap still shows as an intensity valley: along some axis, a run of voxels (one or
     two, or up to ``JOINT_VALLEY_MAX_MM`` on fine grids) darker by at least
@@ -242,9 +270,11 @@ def _joint_space(data: np.ndarray, raw: np.ndarray, bone: np.ndarray, hu_max: fl
     of the bone's HU). Cancellous bone inside a thin cortical plate looks the same on one line;
     it is told apart by where the layer leads: a joint space continues the soft tissue of the
     joint where the gap widens (the valley voxels, 18-connected, reach a voxel next to
-    non-bone), the marrow of a plate is enclosed by its cortex. ``raw`` is the bone window
-    (valleys are only looked for there), ``bone`` the mask with the cancellous holes filled
-    (its complement is the soft tissue).
+    non-bone), the marrow of a plate is enclosed by its cortex. ``raw`` is the bone window (its
+    cortex percentile is the reference), ``bone`` the mask with the cancellous holes filled (its
+    complement is the soft tissue). Valleys are looked for in ``bone``: the axial hole filling
+    also fills the ring of a joint space around the condyle where the gap is darker than
+    ``hu_min`` (seen on 1 mm slices: the filled ring fused the head to the fossa).
     """
     info = {"voxels": 0}
     if min(data.shape) < 4 or not raw.any():
@@ -274,7 +304,7 @@ def _joint_space(data: np.ndarray, raw: np.ndarray, bone: np.ndarray, hu_max: fl
             del side, hit
     del run
     del d
-    val &= raw
+    val &= bone
     if not val.any():
         return val, info
     touch = val & ndi.binary_dilation(~bone, _CONN6)
@@ -337,6 +367,55 @@ def _features(points_mm: np.ndarray, r: float, volume_mm3: float, frame=None) ->
     }
 
 
+def _pair_arch(q_a: np.ndarray, q_b: np.ndarray, width: float) -> dict:
+    """Arch test for two separate halves (a defect across the symphysis), in the mid-sagittal frame.
+
+    ``q_a``, ``q_b``: points of the two components in frame coordinates (x left, y posterior,
+    z superior; the plane at x = 0). Each half must lie on its own side of the plane (at most
+    ``MANDIBLE_PAIR_MAX_CROSS_FRACTION`` of it across), reach the front of the pair (the body
+    runs forward to the resection) and converge toward the midline anteriorly; behind, the union
+    must have nothing on the midline and a side on each side (the rami).
+    """
+    q = np.concatenate([q_a, q_b])
+    x, y = q[:, 0], q[:, 1]
+    lo_y = float(y.min())
+    d = max(float(y.max()) - lo_y, 1e-6)
+    front, back = y <= lo_y + 0.2 * d, y >= lo_y + 0.6 * d
+    half = 0.15 * width
+    out = {"front_midline": round(float(np.mean(np.abs(x[front]) < half)) if front.any() else 0.0, 3),
+           "back_midline": round(float(np.mean(np.abs(x[back]) < half)) if back.any() else 1.0, 3),
+           "back_left": round(float(np.mean(x[back] > 0.25 * width)) if back.any() else 0.0, 3),
+           "back_right": round(float(np.mean(x[back] < -0.25 * width)) if back.any() else 0.0, 3),
+           "halves": []}
+    ok = out["back_midline"] <= 0.05 and min(out["back_left"], out["back_right"]) >= 0.15
+    sides = []
+    for qh in (q_a, q_b):
+        side = 1.0 if np.median(qh[:, 0]) > 0 else -1.0
+        sides.append(side)
+        cross = float(np.mean(qh[:, 0] * side < 0))
+        yh = qh[:, 1]
+        reach = (float(yh.min()) - lo_y) / d
+        dh = max(float(yh.max() - yh.min()), 1e-6)
+        ax_ = np.abs(qh[:, 0])
+        f_h, b_h = yh <= yh.min() + 0.3 * dh, yh >= yh.max() - 0.3 * dh
+        conv = float(np.median(ax_[b_h]) - np.median(ax_[f_h])) if f_h.any() and b_h.any() else 0.0
+        out["halves"].append({"side": "left" if side > 0 else "right", "across_midline": round(cross, 3),
+                              "front_reach": round(reach, 3), "converges_mm": round(conv, 1)})
+        ok &= cross <= tol.MANDIBLE_PAIR_MAX_CROSS_FRACTION and reach <= 0.25 and conv > 0.0
+    ok &= sides[0] != sides[1]
+    out["ok"] = bool(ok)
+    return out
+
+
+def _pair_reasons(f: dict, arch: dict, check_rise: bool = True) -> list[str]:
+    """Why a pair of halves is not a mandible split at the symphysis (empty list: it is)."""
+    g = dict(f, u_shape=True)
+    out = _mandible_reasons(g, False, check_rise)
+    if not arch["ok"]:
+        out.append("not two mirror halves of an arch open posteriorly and at the front")
+    return out
+
+
 def _mandible_reasons(f: dict, seeded: bool, check_rise: bool = True) -> list[str]:
     """Why a component is *not* mandible-like (empty list: it is). ``check_rise``: also ask for
     rami (judged on the grown-back component: thin rami vanish under the erosion)."""
@@ -355,6 +434,73 @@ def _mandible_reasons(f: dict, seeded: bool, check_rise: bool = True) -> list[st
     if check_rise and not seeded and f["ramus_rise_mm"] < tol.MANDIBLE_RAMUS_RISE_MM:
         out.append(f"back of the arch rises {f['ramus_rise_mm']:g} mm above its front, less than "
                    f"{tol.MANDIBLE_RAMUS_RISE_MM:g} mm (no rami)")
+    return out
+
+
+def _pair_search(cands: list[dict], cand_pts: dict, lab: np.ndarray, sizes: np.ndarray, objs: list,
+                 r: float, frame, vv_c: float, orig_volume, world) -> list[dict]:
+    """Pairs of eroded components that may be the two halves of a mandible divided at the symphysis.
+
+    ``world`` maps indices of ``lab`` to LPS mm. A half lies on one side of the mid-sagittal
+    plane (at most ``MANDIBLE_PAIR_MAX_CROSS_FRACTION`` of it across); the two are mirror images of each other
+    (at least ``MANDIBLE_FRAGMENT_MIRROR_FRACTION`` of each, mirrored, within
+    ``MANDIBLE_FRAGMENT_MIRROR_MM`` of the other); together they have the extents and volume of
+    a mandible and form an arch open posteriorly and at the front (:func:`_pair_arch`), and lie
+    below and in front of the largest other bone (the skull, with the spine) when there is one
+    larger than the pair. Returned lowest first, with ``reasons_not_mandible`` (rami are judged
+    after growing back).
+    """
+    from scipy.spatial import cKDTree
+
+    origin, R = frame
+    halves = []
+    for c in cands:
+        q = (cand_pts[c["label"]] - origin) @ R.T
+        side = 1.0 if np.median(q[:, 0]) > 0 else -1.0
+        if np.mean(q[:, 0] * side < 0) <= tol.MANDIBLE_PAIR_MAX_CROSS_FRACTION:
+            halves.append((c["label"], side, q))
+    out = []
+    tol_mm = tol.MANDIBLE_FRAGMENT_MIRROR_MM
+    flip = np.array([-1.0, 1.0, 1.0])
+    for i, (la, sa, qa) in enumerate(halves):
+        for lb, sb, qb in halves[i + 1:]:
+            if sa == sb:
+                continue
+            fr = []
+            for q1, q2 in ((qa, qb), (qb, qa)):
+                dd, _ = cKDTree(q2).query(q1 * flip, distance_upper_bound=tol_mm)
+                fr.append(float(np.mean(dd <= tol_mm)))
+            if min(fr) < tol.MANDIBLE_FRAGMENT_MIRROR_FRACTION:
+                continue
+            pts = np.concatenate([cand_pts[la], cand_pts[lb]])
+            feat = _features(pts, r, (sizes[la] + sizes[lb]) * vv_c, frame)
+            arch = _pair_arch(qa, qb, feat["width_mm"])
+            reasons = _pair_reasons(feat, arch, check_rise=False)
+            if not [x for x in reasons if not x.startswith("volume ")]:
+                sl = tuple(slice(min(p.start, q.start), max(p.stop, q.stop))
+                           for p, q in zip(objs[la - 1], objs[lb - 1]))
+                both = np.zeros(lab.shape, bool)
+                both[sl] = (lab[sl] == la) | (lab[sl] == lb)
+                feat["volume_mm3"] = round(orig_volume(both, sl, r), 0)
+                del both
+                reasons = _pair_reasons(feat, arch, check_rise=False)
+            # below and in front of the skull (the largest other bone, when larger than the pair)
+            others = [l for l in np.argsort(sizes)[::-1][:3] if l not in (0, la, lb)]
+            if others and sizes[others[0]] > sizes[la] + sizes[lb]:
+                lo_ = others[0]
+                sl = objs[lo_ - 1]
+                idx = np.argwhere(lab[sl] == lo_)
+                idx = idx[::max(1, len(idx) // 40000)] + np.array([a.start for a in sl])
+                qo = (world(idx) - origin) @ R.T
+                cz, cy = float(qo[:, 2].mean()), float(qo[:, 1].mean())
+                pz, py = feat["centroid_mm"][2], feat["centroid_mm"][1]
+                if not (pz < cz and py < cy):
+                    reasons.append(f"not below and in front of the largest other bone (centroid z {pz:g} "
+                                   f"vs {cz:.1f}, y {py:g} vs {cy:.1f} mm)")
+            feat.update(label=int(la), other_half=int(lb), mirror_fraction=[round(v, 3) for v in fr],
+                        arch=arch, reasons_not_mandible=reasons, _ids=(int(la), int(lb)))
+            out.append(feat)
+    out.sort(key=lambda f: f["centroid_mm"][2])
     return out
 
 
@@ -807,6 +953,7 @@ def isolate_mandible(hu: Volume, settings: SegmentationSettings | None = None) -
         else:
             cand_ids = [int(l) for l in order[:12] if sizes[l] * vv_c >= 0.02 * tol.MANDIBLE_VOLUME_MM3[0]]
         cands = []
+        cand_pts = {}
         for l in cand_ids:
             sl = objs[l - 1]
             comp = lab[sl] == l
@@ -827,6 +974,7 @@ def isolate_mandible(hu: Volume, settings: SegmentationSettings | None = None) -
             feat["label"] = int(l)
             feat["reasons_not_mandible"] = reasons
             cands.append(feat)
+            cand_pts[int(l)] = pts
         n_big = int(np.count_nonzero(sizes * vv_c >= tol.SEPARATION_MARKER_MIN_MM3))
         entry = {"erosion_mm": float(r), "components": int(n), "components_over_marker_size": n_big,
                  "largest": [{k: v for k, v in c.items() if k != "u_metrics"} for c in cands[:4]]}
@@ -849,7 +997,49 @@ def isolate_mandible(hu: Volume, settings: SegmentationSettings | None = None) -
                 chosen, grown = c, (labels, n_markers, into)
                 break
             del labels
+        if chosen is None and frame is not None and seed_c is None:
+            # A defect across the symphysis: two mirror-image halves, neither an arch by itself.
+            pair = _pair_search(cands, cand_pts, lab, sizes, objs, float(r), frame, vv_c, orig_volume, world)
+            entry["pairs"] = [{k: v for k, v in p_.items() if k not in ("u_metrics", "_ids")} for p_ in pair[:3]]
+            for p_ in pair[:2]:
+                if p_["reasons_not_mandible"]:
+                    continue
+                a, b = p_["_ids"]
+                lab2 = np.where(lab == b, a, lab)
+                sizes2 = sizes.copy()
+                sizes2[a] += sizes2[b]
+                sizes2[b] = 0
+                labels, n_markers, into = grow(lab2, a, sizes2)
+                del lab2
+                region = labels == a
+                q = (world(np.argwhere(region)) - frame[0]) @ frame[1].T
+                # the grown-back halves: the connected pieces of the region holding each marker
+                pieces, _ = ndi.label(region, _CONN26)
+                pb = np.unique(pieces[lab == b])
+                in_b = np.isin(pieces, pb[pb > 0])[region]
+                in_a = np.isin(pieces, np.unique(pieces[lab == a]))[region] & ~in_b
+                gfeat = _features(q @ frame[1] + frame[0], 0.0, np.count_nonzero(region) * vv_c, frame)
+                garch = _pair_arch(q[in_a], q[in_b], gfeat["width_mm"]) if in_a.any() and in_b.any() \
+                    else {"ok": False}
+                why = _pair_reasons(gfeat, garch)
+                p_["grown_back"] = {k: gfeat[k] for k in ("width_mm", "depth_mm", "height_mm", "volume_mm3",
+                                                         "ramus_rise_mm")}
+                p_["grown_back"]["arch"] = garch
+                p_["reasons_not_mandible"] = [f"grown back: {w}" for w in why]
+                if not why:
+                    labels[region & np.isin(pieces, pb[pb > 0])] = b
+                    p_["label"] = int(a)
+                    p_["other_half"] = int(b)
+                    chosen, grown = p_, (labels, n_markers, into)
+                    break
+                del labels
+            entry["pairs"] = [{k: v for k, v in p_.items() if k not in ("u_metrics", "_ids")} for p_ in pair[:3]]
         entry["largest"] = [{k: v for k, v in c.items() if k != "u_metrics"} for c in cands[:4]]
+        if chosen is not None and "other_half" in chosen:
+            chosen["why"] = ("the two halves of a mandible divided at the symphysis: separate mirror images "
+                             "across the mid-sagittal plane, together of mandible-like extents and volume, "
+                             "an arch open posteriorly and at the front, rami rising behind once grown back")
+            break
         if chosen is not None:
             chosen["why"] = ("component holding segmentation.seed_mm, small enough to be separate"
                              if seed_c is not None else
@@ -883,10 +1073,16 @@ def isolate_mandible(hu: Volume, settings: SegmentationSettings | None = None) -
 
     # A segmental defect splits the mandible: the other piece (a ramus stump, or the other half)
     # is the mirror image of part of the kept mandible across the mid-sagittal plane.
-    keep_ids = [target]
+    keep_ids = [target] + ([chosen["other_half"]] if "other_half" in chosen else [])
+    report["mirror_halves"] = len(keep_ids) == 2
     report["other_fragments"] = []
     if frame is not None and seed_c is None:
-        tgt = labels == target
+        tgt = np.isin(labels, keep_ids)
+        # Height of the kept mandible in the head frame: a piece of it (a ramus stump, part of
+        # the body) reaches the lower half of that height; upper crowns and maxilla do not.
+        zq = (world(np.argwhere(tgt)) - frame[0]) @ frame[1][2]
+        z_low = float(zq.min() + tol.MANDIBLE_FRAGMENT_LOW_FRACTION * (zq.max() - zq.min()))
+        del zq
         # Distance to the kept mandible, in its box grown by the mirror tolerance.
         pad = [int(np.ceil(tol.MANDIBLE_FRAGMENT_MIRROR_MM / sp)) + 1 for sp in sp_c]
         tbox = tuple(slice(max(b.start - p, 0), min(b.stop + p, nn))
@@ -898,7 +1094,7 @@ def isolate_mandible(hu: Volume, settings: SegmentationSettings | None = None) -
         p0 = frame[0]
         inv = np.linalg.inv(c_affine)
         for l in np.flatnonzero(rs * vv_c >= tol.MANDIBLE_FRAGMENT_MIN_MM3):
-            if l in (0, target) or rs[l] > rs[target]:
+            if l == 0 or l in keep_ids or rs[l] > rs[target]:
                 continue
             pts = world(np.argwhere(labels == l))
             refl = pts - 2.0 * ((pts - p0) @ n_vec)[:, None] * n_vec
@@ -908,9 +1104,11 @@ def isolate_mandible(hu: Volume, settings: SegmentationSettings | None = None) -
             near[inside] = d_tgt[tuple(ijk[inside].T)] <= tol.MANDIBLE_FRAGMENT_MIRROR_MM
             side = float(np.mean((pts - p0) @ n_vec))
             frac = float(near.mean())
+            z_min = float(((pts - p0) @ frame[1][2]).min())
             info = {"label": int(l), "volume_mm3": round(float(rs[l] * vv_c), 0),
-                    "mirror_fraction": round(frac, 3), "mean_lateral_mm": round(side, 1)}
-            if frac >= tol.MANDIBLE_FRAGMENT_MIRROR_FRACTION and abs(side) > 15.0:
+                    "mirror_fraction": round(frac, 3), "mean_lateral_mm": round(side, 1),
+                    "lowest_mm": round(z_min, 1), "must_reach_mm": round(z_low, 1)}
+            if frac >= tol.MANDIBLE_FRAGMENT_MIRROR_FRACTION and abs(side) > 15.0 and z_min <= z_low:
                 info["kept"] = True
                 keep_ids.append(int(l))
                 report["other_fragments"].append(info)
@@ -944,8 +1142,10 @@ def isolate_mandible(hu: Volume, settings: SegmentationSettings | None = None) -
         cut = zone & (np.abs(zq) <= 0.5 * occ["layer_mm"])
         # In the dental zone the crowns belong to the jaw on their side of the occlusal plane.
         above = zone & (zq > 0)
-        core[above & (core == target)] = 0
-        core[zone & (zq <= 0) & (core > 0)] = target
+        kept_core = np.isin(core, keep_ids)
+        core[above & kept_core] = 0
+        core[zone & (zq <= 0) & (core > 0) & ~kept_core] = target
+        del kept_core
         core[cut] = 0
         Bf &= ~cut
         report["occlusal_plane"]["cut_voxels"] = int(np.count_nonzero(cut))
@@ -966,7 +1166,7 @@ def isolate_mandible(hu: Volume, settings: SegmentationSettings | None = None) -
     if cut is not None:
         # Give the cut layer back to the mandible where it touches the lower side.
         below = cut & (occ["height"] <= 0)
-        grown = ndi.binary_dilation(lab_f == target, _CONN6) & below
+        grown = ndi.binary_dilation(np.isin(lab_f, keep_ids), _CONN6) & below
         lab_f[grown] = target
     mand_lab = np.zeros(B.shape, np.int32)
     mand_lab[fine] = np.where(np.isin(lab_f, keep_ids), lab_f, 0)
@@ -1008,8 +1208,11 @@ def isolate_mandible(hu: Volume, settings: SegmentationSettings | None = None) -
         mb = ndi.find_objects(mand.astype(np.uint8))[0]
         mb = tuple(slice(max(b.start - p, 0), min(b.stop + p, nn)) for b, p, nn in zip(mb, pad, mand.shape))
         sub = np.pad(mand[mb], [(p, p) for p in pad])
-        dil = ndi.distance_transform_edt(~sub, sampling=spacing) <= rc
-        clo = ndi.distance_transform_edt(dil, sampling=spacing) > rc
+        # Dilation and erosion by the ball of radius rc in mm (the same sets as thresholding
+        # the Euclidean distance maps, several times faster on fine grids).
+        ball = _ball(rc, spacing)
+        dil = ndi.binary_dilation(sub, ball)
+        clo = ndi.binary_erosion(dil, ball, border_value=1)
         del dil
         clo = clo[tuple(slice(p, -p) for p in pad)]
         before = int(np.count_nonzero(mand[mb]))
@@ -1029,13 +1232,15 @@ def isolate_mandible(hu: Volume, settings: SegmentationSettings | None = None) -
                          f"check the HU window and segmentation.seed_mm")
     sizes = np.bincount(lab.ravel())
     sizes[0] = 0
-    # Keep the largest piece of the mandible and of each accepted other fragment.
-    keep = {int(sizes.argmax())}
-    for l in keep_ids[1:]:
+    # Keep the largest piece of the mandible (of each half) and of each accepted other fragment.
+    keep = set()
+    for l in keep_ids:
         pieces = np.bincount(lab[mand_lab == l], minlength=sizes.size)
         pieces[0] = 0
         if pieces.any():
             keep.add(int(pieces.argmax()))
+    if not keep:
+        keep = {int(sizes.argmax())}
     kept = np.zeros(sizes.size, bool)
     kept[list(keep)] = True
     report["pieces"] = len(keep)

@@ -200,3 +200,12 @@ JOINT_CORTEX_PERCENTILE = 90.0
 #: Weight (mm of distance per unit of relative darkness, 1 - HU / cortical HU) of the HU term in
 #: the landscape of the full-resolution watershed: dark bridges between bones become ridges.
 JOINT_HU_WEIGHT_MM = 2.0
+#: A defect across the symphysis leaves two halves of the mandible: two separate components that
+#: are mirror images of each other across the mid-sagittal plane (at least
+#: ``MANDIBLE_FRAGMENT_MIRROR_FRACTION`` of each within ``MANDIBLE_FRAGMENT_MIRROR_MM`` of the
+#: other mirrored), each with at most this fraction of it across the plane.
+MANDIBLE_PAIR_MAX_CROSS_FRACTION = 0.05
+#: ... and a separate piece kept as mandible (a ramus stump, part of the body) reaches the lower
+#: part of the kept mandible: its lowest point at most this fraction of the mandible's height
+#: above the mandible's lowest point (upper crowns and maxilla lie above the alveolar crest).
+MANDIBLE_FRAGMENT_LOW_FRACTION = 0.5
