@@ -26,10 +26,7 @@ REPRO_CASE = "phantom_left"
 
 #: Sample cases known not to run through yet, with why (strict: an unexpected pass fails, so the
 #: marker goes when the case is fixed and its expected file made with the update command).
-KNOWN_BROKEN = {
-    "phantom_midline": "segmentation finds no mandible-like component for the midline defect (two "
-                       "stumps) at full size and on the CI grid alike; no expected file yet",
-}
+KNOWN_BROKEN: dict[str, str] = {}
 
 
 def sample_cases():

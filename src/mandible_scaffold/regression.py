@@ -187,10 +187,10 @@ def key_figures(case_dir: str | Path) -> dict[str, object]:
         out[f"volume_mm3.{name}"] = m["volumes_mm3"].get(name)
     for name, entry in m["porosity"].items():
         if name == "accuracy":
-            for k, v in entry.items():
-                out[f"porosity.accuracy.{k}"] = v["value"]
-        else:
-            out[f"porosity.{name}"] = entry["value"]
+            for k, v in (entry or {}).items():
+                out[f"porosity.accuracy.{k}"] = None if v is None else v["value"]
+        else:  # physical is null without weighed prints
+            out[f"porosity.{name}"] = None if entry is None else entry["value"]
     rep = m.get("repair") or {}
     out["repair.position"] = rep.get("position")
     out["repair.side"] = rep.get("side")
