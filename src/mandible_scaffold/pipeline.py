@@ -172,7 +172,7 @@ def run_scaffold(settings, prosthesis_path: str | Path, out_negative: str | Path
     qa = require_qa(scaffold, stage="scaffold (scaffold.stl)")
     write_mesh(negative, out_negative)
     write_mesh(scaffold, out_scaffold)
-    write_json({"scaffold": qa, "negative": mesh_qa(negative), "report": report}, out_qa)
+    write_json({**qa, "negative": mesh_qa(negative), "report": report}, out_qa)
 
 
 def run_export(case_id: str, scaffold_path: str | Path, prosthesis_path: str | Path, out_dir: str | Path,
@@ -196,8 +196,8 @@ def run_metrics(case_id: str, lattice, fabrication, paths: dict, out_metrics: st
     prosthesis_qa, scaffold_qa = read("prosthesis_qa"), read("scaffold_qa")
     metrics = {"case": case_id, "frame": "LPS", "units": {"length": "mm", "volume": "mm^3", "porosity": "fraction"}}
     metrics.update(scaffold_metrics(lattice, fabrication, prosthesis_qa["volume_mm3"],
-                                    scaffold_qa["scaffold"]["volume_mm3"], scaffold_qa.get("report")))
-    volumes = {"prosthesis": prosthesis_qa["volume_mm3"], "scaffold": scaffold_qa["scaffold"]["volume_mm3"]}
+                                    scaffold_qa["volume_mm3"], scaffold_qa.get("report")))
+    volumes = {"prosthesis": prosthesis_qa["volume_mm3"], "scaffold": scaffold_qa["volume_mm3"]}
     for name in ("original", "repair"):
         qa = read(f"{name}_qa")
         if qa is not None:

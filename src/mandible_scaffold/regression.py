@@ -218,8 +218,6 @@ def key_figures(case_dir: str | Path) -> dict[str, object]:
     out["printability.printable"] = m["printability"]["printable"]
     for stage in ("original", "repair", "prosthesis", "scaffold"):
         qa = _read(case_dir, f"{stage}.qa.json")
-        if stage == "scaffold":
-            qa = qa["scaffold"]
         out[f"qa.{stage}.watertight"] = qa["watertight"]
         out[f"qa.{stage}.manifold3d_status"] = qa["manifold3d_status"]
         out[f"qa.{stage}.shells"] = qa["shells"]
