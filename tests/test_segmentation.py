@@ -119,7 +119,7 @@ def test_cthead_mandible_alone(cthead_array):
 
 @pytest.fixture(scope="module")
 def phantom_isolation():
-    phantom = pytest.importorskip("mandible_scaffold.phantom")
+    from mandible_scaffold import phantom
     from mandible_scaffold.config import PhantomSettings
 
     ph = phantom.make_phantom(PhantomSettings(shape=(256, 256, 124), pixel_spacing_mm=0.8,
@@ -156,7 +156,7 @@ def test_phantom_isolation_leaves_upper_teeth(phantom_isolation):
 
 
 def _phantom(**kw):
-    phantom = pytest.importorskip("mandible_scaffold.phantom")
+    from mandible_scaffold import phantom
     from mandible_scaffold.config import PhantomSettings
 
     return phantom.make_phantom(PhantomSettings(**kw))
@@ -213,7 +213,7 @@ def test_phantom_segmental_defect_keeps_both_pieces():
 def _condyle_recall(ph, m):
     """Recall of the phantom's condyle heads: mandible voxels above the condyle centre behind
     the sigmoid notch (y > 18 mm, the notch floor), and of the mandible above z = 30 mm."""
-    phantom = pytest.importorskip("mandible_scaffold.phantom")
+    from mandible_scaffold import phantom
     lab = ph.labels.data
     ijk = np.argwhere(lab == phantom.MANDIBLE)
     xyz = ph.labels.index_to_world(ijk.astype(float))
