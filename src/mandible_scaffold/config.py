@@ -539,12 +539,20 @@ def read_yaml(path: str | Path) -> dict:
     return data
 
 
-def parse_case(data: dict, source: str = "<config>") -> CaseConfig:
-    """Validate one case mapping; raise :class:`ConfigError` naming ``source``, key paths and values."""
+def parse_settings(model: type[StrictModel], data, source: str):
+    """``data`` validated as ``model`` (returned as is when it already is one); a
+    :class:`ConfigError` naming ``source``, the key paths and the values otherwise."""
+    if isinstance(data, model):
+        return data
     try:
-        return CaseConfig.model_validate(data)
+        return model.model_validate(data)
     except ValidationError as err:
         raise ConfigError(_format_errors(err, source)) from None
+
+
+def parse_case(data: dict, source: str = "<config>") -> CaseConfig:
+    """Validate one case mapping; raise :class:`ConfigError` naming ``source``, key paths and values."""
+    return parse_settings(CaseConfig, data, source)
 
 
 def load_case(path: str | Path) -> CaseConfig:

@@ -5,28 +5,15 @@ from __future__ import annotations
 
 from typing import Any, Union
 
-from pydantic import ValidationError
-
-from .config import FabricationSettings, LatticeSettings, _format_errors  # noqa: F401
-from .errors import ConfigError
+from .config import FabricationSettings, LatticeSettings, parse_settings
 
 
 def parse_lattice(data: Union[LatticeSettings, dict[str, Any]], source: str = "lattice") -> LatticeSettings:
     """A validated :class:`LatticeSettings` from a mapping; :class:`ConfigError` naming ``source``."""
-    if isinstance(data, LatticeSettings):
-        return data
-    try:
-        return LatticeSettings.model_validate(data)
-    except ValidationError as err:
-        raise ConfigError(_format_errors(err, source)) from None
+    return parse_settings(LatticeSettings, data, source)
 
 
 def parse_fabrication(data: Union[FabricationSettings, dict[str, Any]],
                       source: str = "fabrication") -> FabricationSettings:
     """A validated :class:`FabricationSettings`; :class:`ConfigError` naming ``source``."""
-    if isinstance(data, FabricationSettings):
-        return data
-    try:
-        return FabricationSettings.model_validate(data)
-    except ValidationError as err:
-        raise ConfigError(_format_errors(err, source)) from None
+    return parse_settings(FabricationSettings, data, source)
