@@ -11,5 +11,6 @@ cases:
     case: {id: study_left_fine_lattice}
     input: {phantom: {seed: 5}}
     lattice: {radius_mm: 0.6, spacing_mm: 2.0, segments: 16}
+    fabrication: {mass_prosthesis_g: null, mass_scaffold_g: null}   # the weighed prints were of r 1, t 3
   - from: config/cases/phantom_midline.yaml
     case: {id: study_midline}
