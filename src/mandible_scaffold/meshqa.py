@@ -40,9 +40,10 @@ def _vertex_manifold(mesh: trimesh.Trimesh) -> bool:
     graph = coo_matrix((np.ones(len(ia), np.int8), (ia, ib)), shape=(n, n))
     _, roots = connected_components(graph, directed=False)
     owner = keys // nv
-    # Number of distinct wedge chains per vertex must be 1.
-    pairs = np.unique(np.stack([owner, roots], axis=1), axis=0)
-    counts = np.bincount(pairs[:, 0], minlength=nv)
+    # Number of distinct wedge chains per vertex must be 1 (pairs encoded as one int64 key:
+    # 1-D unique is an order of magnitude faster than row-unique on millions of corners).
+    pair_keys = np.unique(owner.astype(np.int64) * (int(roots.max()) + 1) + roots)
+    counts = np.bincount(pair_keys // (int(roots.max()) + 1), minlength=nv)
     used = np.bincount(faces.ravel(), minlength=nv) > 0
     return bool(np.all(counts[used] == 1))
 
@@ -59,8 +60,11 @@ def mesh_qa(mesh: trimesh.Trimesh) -> dict:
     import manifold3d
 
     faces = np.asarray(mesh.faces)
-    edges = np.sort(mesh.edges, axis=1) if len(faces) else np.zeros((0, 2), int)
-    _, edge_count = np.unique(edges, axis=0, return_counts=True) if len(edges) else (None, np.zeros(0, int))
+    nv_all = max(len(mesh.vertices), 1)
+    # Undirected edges as int64 keys lo * nv + hi, one per face corner (face i owns rows i, i+F, i+2F).
+    ends = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    edge_keys = ends[:, 0].astype(np.int64) * nv_all + ends[:, 1]
+    _, edge_count = np.unique(edge_keys, return_counts=True)
     edge_manifold = bool(len(edge_count) and np.all(edge_count == 2))
     vertex_manifold = _vertex_manifold(mesh) if len(faces) else False
 
@@ -76,17 +80,16 @@ def mesh_qa(mesh: trimesh.Trimesh) -> dict:
 
     labels = (trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(faces))
               if len(faces) else np.zeros(0, int))
-    genus = []
-    euler = []
-    for lab in np.unique(labels):
-        fidx = np.flatnonzero(labels == lab)
-        sub = faces[fidx]
-        nv = np.unique(sub).size
-        ne = np.unique(np.sort(np.concatenate([sub[:, [0, 1]], sub[:, [1, 2]], sub[:, [2, 0]]]), axis=1),
-                       axis=0).shape[0]
-        chi = int(nv - ne + len(sub))
-        euler.append(chi)
-        genus.append((2 - chi) // 2 if chi % 2 == 0 else None)
+    # Euler characteristic per shell, V - E + F, counted with one bincount each.
+    n_shells = int(labels.max()) + 1 if len(faces) else 0
+    corner_label = np.tile(labels, 3)
+    f_count = np.bincount(labels, minlength=n_shells)
+    vert_label_keys = np.unique(corner_label.astype(np.int64) * nv_all + faces.T.ravel()) if len(faces) else []
+    v_count = np.bincount(np.asarray(vert_label_keys, np.int64) // nv_all, minlength=n_shells)
+    edge_first = np.unique(edge_keys, return_index=True)[1] if len(faces) else []
+    e_count = np.bincount(corner_label[edge_first], minlength=n_shells) if len(faces) else np.zeros(0, int)
+    euler = [int(c) for c in (v_count - e_count + f_count)]
+    genus = [(2 - chi) // 2 if chi % 2 == 0 else None for chi in euler]
 
     lo, hi = (mesh.bounds if len(faces) else (np.zeros(3), np.zeros(3)))
     area_faces = mesh.area_faces if len(faces) else np.zeros(0)
