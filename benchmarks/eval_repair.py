@@ -42,7 +42,7 @@ sys.path.insert(0, str(ROOT / "src"))
 from mandible_scaffold.defect import defect_region, section_loops, to_manifold, to_trimesh, unit  # noqa: E402
 from mandible_scaffold.errors import ScaffoldError  # noqa: E402
 from mandible_scaffold.repair import repair_model  # noqa: E402
-from mandible_scaffold.repair_config import DefectSettings, HoleFillSettings, RepairSettings  # noqa: E402
+from mandible_scaffold.config import DefectSettings, HoleFillSettings, RepairSettings  # noqa: E402
 from mandible_scaffold.symmetry import find_symmetry_plane  # noqa: E402
 from mandible_scaffold.volume import load_nrrd  # noqa: E402
 

@@ -9,7 +9,7 @@ from pydantic import ValidationError
 from mandible_scaffold.defect import classify_position, defect_region, to_manifold
 from mandible_scaffold.errors import ConfigError, InputError
 from mandible_scaffold.repair import synthetic_mandible
-from mandible_scaffold.repair_config import DefectSettings
+from mandible_scaffold.config import DefectSettings
 
 MID = {"point": [0.0, 0.0, 0.0], "normal": [1.0, 0.0, 0.0]}
 

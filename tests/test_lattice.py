@@ -9,7 +9,7 @@ from pydantic import ValidationError
 from mandible_scaffold import lattice as L
 from mandible_scaffold import porosity as po
 from mandible_scaffold.errors import ConfigError, InputError, QAError
-from mandible_scaffold.lattice_config import LatticeSettings
+from mandible_scaffold.config import LatticeSettings
 
 COARSE = {"radius_mm": 1.0, "spacing_mm": 3.0, "segments": 32}
 

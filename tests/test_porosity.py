@@ -9,7 +9,7 @@ from pydantic import ValidationError
 from mandible_scaffold import porosity as po
 from mandible_scaffold.errors import ConfigError
 from mandible_scaffold.lattice import unit_cell
-from mandible_scaffold.lattice_config import FabricationSettings
+from mandible_scaffold.config import FabricationSettings
 
 
 def test_paper_formula_and_its_rounding():

@@ -19,8 +19,8 @@ from mandible_scaffold.config import PhantomDefect, PhantomSettings
 from mandible_scaffold.defect import defect_region, to_manifold, to_trimesh
 from mandible_scaffold.errors import InputError, QAError
 from mandible_scaffold.prosthesis import fit_crest_plane, make_prosthesis
-from mandible_scaffold.prosthesis_config import ProsthesisSettings
-from mandible_scaffold.repair_config import DefectSettings
+from mandible_scaffold.config import ProsthesisSettings
+from mandible_scaffold.config import DefectSettings
 from mandible_scaffold.surface import mask_to_mesh
 
 #: Tolerance on the prosthesis volume against the truth envelope. The envelope's upper face is

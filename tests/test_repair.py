@@ -10,7 +10,7 @@ from trimesh.proximity import closest_point
 from mandible_scaffold.defect import defect_region, to_manifold, to_trimesh
 from mandible_scaffold.errors import InputError, QAError
 from mandible_scaffold.repair import repair_model, synthetic_mandible
-from mandible_scaffold.repair_config import DefectSettings, RepairSettings, SymmetrySettings
+from mandible_scaffold.config import DefectSettings, RepairSettings, SymmetrySettings
 
 FAST = RepairSettings(symmetry=SymmetrySettings(n_samples=3000))
 MID = {"point": [0.0, 0.0, 0.0], "normal": [1.0, 0.0, 0.0]}

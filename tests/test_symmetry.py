@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 from mandible_scaffold.defect import defect_region, to_manifold, to_trimesh
 from mandible_scaffold.errors import QAError
 from mandible_scaffold.repair import synthetic_mandible
-from mandible_scaffold.repair_config import DefectSettings, SymmetrySettings
+from mandible_scaffold.config import DefectSettings, SymmetrySettings
 from mandible_scaffold.symmetry import find_symmetry_plane, plane_from_transform, reflection_matrix
 
 from conftest import shared_path

@@ -26,7 +26,7 @@ from typing import Any, Optional, Union
 from . import porosity as po
 from . import tolerances as tol
 from .errors import ConfigError
-from .lattice_config import FabricationSettings, LatticeSettings, parse_fabrication, parse_lattice
+from .config import FabricationSettings, LatticeSettings, parse_fabrication, parse_lattice
 
 DEFINITIONS = {
     "theoretical_paper": "paper's closed form (3 pi r^2 t - 2 (16 - 8 sqrt2) r^3) / t^3 per t^3 cell; over-counts "

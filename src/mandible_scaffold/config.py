@@ -550,6 +550,16 @@ def parse_settings(model: type[StrictModel], data, source: str):
         raise ConfigError(_format_errors(err, source)) from None
 
 
+def parse_lattice(data, source: str = "lattice") -> LatticeSettings:
+    """A validated :class:`LatticeSettings` from a mapping (or one already validated)."""
+    return parse_settings(LatticeSettings, data, source)
+
+
+def parse_fabrication(data, source: str = "fabrication") -> FabricationSettings:
+    """A validated :class:`FabricationSettings` from a mapping (or one already validated)."""
+    return parse_settings(FabricationSettings, data, source)
+
+
 def parse_case(data: dict, source: str = "<config>") -> CaseConfig:
     """Validate one case mapping; raise :class:`ConfigError` naming ``source``, key paths and values."""
     return parse_settings(CaseConfig, data, source)

@@ -525,7 +525,7 @@ def defect_region(mesh: trimesh.Trimesh, defect_settings, plane: Optional[dict] 
     ----------
     mesh : trimesh.Trimesh
         Mandible (intact, or with the defect already missing), LPS mm, a closed volume.
-    defect_settings : repair_config.DefectSettings
+    defect_settings : config.DefectSettings
     plane : dict, optional
         Mid-sagittal plane (``point``, ``normal``); when given, the region is classified
         (Position 1 left, 2 right, 3 across the midline) and ``defect_settings.side`` is checked.

@@ -52,7 +52,7 @@ from scipy.spatial.transform import Rotation
 
 from . import tolerances as tol
 from .errors import ConfigError, InputError, QAError
-from .lattice_config import LatticeSettings, parse_lattice
+from .config import LatticeSettings, parse_lattice
 
 SettingsLike = Union[LatticeSettings, dict]
 

@@ -34,7 +34,7 @@ from scipy.spatial import ConvexHull
 
 from . import tolerances as tol
 from .errors import ConfigError
-from .lattice_config import FabricationSettings, parse_fabrication
+from .config import FabricationSettings, parse_fabrication
 
 
 def _check_rt(r: float, t: float, strict: bool = True) -> None:

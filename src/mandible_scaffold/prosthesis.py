@@ -41,7 +41,7 @@ from . import tolerances as tol
 from .defect import DefectRegion, check_manifold, to_manifold, to_trimesh, unit
 from .errors import InputError, QAError
 from .meshqa import require_qa
-from .prosthesis_config import ProsthesisSettings
+from .config import ProsthesisSettings
 from .volume import Volume
 
 log = logging.getLogger(__name__)

@@ -200,8 +200,8 @@ def repair_model(original: trimesh.Trimesh, defect_settings, repair_settings=Non
     ----------
     original : trimesh.Trimesh
         Closed mandible mesh, LPS mm, with the defect (bone may or may not be missing in it).
-    defect_settings : repair_config.DefectSettings
-    repair_settings : repair_config.RepairSettings
+    defect_settings : config.DefectSettings
+    repair_settings : config.RepairSettings
 
     Returns
     -------
@@ -209,7 +209,7 @@ def repair_model(original: trimesh.Trimesh, defect_settings, repair_settings=Non
         ``report`` holds the plane dict, position (1 left, 2 right, 3 midline), method chosen,
         volumes and QA numbers.
     """
-    from .repair_config import RepairSettings
+    from .config import RepairSettings
 
     rs = repair_settings or RepairSettings()
     if not isinstance(original, trimesh.Trimesh) or len(original.faces) == 0:

@@ -122,7 +122,7 @@ def find_symmetry_plane(mesh: trimesh.Trimesh, exclude=None, settings=None) -> d
     mesh : trimesh.Trimesh (closed)
     exclude : DefectRegion, closed trimesh, callable(points) -> bool, or None
         Region to ignore (with ``settings.exclude_margin_mm`` around it).
-    settings : repair_config.SymmetrySettings
+    settings : config.SymmetrySettings
 
     Returns
     -------
@@ -134,7 +134,7 @@ def find_symmetry_plane(mesh: trimesh.Trimesh, exclude=None, settings=None) -> d
     ------
     QAError when the inlier fraction is below ``settings.min_inlier_fraction``.
     """
-    from .repair_config import SymmetrySettings
+    from .config import SymmetrySettings
 
     s = settings or SymmetrySettings()
     if len(mesh.faces) < 20:

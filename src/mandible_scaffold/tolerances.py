@@ -79,7 +79,7 @@ MESH_MIN_SHELL_FACES = 20
 # --------------------------------------------------------------------------- repair model (§3.2)
 
 #: Defect envelope: stump cross-sections swept between the resection points, scaled about their
-#: centroid by this factor and grown by this margin (mm); see ``repair_config.DefectSettings``.
+#: centroid by this factor and grown by this margin (mm); see ``config.DefectSettings``.
 DEFECT_ENVELOPE_SCALE = 1.5
 DEFECT_ENVELOPE_MARGIN_MM = 6.0
 

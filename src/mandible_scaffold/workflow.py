@@ -74,6 +74,7 @@ class Study:
 
     def __init__(self, cases: dict[str, CaseConfig]):
         self.cases = cases
+        self._sources: dict[str, list[str]] = {}
 
     @classmethod
     def from_snakemake(cls, config: dict) -> "Study":
@@ -109,7 +110,14 @@ class Study:
         return [cid for cid, c in self.cases.items() if c.input.kind in kinds]
 
     def ct_source(self, case_id: str) -> list[str]:
-        """Files the import stage reads (so Snakemake reruns it when they change)."""
+        """Files the import stage reads (so Snakemake reruns it when they change).
+
+        Listed once per case: several rules ask, and a DICOM folder may hold thousands of files."""
+        if case_id not in self._sources:
+            self._sources[case_id] = self._list_ct_source(case_id)
+        return self._sources[case_id]
+
+    def _list_ct_source(self, case_id: str) -> list[str]:
         inp = self.cases[case_id].input
         if inp.kind == "phantom":
             return [f"results/{case_id}/phantom"]
