@@ -111,9 +111,40 @@ def test_missing_slice_is_interpolated_onto_regular_grid(tmp_path):
     np.testing.assert_allclose(np.diff(out.meta["dicom"]["output_slice_positions_mm"]), 1.0, atol=1e-4)
     np.testing.assert_allclose(out.affine, vol.affine, atol=1e-5)
     np.testing.assert_allclose(out.data, vol.data, atol=1e-3)  # linear in k: interpolation is exact
-    assert any("missing" in w for w in out.meta["warnings"])
-    with pytest.raises(InputError, match=r"missing.*input\.on_uneven_spacing: resample"):
-        read_dicom_series(tmp_path / "ct", on_uneven_spacing="refuse")
+    (w,) = [w for w in out.meta["warnings"] if isinstance(w, dict) and w["code"] == "dicom_slices_interpolated"]
+    assert w["serious"] and w["accepted_by"] == "input.on_missing_slice: interpolate"
+    # the gap is named in patient z (LPS mm), not as offsets along the stack
+    z = vol.origin[2] + vol.spacing[2] * np.array([3, 5])
+    assert f"z = {z[0]:.2f} and z = {z[1]:.2f} mm" in w["message"]
+    with pytest.raises(InputError, match=r"missing.*z = .*input\.on_missing_slice: interpolate"):
+        read_dicom_series(tmp_path / "ct", on_missing_slice="refuse")
+
+
+def test_missing_slice_refused_by_default_case_setting(tmp_path):
+    from mandible_scaffold.config import parse_case
+    from mandible_scaffold.ctio import read_input
+
+    vol = ramp_volume(shape=(6, 5, 10))
+    paths = write_series(vol, tmp_path / "ct")
+    paths[4].unlink()
+    case = parse_case({"case": {"id": "gap"}, "input": {"kind": "dicom", "path": str(tmp_path / "ct")}})
+    assert case.input.on_missing_slice == "refuse"
+    with pytest.raises(InputError, match=r"1 slice\(s\) missing between z = "):
+        read_input(case.input)
+
+
+def test_file_truncated_to_header_is_not_dropped_silently(tmp_path):
+    """A slice cut to its first 1000 bytes loses Rows/Columns: it must not pass as a non-image
+    object (the series would lose a slice without a word)."""
+    paths = write_series(ramp_volume(shape=(40, 40, 8)), tmp_path / "ct")
+    victim = paths[3]
+    raw = victim.read_bytes()
+    victim.write_bytes(raw[:raw.index(b"\x28\x00\x10\x00")])  # cut just before (0028,0010) Rows
+    with pytest.raises(InputError, match=rf"{victim.name}.*truncated.*input\.on_bad_file: skip"):
+        read_dicom_series(tmp_path / "ct")
+    out = read_dicom_series(tmp_path / "ct", on_bad_file="skip")
+    (w,) = [w for w in out.meta["warnings"] if isinstance(w, dict) and w["code"] == "dicom_files_dropped"]
+    assert w["serious"] and w["accepted_by"] == "input.on_bad_file: skip" and victim.name in w["message"]
 
 
 def test_uneven_spacing_resampled_linearly(tmp_path):
@@ -412,6 +443,32 @@ def test_mask_label_selection(tmp_path):
     with pytest.raises(InputError, match="empty"):
         read_mask(MaskInput(kind="mask", path=tmp_path / "empty.nrrd"))
 
+
+
+def test_probability_mask_refused_without_threshold(tmp_path):
+    """A float mask in 0..1 read as 'non-zero' becomes the whole grid (the issue's box)."""
+    rng = np.random.default_rng(0)
+    prob = rng.uniform(0.0, 0.05, (20, 20, 10)).astype(np.float32)
+    prob[5:12, 6:14, 2:7] = 0.97  # the mandible, confidently
+    save_volume(tmp_path / "prob.nrrd", Volume(prob, affine_from([1, 1, 2], [0, 0, 0])))
+    with pytest.raises(InputError, match=r"prob\.nrrd: a float mask .*fractional values .*input\.threshold"):
+        read_mask(MaskInput(kind="mask", path=tmp_path / "prob.nrrd"))
+    m = read_mask(MaskInput(kind="mask", path=tmp_path / "prob.nrrd", threshold=0.5))
+    assert m.data.sum() == 7 * 8 * 5
+    # a float mask holding only 0 and 1 is labels, as an integer one
+    save_volume(tmp_path / "bin.nrrd", Volume((prob > 0.5).astype(np.float32), affine_from([1, 1, 2], [0, 0, 0])))
+    assert read_mask(MaskInput(kind="mask", path=tmp_path / "bin.nrrd")).data.sum() == 7 * 8 * 5
+
+
+def test_mask_filling_the_volume_refused(tmp_path):
+    full = np.ones((20, 20, 10), np.uint8)
+    full[:3] = 0
+    save_volume(tmp_path / "full.nrrd", Volume(full, affine_from([1, 1, 2], [0, 0, 0])))
+    with pytest.raises(InputError, match=r"full\.nrrd: the mask .*fills 85\.0 % of its 20 x 20 x 10 grid"):
+        read_mask(MaskInput(kind="mask", path=tmp_path / "full.nrrd"))
+    # an inverted mask: the threshold picks the background
+    with pytest.raises(InputError, match="not a mandible"):
+        read_mask(MaskInput(kind="mask", path=tmp_path / "full.nrrd", threshold=0.5))
 
 def test_hu_sanity():
     rng = np.random.default_rng(0)

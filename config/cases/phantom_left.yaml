@@ -30,3 +30,5 @@ fabrication:
   # The paper's weighed SLS prints (its sample), to show the physical porosity path.
   mass_prosthesis_g: 11.9
   mass_scaffold_g: 4.5
+  # ... printed with the paper's lattice: the masses stand only for this design.
+  printed_with: {radius_mm: 1.0, spacing_mm: 3.0, segments: 32}

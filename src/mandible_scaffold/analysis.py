@@ -27,6 +27,7 @@ from . import porosity as po
 from . import tolerances as tol
 from .errors import ConfigError
 from .config import FabricationSettings, LatticeSettings, parse_fabrication, parse_lattice
+from .checks import fabrication_for_design
 
 DEFINITIONS = {
     "theoretical_paper": "paper's closed form (3 pi r^2 t - 2 (16 - 8 sqrt2) r^3) / t^3 per t^3 cell; over-counts "
@@ -96,9 +97,11 @@ def scaffold_metrics(lattice: Union[LatticeSettings, dict], fabrication: Union[F
     """
     s = parse_lattice(lattice)
     fab = parse_fabrication(fabrication or {})
+    # masses weighed on another lattice design are dropped here (issue 11, checks module)
+    fab, fab_warnings = fabrication_for_design(fab, s)
     r, t, n = float(s.radius_mm), float(s.spacing_mm), int(s.segments)
     vp, vs = float(prosthesis_volume_mm3), float(scaffold_volume_mm3)
-    warnings: list[str] = []
+    warnings: list = list(fab_warnings)
 
     paper = po.theoretical_paper(r, t)
     rounded = po.theoretical_paper(r, t, pi=3.14, sqrt2=1.414)

@@ -89,6 +89,14 @@ class DicomInput(StrictModel):
         "resample", description="Uneven or missing slices: interpolate onto a regular grid, or stop.")
     resample_spacing_mm: Optional[float] = Field(
         None, gt=0, description="Slice spacing of the regular grid when resampling; default: the smallest spacing found.")
+    on_missing_slice: Literal["refuse", "interpolate"] = Field(
+        "refuse", description="A slice missing inside the series (a gap of about twice the spacing): stop with an "
+                              "error naming its patient z, or interpolate it (invented data: a serious warning, "
+                              "accepted by this setting).")
+    on_bad_file: Literal["refuse", "skip"] = Field(
+        "refuse", description="A file that looks like part of the series but cannot be read (truncated, corrupt): "
+                              "stop with an error naming it, or leave it out (dropped data: a serious warning, "
+                              "accepted by this setting).")
 
 
 class VolumeInput(StrictModel):
@@ -141,6 +149,19 @@ class MaskInput(StrictModel):
     kind: Literal["mask"]
     path: Path = Field(description="NRRD or NIfTI label volume of the mandible, segmented elsewhere.")
     label: Optional[int] = Field(None, ge=1, description="Label value of the mandible; default: every non-zero voxel.")
+    threshold: Optional[float] = Field(
+        None, description="For a probability or soft mask (float values other than 0 and 1): voxels with a value "
+                          ">= threshold are the mandible. Required for such masks, which are refused without it.")
+    max_foreground_fraction: float = Field(
+        tol.MASK_MAX_FOREGROUND_FRACTION, gt=0, le=1,
+        description="Refuse a mask whose foreground fills more than this fraction of its bounding volume (a "
+                    "probability map or an inverted mask, not a mandible).")
+
+    @model_validator(mode="after")
+    def _label_or_threshold(self):
+        if self.label is not None and self.threshold is not None:
+            raise ValueError("give either label (integer label volume) or threshold (probability mask), not both")
+        return self
 
 
 InputSettings = Annotated[
@@ -427,8 +448,21 @@ class LatticeSettings(StrictModel):
         return self
 
 
+class PrintedLattice(StrictModel):
+    """The lattice the weighed parts were printed with: masses belong to one design."""
+
+    radius_mm: float = Field(gt=0, description="Channel radius r of the printed scaffold, mm.")
+    spacing_mm: float = Field(gt=0, description="Channel spacing t of the printed scaffold, mm.")
+    segments: int = Field(32, ge=8, le=512, description="Segments per channel circle of the printed design.")
+
+
 class FabricationSettings(StrictModel):
     """Measurements of the printed parts and the printer, for the physical porosity (§4.2)."""
+
+    printed_with: Optional[PrintedLattice] = Field(
+        None, description="Lattice (r, t, segments) of the parts whose masses are given. When the case's lattice "
+                          "differs, the masses are ignored with a warning (they were weighed on another design); "
+                          "without it the masses are taken to be of the case's lattice.")
 
     mass_prosthesis_g: Optional[float] = Field(None, gt=0, description="Mass of the solid (non-porous) printed "
                                                                        "prosthesis, g (paper: 11.9 g).")
@@ -468,6 +502,20 @@ class CaseConfig(StrictModel):
     prosthesis: ProsthesisSettings = ProsthesisSettings()
     lattice: LatticeSettings = LatticeSettings()
     fabrication: FabricationSettings = FabricationSettings()
+    accept_warnings: tuple[str, ...] = Field(
+        (), description="Codes of serious warnings to accept for this case (e.g. [segmentation_quality_low]); "
+                        "without it a serious warning stops the stage that raised it. Every warning is still "
+                        "shown on the console and in the report's 'Check before printing' box.")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _empty_sections_are_defaults(cls, data):
+        # `fabrication:` with nothing under it is YAML null: the user meant "the defaults".
+        if isinstance(data, dict):
+            data = {k: ({} if v is None and k in _DEFAULTED_SECTIONS else v) for k, v in data.items()}
+            if data.get("accept_warnings") is None and "accept_warnings" in data:
+                data["accept_warnings"] = ()
+        return data
 
     @model_validator(mode="after")
     def _teeth_need_ct(self):
@@ -476,6 +524,9 @@ class CaseConfig(StrictModel):
                              "use teeth: auto (none for a mask), plane with prosthesis.occlusal_plane, or none")
         return self
 
+
+#: Sections of a case that may be given empty (YAML null) to mean their defaults.
+_DEFAULTED_SECTIONS = ("segmentation", "repair", "prosthesis", "lattice", "fabrication")
 
 CaseEntry = Union[str, dict[str, Any]]
 

@@ -36,8 +36,13 @@ class CTInputWarning(UserWarning):
     """Something about the input CT the user should know (also in ``meta["warnings"]``)."""
 
 
-def _warn(found: list[str], message: str) -> None:
-    found.append(message)
+def _warn(found: list, message: str, code: str | None = None, serious: bool = False,
+          accepted_by: str | None = None) -> None:
+    """Note ``message`` in ``found``: a plain string (legacy), or with ``code`` a warning dict of
+    :func:`mandible_scaffold.checks.warning` (serious ones stop the run unless accepted)."""
+    from .checks import warning
+
+    found.append(message if code is None else warning(code, message, serious, accepted_by))
     warnings.warn(message, CTInputWarning, stacklevel=3)
 
 
@@ -54,7 +59,9 @@ def read_input(settings) -> Volume:
     if kind == "dicom":
         return read_dicom_series(settings.path, series_uid=settings.series_uid, on_tilt=settings.on_tilt,
                                  on_uneven_spacing=settings.on_uneven_spacing,
-                                 resample_spacing_mm=settings.resample_spacing_mm)
+                                 resample_spacing_mm=settings.resample_spacing_mm,
+                                 on_missing_slice=getattr(settings, "on_missing_slice", "interpolate"),
+                                 on_bad_file=getattr(settings, "on_bad_file", "refuse"))
     if kind == "volume":
         return read_volume_file(settings.path, hu_slope=settings.hu_slope, hu_offset=settings.hu_offset)
     if kind == "raw":
@@ -81,13 +88,15 @@ def _fmt_files(paths, limit: int = 5) -> str:
 def _scan_dicom_folder(folder: Path):
     """Headers of every DICOM file under ``folder``; raise on corrupt files.
 
-    Returns (images, others, skipped): image headers (have Rows and a position),
-    DICOM objects without an image (RTSTRUCT, SR, ...) and files that are not DICOM.
+    Returns (images, others, skipped, bad): image headers (have Rows and a position),
+    DICOM objects without an image (RTSTRUCT, SR, ...), files that are not DICOM, and
+    ``(path, reason)`` of files that should be images of a series but cannot be read
+    (corrupt, truncated: an image storage class without the image attributes).
     """
     import pydicom
     from pydicom.errors import InvalidDicomError
 
-    images, others, skipped = [], [], []
+    images, others, skipped, bad = [], [], [], []
     for path in sorted(p for p in folder.rglob("*") if p.is_file()):
         if path.name.upper() == "DICOMDIR":
             skipped.append(path)
@@ -96,27 +105,52 @@ def _scan_dicom_folder(folder: Path):
             ds = pydicom.dcmread(path, stop_before_pixels=True)
         except InvalidDicomError:
             if path.suffix.lower() in _DICOM_SUFFIXES:
-                raise InputError(
-                    f"{path}: named as a DICOM file but it is not readable as DICOM (no 'DICM' header): "
-                    f"the file is corrupt or not DICOM. Remove it from {folder} or export the series again."
-                ) from None
-            skipped.append(path)
+                bad.append((path, "named as a DICOM file but not readable as DICOM (no 'DICM' header): "
+                                  "corrupt or not DICOM"))
+            else:
+                skipped.append(path)
             continue
         except Exception as exc:  # truncated or malformed element data
-            raise InputError(
-                f"{path}: unreadable DICOM file ({type(exc).__name__}: {exc}); it is corrupt or truncated. "
-                f"Remove it from {folder} or export the series again."
-            ) from None
+            bad.append((path, f"unreadable DICOM file ({type(exc).__name__}: {exc}): corrupt or truncated"))
+            continue
         if "SOPClassUID" not in ds and "SeriesInstanceUID" not in ds:
             # pydicom parses garbage after a valid preamble into private/unknown tags
-            raise InputError(
-                f"{path}: DICOM header found but no SOPClassUID or SeriesInstanceUID could be read: the file is "
-                f"corrupt. Remove it from {folder} or export the series again.")
+            bad.append((path, "DICOM header found but no SOPClassUID or SeriesInstanceUID could be read: corrupt"))
+            continue
         if "Rows" in ds and "Columns" in ds:
             images.append((path, ds))
         else:
             others.append((path, ds))
-    return images, others, skipped
+    # An image object cut short loses Rows/Columns and would pass as a non-image object: one of an
+    # image storage class, or of the same series as the images, is a bad image file.
+    series = {str(d.get("SeriesInstanceUID")) for _, d in images}
+    truncated = [(p, d) for p, d in others
+                 if str(d.get("SOPClassUID", "")) in _IMAGE_SOP_CLASSES or str(d.get("SeriesInstanceUID")) in series]
+    for p, d in truncated:
+        bad.append((p, f"a {d.get('Modality', '')} image object (SOP class {d.get('SOPClassUID', '?')}) without "
+                       f"Rows/Columns or pixel data: truncated or corrupt ({p.stat().st_size} bytes)"))
+    drop = {p for p, _ in truncated}
+    others = [(p, d) for p, d in others if p not in drop]
+    return images, others, skipped, bad
+
+
+#: SOP classes of image objects (CT, enhanced CT, MR, secondary capture, PET).
+_IMAGE_SOP_CLASSES = {"1.2.840.10008.5.1.4.1.1.2", "1.2.840.10008.5.1.4.1.1.2.1", "1.2.840.10008.5.1.4.1.1.4",
+                      "1.2.840.10008.5.1.4.1.1.7", "1.2.840.10008.5.1.4.1.1.128"}
+
+
+def _bad_files(bad: list, folder: Path, on_bad_file: str, found: list) -> None:
+    """Refuse (``on_bad_file: refuse``) or leave out with a serious warning the unreadable files."""
+    if not bad:
+        return
+    listing = "; ".join(f"{p.name}: {why}" for p, why in bad[:5]) + (f"; and {len(bad) - 5} more" if len(bad) > 5 else "")
+    if on_bad_file != "skip":
+        raise InputError(f"{folder}: {len(bad)} file(s) of the series cannot be read: {listing}. Replace them (export "
+                         f"the series again), remove them from the folder, or set `input.on_bad_file: skip` to "
+                         f"leave them out (data dropped: recorded as a serious warning).")
+    _warn(found, f"{len(bad)} unreadable file(s) left out of the series (input.on_bad_file: skip): {listing}. "
+                 f"The slices they held are missing from the volume.",
+          code="dicom_files_dropped", serious=True, accepted_by="input.on_bad_file: skip")
 
 
 def _series_table(groups: dict) -> str:
@@ -178,7 +212,8 @@ def _apply_rescale(ds, arr: np.ndarray) -> np.ndarray:
 
 
 def read_dicom_series(path, series_uid: str | None = None, on_tilt: str = "correct",
-                      on_uneven_spacing: str = "resample", resample_spacing_mm: float | None = None) -> Volume:
+                      on_uneven_spacing: str = "resample", resample_spacing_mm: float | None = None,
+                      on_missing_slice: str = "interpolate", on_bad_file: str = "refuse") -> Volume:
     """Read one CT series from a folder (searched recursively) into an HU volume in LPS.
 
     Parameters
@@ -191,6 +226,11 @@ def read_dicom_series(path, series_uid: str | None = None, on_tilt: str = "corre
     resample_spacing_mm : slice spacing of the regular grid when resampling; default the
         smallest gap found. It is lowered slightly so the grid ends exactly on the last
         slice (first and last slices are kept as they are).
+    on_missing_slice : 'interpolate' (serious warning ``dicom_slices_interpolated``, accepted by
+        the setting) or 'refuse'; messages give the patient z of the gap. The case setting
+        ``input.on_missing_slice`` defaults to 'refuse'.
+    on_bad_file : 'refuse' (error naming the files) or 'skip' (serious warning
+        ``dicom_files_dropped``, accepted by the setting) for unreadable files of the series.
 
     Returns
     -------
@@ -216,12 +256,19 @@ def read_dicom_series(path, series_uid: str | None = None, on_tilt: str = "corre
                          f"the working directory {Path.cwd()})")
 
     found: list[str] = []
-    images, others, skipped = _scan_dicom_folder(folder)
+    if on_missing_slice not in ("interpolate", "refuse"):
+        raise InputError(f"input.on_missing_slice must be 'interpolate' or 'refuse', got {on_missing_slice!r}")
+    if on_bad_file not in ("refuse", "skip"):
+        raise InputError(f"input.on_bad_file must be 'refuse' or 'skip', got {on_bad_file!r}")
+    images, others, skipped, bad = _scan_dicom_folder(folder)
+    if not images and bad and on_bad_file != "skip":
+        _bad_files(bad, folder, on_bad_file, found)
     if not images:
         what = f"; files that are not DICOM: {_fmt_files(skipped)}" if skipped else ""
         what += f"; DICOM objects without images: {_fmt_files(p for p, _ in others)}" if others else ""
         raise InputError(f"{folder}: no DICOM image files found (searched recursively){what or '; the folder is empty'}. "
                          f"Check input.path.")
+    _bad_files(bad, folder, on_bad_file, found)
     if skipped:
         _warn(found, f"{len(skipped)} file(s) in {folder} are not DICOM and were ignored: {_fmt_files(skipped)}")
     if others:
@@ -290,20 +337,32 @@ def read_dicom_series(path, series_uid: str | None = None, on_tilt: str = "corre
 
     # ---- pixel data, HU per slice
     slices, rescale = [], Counter()
-    no_rescale = []
+    no_rescale, unreadable = [], []
     for p, _ in items:
         try:
             ds = pydicom.dcmread(p)
             arr = ds.pixel_array
         except Exception as exc:
-            raise InputError(f"{p}: the pixel data cannot be read ({type(exc).__name__}: {exc}); the file is "
-                             f"corrupt or truncated. Remove it from {folder} or export the series again.") from None
+            if on_bad_file != "skip":
+                raise InputError(f"{p}: the pixel data cannot be read ({type(exc).__name__}: {exc}); the file is "
+                                 f"corrupt or truncated. Remove it from {folder}, export the series again, or set "
+                                 f"`input.on_bad_file: skip` to leave it out (data dropped: a serious "
+                                 f"warning).") from None
+            unreadable.append((p, f"pixel data unreadable ({type(exc).__name__}): corrupt or truncated"))
+            continue
         if arr.shape != (nj, ni):
             raise InputError(f"{p}: pixel data of shape {arr.shape}, but Rows x Columns is {nj} x {ni}")
         if "RescaleSlope" not in ds and "RescaleIntercept" not in ds and "ModalityLUTSequence" not in ds:
             no_rescale.append(p)
         rescale[(float(ds.get("RescaleSlope", 1) or 1), float(ds.get("RescaleIntercept", 0) or 0))] += 1
         slices.append(_apply_rescale(ds, arr).T)  # (rows, columns) -> [i = column, j = row]
+    if unreadable:
+        drop = {p for p, _ in unreadable}
+        kept = [k for k, (p, _) in enumerate(items) if p not in drop]
+        items, positions = [items[k] for k in kept], positions[kept]
+        _bad_files(unreadable, folder, on_bad_file, found)
+        if len(items) < 2:
+            raise InputError(f"{folder}: fewer than two readable slices are left in series {uid}")
     if no_rescale:
         _warn(found, f"{len(no_rescale)} slice(s) have no RescaleSlope/RescaleIntercept; stored values taken as HU: "
                      f"{_fmt_files(no_rescale)}")
@@ -361,6 +420,7 @@ def read_dicom_series(path, series_uid: str | None = None, on_tilt: str = "corre
     elif max_offset_px > tol.SLICE_INPLANE_OFFSET_TOL_PX:
         notes.append(f"slice origins wander in-plane by up to {max_offset_px:.2f} pixels (tilt {tilt_deg:.3f} deg, "
                      f"below {tol.GANTRY_TILT_TOL_DEG} deg); slices shifted onto a common grid")
+    missing_msg = None
     if not regular:
         missing, uneven = [], []
         for k, g in enumerate(gaps):
@@ -368,18 +428,28 @@ def read_dicom_series(path, series_uid: str | None = None, on_tilt: str = "corre
             if abs(g - median_gap) <= gap_tol:
                 continue
             if m >= 2 and abs(g - m * median_gap) <= gap_tol * m:
-                missing.append(f"{m - 1} slice(s) missing between {c[k]:.2f} and {c[k + 1]:.2f} mm "
-                               f"({items[k][0].name}, {items[k + 1][0].name})")
+                # patient z (LPS, mm) is what a user finds in a viewer; offsets along the stack are not
+                missing.append(f"{m - 1} slice(s) missing between z = {positions[k][2]:.2f} and "
+                               f"z = {positions[k + 1][2]:.2f} mm ({items[k][0].name}, {items[k + 1][0].name})")
             else:
                 uneven.append(k)
         desc = []
         if missing:
-            desc.append(f"missing slices at the regular spacing {median_gap:.3f} mm: " + "; ".join(missing))
+            missing_msg = (f"missing slices at the regular spacing {median_gap:.3f} mm (patient z, LPS): "
+                           + "; ".join(missing))
+            if on_missing_slice == "refuse":
+                problems.append(f"{missing_msg}. Find the missing file(s) and add them to the folder, or set "
+                                f"`input.on_missing_slice: interpolate` to fill the gap by linear interpolation "
+                                f"(invented data: recorded as a serious warning).")
+            else:
+                desc.append(missing_msg)
         if uneven:
             desc.append(f"uneven spacing between slices: gaps from {gaps.min():.2f} to {gaps.max():.2f} mm "
                         f"({_spacing_summary(gaps)})")
         msg = "; ".join(desc)
-        if on_uneven_spacing == "refuse":
+        if not desc:
+            pass
+        elif on_uneven_spacing == "refuse":
             problems.append(f"{msg}, and input.on_uneven_spacing is 'refuse'. Set `input.on_uneven_spacing: resample` "
                             f"to interpolate linearly onto a regular grid (spacing input.resample_spacing_mm, "
                             f"default the smallest gap).")
@@ -389,7 +459,12 @@ def read_dicom_series(path, series_uid: str | None = None, on_tilt: str = "corre
         raise InputError(f"{folder}: series {uid} ({n} slices) cannot be used as configured:\n  - "
                          + "\n  - ".join(problems))
     for note in notes:
-        _warn(found, note)
+        if missing_msg is not None and missing_msg in note:
+            _warn(found, note + ". The missing slices were interpolated linearly: the bone there is invented, "
+                                "check the model at these heights.", code="dicom_slices_interpolated",
+                  serious=True, accepted_by="input.on_missing_slice: interpolate")
+        else:
+            _warn(found, note)
     if regular and header_tilt and abs(header_tilt) > tol.GANTRY_TILT_TOL_DEG and not tilted:
         found.append(f"header GantryDetectorTilt {header_tilt:g} deg, but the slice positions show no tilt "
                      f"(already corrected by the scanner)")
@@ -694,7 +769,20 @@ def read_mask(settings) -> Volume:
     vol = _read_array_file(settings.path)
     data = np.asarray(vol.data)
     label = getattr(settings, "label", None)
-    mask = data != 0 if label is None else data == label
+    threshold = getattr(settings, "threshold", None)
+    if threshold is not None:
+        mask = data >= threshold
+    else:
+        if data.dtype.kind == "f":
+            soft = np.isfinite(data) & (data != 0) & (data != 1) & (data != np.round(data))
+            if soft.any():
+                vals = data[soft]
+                raise InputError(
+                    f"{settings.path}: a float mask with {int(soft.sum())} voxel(s) of fractional values "
+                    f"({float(vals.min()):.3g} to {float(vals.max()):.3g}): a probability or soft mask, not labels. "
+                    f"Set input.threshold (e.g. 0.5: voxels >= 0.5 are the mandible), or give an integer label "
+                    f"volume.")
+        mask = data != 0 if label is None else data == label
     if not mask.any():
         present = np.unique(data)
         present = present[present != 0]
@@ -703,8 +791,19 @@ def read_mask(settings) -> Volume:
             raise InputError(f"{settings.path}: the mask is empty (every voxel is 0)")
         raise InputError(f"{settings.path}: no voxel with label {label}; labels present: {shown or 'none (all 0)'}. "
                          f"Set input.label to the mandible's label.")
+    limit = float(getattr(settings, "max_foreground_fraction", tol.MASK_MAX_FOREGROUND_FRACTION))
+    fraction = float(np.count_nonzero(mask)) / mask.size
+    if fraction > limit:
+        how = (f"values >= input.threshold = {threshold:g}" if threshold is not None
+               else "every non-zero voxel" if label is None else f"label {label}")
+        raise InputError(
+            f"{settings.path}: the mask ({how}) fills {fraction * 100:.1f} % of its "
+            f"{' x '.join(map(str, mask.shape))} grid, above input.max_foreground_fraction = {limit:g}: that is "
+            f"not a mandible (a mandible fills a few percent of a head CT). Is it a probability map (set "
+            f"input.threshold), an inverted mask, or a CT given as a mask (use input.kind: volume)?")
     found = list(vol.meta.pop("notes"))
-    return Volume(mask, vol.affine, {**vol.meta, "label": label, "warnings": found})
+    return Volume(mask, vol.affine, {**vol.meta, "label": label, "threshold": threshold,
+                                     "foreground_fraction": fraction, "warnings": found})
 
 
 # =========================================================================== HU sanity

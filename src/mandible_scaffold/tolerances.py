@@ -209,3 +209,13 @@ MANDIBLE_PAIR_MAX_CROSS_FRACTION = 0.05
 #: part of the kept mandible: its lowest point at most this fraction of the mandible's height
 #: above the mandible's lowest point (upper crowns and maxilla lie above the alveolar crest).
 MANDIBLE_FRAGMENT_LOW_FRACTION = 0.5
+
+# --------------------------------------------------------------------------- input checks (issue 11)
+
+#: A mask whose foreground fills more than this fraction of its grid is refused: a mandible fills a
+#: few percent of a head CT and under a third of a tight crop around it; a probability map read as
+#: "non-zero" or an inverted mask fills nearly all of it.
+MASK_MAX_FOREGROUND_FRACTION = 0.5
+#: Lattice values of the printed parts (fabrication.printed_with) and of the design agree when they
+#: differ by less than this (mm): the weighed masses then belong to this design.
+FABRICATION_LATTICE_TOL_MM = 1e-6

@@ -203,14 +203,44 @@ class Study:
         return {"ct": f"results/{case_id}/ct.nrrd"}
 
 
+def _snakemake_job():
+    """The ``snakemake`` object Snakemake injects into a ``script:`` (None outside one)."""
+    main = sys.modules.get("__main__")
+    return getattr(main, "snakemake", None)
+
+
+def _job_outputs_and_accept(case_id: str, outputs, accept):
+    """Output files and accepted warning codes of the running job, from Snakemake's
+    ``snakemake`` object when not given (so the stage scripts need not pass them)."""
+    sm = _snakemake_job() if outputs is None or accept is None else None
+    if outputs is None:
+        outputs = list(sm.output) if sm is not None else []
+    if accept is None:
+        accept = ()
+        if sm is not None:
+            try:
+                accept = Study.from_snakemake(dict(sm.config))[case_id].accept_warnings
+            except (ScaffoldError, KeyError):
+                accept = ()
+    return [str(o) for o in outputs], tuple(accept)
+
+
 @contextlib.contextmanager
-def stage_logging(log_path: str | Path, stage: str, case_id: str):
+def stage_logging(log_path: str | Path, stage: str, case_id: str, outputs=None, accept=None):
     """Send logging and warnings of one stage to its Snakemake log file.
+
+    When the stage succeeds, the warnings it wrote into its JSON ``outputs`` go to the console
+    (once, with case and stage) and the log, and a serious one the case does not ``accept``
+    (``accept_warnings`` codes, or a per-setting policy) fails the stage
+    (:func:`mandible_scaffold.checks.report_stage`). Under Snakemake, ``outputs`` and ``accept``
+    default to the job's outputs and the case's ``accept_warnings``.
 
     On an error the message (and, for unexpected errors, the traceback) is written to
     the log and to stderr, then re-raised so Snakemake marks the job failed and
     removes its outputs.
     """
+    from .checks import report_stage
+
     log_path = Path(log_path)
     log_path.parent.mkdir(parents=True, exist_ok=True)
     handler = logging.FileHandler(log_path, mode="w")
@@ -226,6 +256,8 @@ def stage_logging(log_path: str | Path, stage: str, case_id: str):
         with warnings.catch_warnings():
             warnings.simplefilter("always")
             yield log
+        files, accepted = _job_outputs_and_accept(case_id, outputs, accept)
+        report_stage(case_id, stage, [f for f in files if f.endswith(".json")], accepted)
     except ScaffoldError as exc:
         log.error("%s", exc)
         print(f"[{case_id}/{stage}] ERROR: {exc}", file=sys.stderr)

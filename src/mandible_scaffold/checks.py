@@ -1,0 +1,249 @@
+"""The warnings channel: what a stage found that the user must see before printing.
+
+Any stage JSON (``ct.json``, ``segmentation.json``, ``plane.json``, ``*.qa.json``,
+``metrics.json``) may carry a top-level ``"warnings"`` list. Entries are plain strings (legacy)
+or dicts made by :func:`warning`::
+
+    {"code": "snake_case_code", "message": "a sentence with numbers and what to do",
+     "serious": true | false, "accepted_by": "input.on_missing_slice: interpolate"}  # optional
+
+A stage adds a warning just by writing such a dict into its JSON; nothing else needs to know.
+This module then
+
+* prints every warning of a stage once, with case and stage, to the console when the stage ends
+  (:func:`report_stage`, called by :func:`mandible_scaffold.workflow.stage_logging`);
+* stops the stage when a *serious* warning (data dropped or invented, a segmentation or repair
+  flagged, porosity far from the design) is not accepted by the case: by its code in the
+  case-level ``accept_warnings: [code, ...]``, or by the per-setting policy that produced it
+  (``accepted_by``, e.g. ``input.on_bad_file: skip``), see :func:`unaccepted`;
+* gathers all warnings of a case in pipeline order (:func:`case_warnings`) for the "Check before
+  printing" box of the case report and the study summary.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+import sys
+from pathlib import Path
+from typing import Iterable, Mapping, Sequence
+
+from .errors import ScaffoldError
+
+log = logging.getLogger(__name__)
+
+#: The JSON files each stage writes under ``results/{case}/``, in pipeline order.
+STAGE_JSON: dict[str, tuple[str, ...]] = {
+    "import_ct": ("ct.json",),
+    "segment": ("segmentation.json",),
+    "reconstruct": ("original.qa.json",),
+    "repair": ("plane.json", "repair.qa.json"),
+    "prosthesis": ("prosthesis.qa.json",),
+    "scaffold": ("scaffold.qa.json",),
+    "metrics": ("metrics.json",),
+}
+
+#: Code given to legacy string warnings (they are never serious).
+LEGACY_CODE = "note"
+
+_CODE = re.compile(r"^[a-z][a-z0-9_]*$")
+
+
+class SeriousWarningError(ScaffoldError):
+    """A stage found something serious that the case file does not accept."""
+
+
+def warning(code: str, message: str, serious: bool = False, accepted_by: str | None = None) -> dict:
+    """A warning entry for a stage JSON's ``"warnings"`` list.
+
+    ``code``: snake_case, stable (users list it in ``accept_warnings``); ``message``: a sentence
+    with the numbers and what to do; ``serious``: an error unless accepted; ``accepted_by``: the
+    setting (``"section.key: value"``) that asked for what was done, which accepts it.
+    """
+    if not _CODE.match(code):
+        raise ValueError(f"warning code {code!r} must be snake_case (a-z, 0-9, _)")
+    out = {"code": code, "message": str(message), "serious": bool(serious)}
+    if accepted_by:
+        out["accepted_by"] = accepted_by
+    return out
+
+
+def normalize(entry, stage: str | None = None, source: str | None = None) -> dict:
+    """One warning entry (a legacy string or a dict, possibly incomplete) as a full dict with
+    ``code``, ``message``, ``serious``, ``stage`` (and ``source``, the file it came from)."""
+    if isinstance(entry, Mapping):
+        code = str(entry.get("code") or LEGACY_CODE)
+        message = str(entry.get("message") or entry.get("msg") or code)
+        out = {"code": code, "message": message, "serious": bool(entry.get("serious", False))}
+        if entry.get("accepted_by"):
+            out["accepted_by"] = str(entry["accepted_by"])
+    else:
+        out = {"code": LEGACY_CODE, "message": str(entry), "serious": False}
+    if stage is not None:
+        out["stage"] = stage
+    if source is not None:
+        out["source"] = source
+    return out
+
+
+def _read(path: Path) -> dict | None:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def json_warnings(path: str | Path, stage: str | None = None) -> list[dict]:
+    """The normalised warnings of one stage JSON (none when the file is missing or has none)."""
+    path = Path(path)
+    data = _read(path)
+    entries = (data or {}).get("warnings") or []
+    if not isinstance(entries, list):
+        entries = [entries]
+    return [normalize(e, stage, path.name) for e in entries]
+
+
+def stage_warnings(case_dir: str | Path, stage: str, files: Iterable[str | Path] | None = None) -> list[dict]:
+    """Warnings written by one stage: its files of :data:`STAGE_JSON` under ``case_dir``, or
+    ``files`` (paths) when given. Duplicates (same code and message) are listed once."""
+    paths = [Path(f) for f in files] if files is not None else [Path(case_dir) / f for f in STAGE_JSON.get(stage, ())]
+    return _unique(w for p in paths if p.suffix == ".json" for w in json_warnings(p, stage))
+
+
+def case_warnings(case_dir: str | Path) -> list[dict]:
+    """Every warning of a case, in pipeline order, each with its ``stage``."""
+    return _unique(w for stage in STAGE_JSON for w in stage_warnings(case_dir, stage))
+
+
+def _unique(items: Iterable[dict]) -> list[dict]:
+    seen, out = set(), []
+    for w in items:
+        key = (w.get("stage"), w["code"], w["message"])
+        if key not in seen:
+            seen.add(key)
+            out.append(w)
+    return out
+
+
+def is_accepted(w: Mapping, accept: Iterable[str] = ()) -> bool:
+    """Whether a serious warning is accepted: by its code in ``accept`` or by a policy."""
+    return bool(w.get("accepted_by")) or w.get("code") in set(accept)
+
+
+def unaccepted(warnings: Iterable[Mapping], accept: Iterable[str] = ()) -> list[Mapping]:
+    """The serious warnings that neither ``accept`` (the case's ``accept_warnings``) nor a
+    per-setting policy (``accepted_by``) accepts: each one stops the stage."""
+    accept = set(accept)
+    return [w for w in warnings if w.get("serious") and not is_accepted(w, accept)]
+
+
+def status(w: Mapping, accept: Iterable[str] = ()) -> str:
+    """``"serious"``, ``"accepted"`` (serious but accepted) or ``"note"``."""
+    if not w.get("serious"):
+        return "note"
+    return "accepted" if is_accepted(w, accept) else "serious"
+
+
+def console_line(case_id: str, w: Mapping, accept: Iterable[str] = ()) -> str:
+    """One console line: ``[case/stage] WARNING code: message`` (SERIOUS / accepted marked)."""
+    st = status(w, accept)
+    tag = {"note": "WARNING", "serious": "SERIOUS WARNING", "accepted": "WARNING (serious, accepted)"}[st]
+    how = ""
+    if st == "accepted":
+        how = f" [accepted by {w['accepted_by']}]" if w.get("accepted_by") else " [accepted by accept_warnings]"
+    return f"[{case_id}/{w.get('stage', '?')}] {tag} {w['code']}: {w['message']}{how}"
+
+
+def report_stage(case_id: str, stage: str, files: Iterable[str | Path], accept: Iterable[str] = (),
+                 stream=None) -> list[dict]:
+    """Print the warnings a stage wrote into its JSON ``files`` (once, with case and stage) to
+    ``stream`` (stderr) and the log; raise :class:`SeriousWarningError` listing the serious ones
+    the case does not accept, with how to accept each. Returns the warnings."""
+    stream = sys.stderr if stream is None else stream
+    accept = list(accept)
+    found = stage_warnings(None, stage, files)
+    for w in found:
+        line = console_line(case_id, w, accept)
+        print(line, file=stream)
+        log.warning("%s", line)
+    bad = unaccepted(found, accept)
+    if bad:
+        codes = sorted({w["code"] for w in bad})
+        lines = [f"case '{case_id}', stage {stage}: {len(bad)} serious warning(s) not accepted by the case file:"]
+        lines += [f"  - {w['code']}: {w['message']}" for w in bad]
+        lines.append(f"Check the input and the result; to go on anyway, add to the case file: "
+                     f"accept_warnings: [{', '.join(codes)}]")
+        raise SeriousWarningError("\n".join(lines))
+    return found
+
+
+# --------------------------------------------------------------------------- segmentation quality
+
+
+def segmentation_quality(seg: Mapping | None) -> dict | None:
+    """The ``quality`` object of ``segmentation.json``, read defensively: ``{"score", "threshold",
+    "passed", "failed": [{"check", "value", "message"}, ...]}`` or None when absent (older results)."""
+    q = (seg or {}).get("quality") if isinstance(seg, Mapping) else None
+    if not isinstance(q, Mapping):
+        return None
+
+    def num(v):
+        try:
+            return float(v)
+        except (TypeError, ValueError):
+            return None
+
+    failed = []
+    for r in q.get("reasons") or []:
+        if isinstance(r, Mapping) and not r.get("ok", True):
+            failed.append({"check": str(r.get("check", "?")), "value": r.get("value"),
+                           "message": str(r.get("message", ""))})
+    passed = q.get("passed")
+    return {"score": num(q.get("score")), "threshold": num(q.get("threshold")),
+            "passed": None if passed is None else bool(passed), "failed": failed}
+
+
+def summary_counts(warnings: Sequence[Mapping], accept: Iterable[str] = ()) -> dict:
+    """``{"warnings", "serious", "accepted"}`` counts for the study summary."""
+    st = [status(w, accept) for w in warnings]
+    return {"warnings": len(st), "serious": st.count("serious"), "accepted": st.count("accepted")}
+
+
+# --------------------------------------------------------------------------- fabrication masses
+
+
+def fabrication_for_design(fabrication, lattice):
+    """The fabrication settings that apply to this lattice design, and the warnings about them.
+
+    Weighed masses stand for the design they were printed with (``fabrication.printed_with``:
+    r, t, segments). When the case's ``lattice`` differs they are dropped (the physical porosity
+    of another design is not this one's) with a warning; masses without ``printed_with`` are
+    taken to be of this design. Returns ``(fabrication, [warning, ...])``.
+    """
+    from . import tolerances as tol
+
+    out: list[dict] = []
+    if fabrication.mass_scaffold_g is None and fabrication.mass_prosthesis_g is None:
+        return fabrication, out
+    printed = fabrication.printed_with
+    if printed is None:
+        # nothing recorded to compare with: the masses are taken to be of this design, as before
+        return fabrication, out
+    design = {"radius_mm": lattice.radius_mm, "spacing_mm": lattice.spacing_mm, "segments": lattice.segments}
+    diff = [f"{k} {getattr(printed, k):g} printed vs {v:g} designed" for k, v in design.items()
+            if abs(float(getattr(printed, k)) - float(v)) > tol.FABRICATION_LATTICE_TOL_MM]
+    if not diff:
+        return fabrication, out
+    out.append(warning(
+        "fabrication_masses_other_design",
+        f"the weighed masses ({_g(fabrication.mass_prosthesis_g)} prosthesis, {_g(fabrication.mass_scaffold_g)} "
+        f"scaffold) were printed with another lattice ({'; '.join(diff)}) and are ignored: no physical porosity "
+        f"for this design. Weigh prints of this design, or set the lattice back to fabrication.printed_with."))
+    dropped = fabrication.model_copy(update={"mass_prosthesis_g": None, "mass_scaffold_g": None})
+    return dropped, out
+
+
+def _g(value) -> str:
+    return "–" if value is None else f"{value:g} g"
