@@ -501,6 +501,9 @@ text-align:left;vertical-align:top} th{background:#f0f0f0} td.num{text-align:rig
 .note{font-size:.85em;color:#555} .problems{background:#fff4e5;border:1px solid #f0b86e;padding:.5em 1em}
 .failed{background:#fde8e8} .incomplete{background:#fff6db} pre{white-space:pre-wrap;font-size:.8em;margin:0}
 nav a{margin-right:1em} code{font-size:.9em}
+.check{border:2px solid #c62828;background:#fff8f6;padding:.4em 1em .6em 1em;margin:1em 0}
+.check.clear{border-color:#2e7d32;background:#f3faf3} .check h2{margin-top:.3em;border:none}
+tr.serious td{background:#fde8e8;font-weight:600} tr.accepted td{background:#fff6db}
 """
 
 
@@ -547,12 +550,53 @@ def _write_text(path: Path, text: str) -> Path:
     return path
 
 
+def check_box_html(warnings: Sequence[Mapping], accept: Iterable[str] = (), quality: Mapping | None = None) -> str:
+    """The "Check before printing" box: every warning of the case (stage, status, code, message;
+    serious first) and the segmentation quality score with its failed checks when recorded."""
+    from .checks import status
+
+    accept = list(accept)
+    order = {"serious": 0, "accepted": 1, "note": 2}
+    rows = sorted(warnings, key=lambda w: order[status(w, accept)])
+    n_serious = sum(status(w, accept) == "serious" for w in rows)
+    q_failed = quality is not None and quality.get("passed") is False
+    clear = not rows and not q_failed
+    parts = [f"<div class=\"check{' clear' if clear else ''}\" id=\"check\"><h2>Check before printing</h2>"]
+    if quality is not None:
+        score, thr = quality.get("score"), quality.get("threshold")
+        verdict = {True: "passed", False: "FAILED", None: "not judged"}[quality.get("passed")]
+        parts.append(f"<p><b>Segmentation quality:</b> score {html.escape(_fmt(score, 2))} "
+                     f"(threshold {html.escape(_fmt(thr, 2))}): {verdict}.</p>")
+        if quality.get("failed"):
+            parts.append("<ul>" + "".join(
+                f"<li><code>{html.escape(r['check'])}</code> = {html.escape(_fmt(r.get('value'), 3))}: "
+                f"{html.escape(r.get('message', ''))}</li>" for r in quality["failed"]) + "</ul>")
+    if rows:
+        parts.append(f"<p>{len(rows)} warning(s) from the stages, {n_serious} serious and not accepted"
+                     + (f"; accepted codes: <code>{html.escape(', '.join(accept))}</code>" if accept else "")
+                     + ". Read each before sending the files to the printer.</p>")
+        body = [[w.get("stage", "?"), {"serious": "SERIOUS", "accepted": "serious, accepted",
+                                       "note": "note"}[status(w, accept)]
+                 + (f" ({w['accepted_by']})" if w.get("accepted_by") else ""), w["code"], w["message"]]
+                for w in rows]
+        parts.append(table_html({"columns": ["stage", "status", "code", "message"], "rows": body},
+                                [status(w, accept) if status(w, accept) != "note" else "" for w in rows]))
+    elif not q_failed:
+        parts.append("<p>No stage of this case wrote a warning.</p>")
+    parts.append("</div>")
+    return "\n".join(parts)
+
+
 def case_index_html(case_id: str, figures: Mapping[str, Path], tables: Mapping[str, dict], out_dir: Path,
-                    problems: Sequence[str] = (), artefacts: Mapping[str, str | os.PathLike] | None = None) -> str:
-    """The text of a case's index.html (figures by relative path)."""
+                    problems: Sequence[str] = (), artefacts: Mapping[str, str | os.PathLike] | None = None,
+                    check_box: str | None = None) -> str:
+    """The text of a case's index.html (figures by relative path); ``check_box``: the HTML of
+    :func:`check_box_html`, shown at the top."""
     parts = [f"<h1>Case {html.escape(case_id)}</h1>",
              f"<p class=\"note\">mandible-scaffold case report, written {time.strftime('%Y-%m-%d %H:%M:%S')}. "
              f"Coordinates are LPS millimetres (x to the patient's left, y posterior, z superior).</p>"]
+    if check_box:
+        parts.append(check_box)
     sections = [(n, FIGURES[n][2]) for n in figures] + [(f"table-{n}", t["title"]) for n, t in tables.items()]
     parts.append("<nav>" + "".join(f"<a href=\"#{n}\">{html.escape(t)}</a>" for n, t in sections) + "</nav>")
     if problems:
@@ -572,6 +616,20 @@ def case_index_html(case_id: str, figures: Mapping[str, Path], tables: Mapping[s
     for name, table in tables.items():
         parts.append(f"<h2 id=\"table-{name}\">{html.escape(table['title'])}</h2>{table_html(table)}")
     return _page(f"Case {case_id}", "\n".join(parts))
+
+
+def case_checks(artefacts: Mapping[str, str | os.PathLike], provenance: Mapping | None = None):
+    """``(warnings, accepted codes, segmentation quality)`` of a case, for :func:`check_box_html`:
+    the warnings of every stage JSON beside the artefacts, the case's ``accept_warnings`` from
+    the provenance record's config."""
+    from .checks import case_warnings, segmentation_quality
+
+    dirs = {Path(p).parent for p in artefacts.values() if p is not None}
+    case_dir = min(dirs, key=lambda d: len(d.parts)) if dirs else None
+    warnings = case_warnings(case_dir) if case_dir is not None else []
+    accept = ((provenance or {}).get("config") or {}).get("accept_warnings") or ()
+    seg = read_json(artefacts.get("segmentation")) if artefacts.get("segmentation") else None
+    return warnings, list(accept), segmentation_quality(seg)
 
 
 def write_case_report(case_id: str, artefacts: Mapping[str, str | os.PathLike], out_dir: str | os.PathLike,
@@ -594,7 +652,9 @@ def write_case_report(case_id: str, artefacts: Mapping[str, str | os.PathLike], 
             _write_text(tmp / "tables" / f"{name}.html",
                         _page(f"{case_id}: {table['title']}", f"<h2>{html.escape(table['title'])}</h2>"
                                                                + table_html(table)))
-        _write_text(tmp / "index.html", case_index_html(case_id, figures, tables, tmp, problems, artefacts))
+        box = check_box_html(*case_checks(artefacts, provenance))
+        _write_text(tmp / "index.html", case_index_html(case_id, figures, tables, tmp, problems, artefacts,
+                                                        check_box=box))
         out_dir.mkdir(parents=True, exist_ok=True)
         for item in ("figures", "tables", "index.html"):
             target = out_dir / item
@@ -699,7 +759,8 @@ def case_error(logs_dir: str | os.PathLike) -> tuple[str, str] | None:
 
 #: Leading CSV columns; the others (repair distances, stage times) follow sorted.
 SUMMARY_COLUMNS = (
-    ["case", "status", "failed_stage", "error"]
+    ["case", "status", "failed_stage", "error", "warnings", "serious_warnings", "accepted_warnings",
+     "warning_codes"]
     + [f"volume_{m}_mm3" for m in MESHES]
     + [f"watertight_{m}" for m in MESHES]
     + ["porosity_" + k.split(".", 1)[1] for k in POROSITY_KEYS]
@@ -745,6 +806,7 @@ def case_summary(case_dir: str | os.PathLike, logs_dir: str | os.PathLike | None
     if seg is not None:
         row["segmentation_voxels"] = number(seg.get("voxels"))
         row["segmentation_volume_mm3"] = number(seg.get("volume_mm3"))
+    _case_warnings_row(case_dir, row, problems)
     bench = stage_benchmarks(sorted(logs_dir.glob("*.benchmark.tsv"))) if logs_dir.is_dir() else None
     if bench and bench["stages"]:
         for stage, b in bench["stages"].items():
@@ -768,6 +830,22 @@ def case_summary(case_dir: str | os.PathLike, logs_dir: str | os.PathLike | None
     if problems:
         row["error"] = "; ".join(filter(None, [row.get("error"), *problems]))
     return row
+
+
+def _case_warnings_row(case_dir: Path, row: dict, problems: list[str]) -> None:
+    """Warning counts and codes of a case into its summary row; the warnings themselves under
+    ``_warnings`` (not a CSV column) for the study page."""
+    from .checks import case_warnings, summary_counts
+
+    found = case_warnings(case_dir)
+    prov = read_json(case_dir / "provenance.json", problems) or {}
+    accept = (prov.get("config") or {}).get("accept_warnings") or ()
+    counts = summary_counts(found, accept)
+    row.update(warnings=counts["warnings"], serious_warnings=counts["serious"],
+               accepted_warnings=counts["accepted"],
+               warning_codes=" ".join(sorted({w["code"] for w in found})))
+    row["_warnings"] = found
+    row["_accept"] = list(accept)
 
 
 def _flatten(d: Mapping, prefix: str = "") -> dict:
@@ -808,7 +886,7 @@ def study_summary(case_dirs: Iterable[str | os.PathLike], out_csv: str | os.Path
             rows.append({"case": c.name, "status": "failed", "failed_stage": "summary",
                          "error": f"summary could not read the case: {exc}"})
     columns = list(SUMMARY_COLUMNS)
-    extra = sorted({k for r in rows for k in r if k not in columns},
+    extra = sorted({k for r in rows for k in r if k not in columns and not k.startswith("_")},
                    key=lambda k: (not k.startswith("repair_"), not k.startswith("time_"), k))
     columns += extra
     _write_csv(Path(out_csv), rows, columns)
@@ -918,7 +996,7 @@ _STUDY_TABLE = [("case", "case"), ("status", "status"), ("failed stage", "failed
                 ("prosthesis (cm³)", "volume_prosthesis_mm3"), ("scaffold (cm³)", "volume_scaffold_mm3"),
                 ("practical porosity (%)", "porosity_practical"), ("exact porosity (%)", "porosity_theoretical_exact"),
                 ("physical porosity (%)", "porosity_physical"), ("symmetry RMS (mm)", "symmetry_rms_mm"),
-                ("time (s)", "time_total_s"), ("peak RSS (MB)", "max_rss_mb")]
+                ("warnings (serious)", "warnings"), ("time (s)", "time_total_s"), ("peak RSS (MB)", "max_rss_mb")]
 
 
 def study_html(rows: Sequence[dict], plots: Mapping[str, Path], out_dir: Path, csv_path: Path | None = None,
@@ -940,6 +1018,10 @@ def study_html(rows: Sequence[dict], plots: Mapping[str, Path], out_dir: Path, c
             val = r.get(key)
             if key.startswith("volume_"):
                 val = number(val) / 1e3 if number(val) is not None else None
+            if key == "warnings":
+                n = r.get("warnings")
+                cells.append("–" if n is None else html.escape(f"{n} ({r.get('serious_warnings', 0)})"))
+                continue
             if key == "case":
                 idx = Path((case_dirs or {}).get(r["case"], out_dir.parent / r["case"])) / "report" / "index.html"
                 rel = Path(os.path.relpath(idx, out_dir)).as_posix()
@@ -959,6 +1041,20 @@ def study_html(rows: Sequence[dict], plots: Mapping[str, Path], out_dir: Path, c
                                f"<td>{html.escape(r['status'])}</td><td>{html.escape(str(r.get('failed_stage') or '–'))}"
                                f"</td><td><pre>{html.escape(str(r.get('error') or ''))}</pre></td></tr>"
                                for r in bad) + "</tbody></table>")
+    warned = [r for r in rows if r.get("_warnings")]
+    if warned:
+        from .checks import status
+
+        body, classes = [], []
+        for r in warned:
+            for w in r["_warnings"]:
+                st = status(w, r.get("_accept", ()))
+                body.append([r["case"], w.get("stage", "?"), st, w["code"], w["message"]])
+                classes.append(st if st != "note" else "")
+        parts.append("<h2 id=\"warnings\">Warnings (check before printing)</h2>"
+                     + table_html({"columns": ["case", "stage", "status", "code", "message"], "rows": body,
+                                   "note": "Every warning written by the stages of each case; serious ones stop "
+                                           "a stage unless the case accepts them."}, classes))
     for name, path in plots.items():
         rel = Path(os.path.relpath(path, out_dir)).as_posix()
         parts.append(f"<h2>{html.escape(name.capitalize())}</h2><figure><img src=\"{html.escape(rel)}\" "
@@ -977,6 +1073,7 @@ def write_study_summary(case_ids: Sequence[str], results: str | os.PathLike = "r
     returns the HTML path, or None when it failed.
     """
     out_dir = Path(out_dir) if out_dir is not None else Path(results) / STUDY_DIR
+    case_ids = list(case_ids) + [c for c in result_cases(results, logs) if c not in case_ids]
     try:
         if STUDY_DIR in case_ids and out_dir == Path(results) / STUDY_DIR:
             raise ConfigError(f"a case is named '{STUDY_DIR}', the folder of the study summary; rename the case")
@@ -992,6 +1089,28 @@ def write_study_summary(case_ids: Sequence[str], results: str | os.PathLike = "r
             if (Path(results) / c / "report" / "index.html").is_file()]
     # `snakemake --report` refuses a DAG with missing report outputs; its targets are the cases done
     _write_text(out_dir / "report_targets.txt", "".join(f"{t}\n" for t in done))
-    print(f"study summary: {out_dir / 'index.html'}; Snakemake report of the {len(done)} finished case(s): "
-          f"snakemake --report report.zip $(cat {out_dir / 'report_targets.txt'})")
+    if done:
+        print(f"study summary of {len(case_ids)} case(s): {out_dir / 'index.html'}; Snakemake report of the "
+              f"{len(done)} case(s) with a report: snakemake --report report.zip $(cat {out_dir / 'report_targets.txt'})")
+    else:
+        print(f"study summary of {len(case_ids)} case(s): {out_dir / 'index.html'} (no case report yet: "
+              f"the run stopped before report_case, e.g. at a target such as repair.stl)")
     return out_dir / "index.html"
+
+
+def result_cases(results: str | os.PathLike = "results", logs: str | os.PathLike = "logs") -> list[str]:
+    """Ids of every case with results (or logs) on disk: the study summary keeps cases of earlier
+    runs, each as its last run left it."""
+    from .checks import STAGE_JSON
+
+    known = set(ARTEFACTS.values()) | {f for files in STAGE_JSON.values() for f in files}
+    found = set()
+    for root, markers in ((Path(results), known), (Path(logs), None)):
+        if not root.is_dir():
+            continue
+        for d in root.iterdir():
+            if not d.is_dir() or d.name.startswith((".", "_")) or not re.fullmatch(r"[A-Za-z0-9_-]+", d.name):
+                continue
+            if markers is None or any((d / m).exists() for m in markers) or (d / "phantom").is_dir():
+                found.add(d.name)
+    return sorted(found)

@@ -1,0 +1,146 @@
+"""The warnings channel: console once with case and stage, serious ones stop a stage unless
+accepted, the "Check before printing" box, the study summary; fabrication masses and their design."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from pathlib import Path
+
+import pytest
+
+from mandible_scaffold import checks
+from mandible_scaffold.config import parse_case, parse_fabrication, parse_lattice
+from mandible_scaffold.report import study_summary, write_case_report, write_study_summary
+from mandible_scaffold.workflow import stage_logging
+
+
+def write(path: Path, data) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data))
+    return path
+
+
+def test_warning_entries_legacy_and_dicts():
+    assert checks.normalize("pore size 2000 µm", "metrics") == {
+        "code": "note", "message": "pore size 2000 µm", "serious": False, "stage": "metrics"}
+    w = checks.warning("dicom_files_dropped", "2 files left out", serious=True, accepted_by="input.on_bad_file: skip")
+    assert checks.normalize(w)["accepted_by"] == "input.on_bad_file: skip"
+    with pytest.raises(ValueError, match="snake_case"):
+        checks.warning("Bad Code", "x")
+    # a partial dict from another stage is completed, not refused
+    assert checks.normalize({"message": "m"})["code"] == "note"
+
+
+def test_stage_warnings_go_to_console_once_and_serious_ones_stop(tmp_path):
+    seg = write(tmp_path / "segmentation.json", {"warnings": [
+        "tilt corrected",
+        {"code": "segmentation_quality_low", "message": "score 0.41 below 0.6", "serious": True},
+        {"code": "segmentation_quality_low", "message": "score 0.41 below 0.6", "serious": True}]})
+    out = io.StringIO()
+    with pytest.raises(checks.SeriousWarningError) as err:
+        checks.report_stage("p7", "segment", [seg], accept=(), stream=out)
+    lines = out.getvalue().splitlines()
+    assert lines == ["[p7/segment] WARNING note: tilt corrected",
+                     "[p7/segment] SERIOUS WARNING segmentation_quality_low: score 0.41 below 0.6"]
+    assert "accept_warnings: [segmentation_quality_low]" in str(err.value) and "p7" in str(err.value)
+    out = io.StringIO()
+    found = checks.report_stage("p7", "segment", [seg], accept=("segmentation_quality_low",), stream=out)
+    assert len(found) == 2 and "accepted by accept_warnings" in out.getvalue()
+
+
+def test_policy_accepts_its_own_warning(tmp_path):
+    ct = write(tmp_path / "ct.json", {"warnings": [checks.warning(
+        "dicom_slices_interpolated", "1 slice missing at z = -36.00 mm", True, "input.on_missing_slice: interpolate")]})
+    out = io.StringIO()
+    checks.report_stage("c", "import_ct", [ct], stream=out)
+    assert "[accepted by input.on_missing_slice: interpolate]" in out.getvalue()
+
+
+def test_stage_logging_fails_the_stage_on_a_serious_warning(tmp_path, capsys):
+    out_json = tmp_path / "results" / "c1" / "plane.json"
+
+    with pytest.raises(checks.SeriousWarningError):
+        with stage_logging(tmp_path / "logs" / "repair.log", "repair", "c1", outputs=[out_json], accept=()):
+            write(out_json, {"warnings": [checks.warning("repair_plane_unreliable", "confidence 0.2", True)]})
+    err = capsys.readouterr().err
+    assert err.count("[c1/repair] SERIOUS WARNING repair_plane_unreliable: confidence 0.2") == 1
+    assert "ERROR" in err and "accept_warnings: [repair_plane_unreliable]" in err
+    assert "repair_plane_unreliable" in (tmp_path / "logs" / "repair.log").read_text()
+    with stage_logging(tmp_path / "logs" / "repair.log", "repair", "c1", outputs=[out_json],
+                       accept=("repair_plane_unreliable",)):
+        pass
+
+
+def test_accept_warnings_in_case_and_empty_sections_are_defaults():
+    case = parse_case({"case": {"id": "x"}, "input": {"kind": "phantom"}, "fabrication": None, "lattice": None,
+                       "accept_warnings": ["segmentation_quality_low"]})
+    assert case.fabrication.beam_diameter_mm == 0.4 and case.lattice.spacing_mm == 3.0
+    assert case.accept_warnings == ("segmentation_quality_low",)
+
+
+def test_masses_of_another_design_are_dropped_with_a_warning():
+    from mandible_scaffold.analysis import scaffold_metrics
+
+    fab = {"mass_prosthesis_g": 11.9, "mass_scaffold_g": 4.5,
+           "printed_with": {"radius_mm": 1.0, "spacing_mm": 3.0, "segments": 32}}
+    same = scaffold_metrics({"radius_mm": 1.0, "spacing_mm": 3.0}, fab, 10000.0, 3700.0)
+    assert same["porosity"]["physical"]["value"] == pytest.approx(0.622, abs=1e-3)
+    assert not [w for w in same["warnings"] if isinstance(w, dict)]
+    other = scaffold_metrics({"radius_mm": 0.8, "spacing_mm": 3.0}, fab, 10000.0, 4500.0)
+    assert other["porosity"]["physical"] is None
+    (w,) = [w for w in other["warnings"] if isinstance(w, dict)]
+    assert w["code"] == "fabrication_masses_other_design" and "radius_mm 1 printed vs 0.8 designed" in w["message"]
+    # no accuracy of one design against another
+    assert "137" not in json.dumps(other)
+    kept, notes = checks.fabrication_for_design(parse_fabrication({"mass_prosthesis_g": 11.9, "mass_scaffold_g": 4.5}),
+                                                parse_lattice({"radius_mm": 0.8}))
+    assert kept.mass_scaffold_g == 4.5 and notes == []  # nothing recorded: taken as this design
+
+
+def _case(tmp_path, cid="c1", quality=True):
+    d = tmp_path / "results" / cid
+    seg = {"method": "hu", "voxels": 10, "warnings": [
+        {"code": "segmentation_quality_low", "message": "score 0.41 below the 0.6 threshold", "serious": True}]}
+    if quality:
+        seg["quality"] = {"score": 0.41, "threshold": 0.6, "passed": False, "reasons": [
+            {"check": "volume_cm3", "value": 130.0, "ok": False, "message": "volume above the adult range"},
+            {"check": "shells", "value": 1, "ok": True, "message": "one piece"}]}
+    write(d / "segmentation.json", seg)
+    write(d / "metrics.json", {"warnings": ["pore size 2000 µm is outside the recommended 100-500 µm"]})
+    write(d / "provenance.json", {"config": {"accept_warnings": ["segmentation_quality_low"]}})
+    return d
+
+
+def test_case_report_box_at_the_top(tmp_path):
+    d = _case(tmp_path)
+    artefacts = {"segmentation": d / "segmentation.json", "metrics": d / "metrics.json"}
+    index = write_case_report("c1", artefacts, d / "report",
+                              provenance={"config": {"accept_warnings": ["segmentation_quality_low"]}})
+    page = index.read_text()
+    box = page.index("Check before printing")
+    assert box < page.index("<h2 id=\"table-")
+    for text in ("segmentation_quality_low", "serious, accepted", "pore size 2000 µm", "score 0.41",
+                 "threshold 0.60", "FAILED", "volume_cm3", "volume above the adult range"):
+        assert text in page[box:], text
+    assert "one piece" not in page  # passed checks are not listed
+    # older results without a quality object: the box still lists the warnings
+    d2 = _case(tmp_path, "c2", quality=False)
+    page = write_case_report("c2", {"segmentation": d2 / "segmentation.json"}, d2 / "report").read_text()
+    assert "Check before printing" in page and "Segmentation quality" not in page
+    assert "SERIOUS" in page  # not accepted here: no provenance given
+
+
+def test_study_summary_lists_warnings_and_keeps_earlier_cases(tmp_path):
+    _case(tmp_path, "first")
+    res = tmp_path / "results"
+    write_study_summary(["first"], results=res, logs=tmp_path / "logs", expected=())
+    _case(tmp_path, "second")
+    write_study_summary(["second"], results=res, logs=tmp_path / "logs", expected=())  # a later invocation
+    rows = list(csv.DictReader(open(res / "_study" / "summary.csv")))
+    assert [r["case"] for r in rows] == ["second", "first"]
+    assert rows[0]["warnings"] == "2" and rows[0]["accepted_warnings"] == "1" and rows[0]["serious_warnings"] == "0"
+    assert "segmentation_quality_low" in rows[0]["warning_codes"]
+    page = (res / "_study" / "index.html").read_text()
+    assert "Warnings (check before printing)" in page and page.count("pore size 2000 µm") == 2
