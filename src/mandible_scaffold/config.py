@@ -164,8 +164,34 @@ class MaskInput(StrictModel):
         return self
 
 
+class MeshInput(StrictModel):
+    """A mandible surface mesh segmented elsewhere (3D Slicer, Mimics, a planning tool).
+
+    Open planar cut faces are capped, loose fragments dropped (and reported); two pieces are kept
+    when they are the stumps of a segmental defect. Replaces CT import, segmentation and marching
+    cubes: the chain starts at ``original.stl``.
+    """
+
+    kind: Literal["mesh"]
+    path: Path = Field(description="STL, PLY, OBJ, glTF/GLB or OFF file of the mandible surface.")
+    unit_mm: float = Field(1.0, gt=0, description="Millimetres per file unit (1000 for a mesh in metres, "
+                                                  "as glTF files usually are).")
+    frame: Literal["LPS", "RAS"] = Field(
+        "LPS", description="Patient frame of the file's coordinates: LPS (DICOM; 3D Slicer's default since "
+                           "4.11) or RAS (x and y flipped on reading).")
+    min_fragment_mm3: float = Field(tol.MESH_MIN_FRAGMENT_MM3, ge=0,
+                                    description="Pieces whose convex hull holds less than this are loose "
+                                                "fragments, dropped and reported, mm^3.")
+    cut_planarity_mm: float = Field(tol.MESH_CUT_PLANARITY_MM, gt=0, le=5,
+                                    description="A hole whose border lies within this of a plane is a "
+                                                "resection cut and is capped flat, mm.")
+    small_hole_mm: float = Field(tol.MESH_SMALL_HOLE_MM, ge=0, le=50,
+                                 description="A non-planar hole with a border up to this long is closed; "
+                                             "longer ones stop the import with an error naming them, mm.")
+
+
 InputSettings = Annotated[
-    Union[PhantomInput, DicomInput, VolumeInput, RawInput, MaskInput], Field(discriminator="kind")
+    Union[PhantomInput, DicomInput, VolumeInput, RawInput, MaskInput, MeshInput], Field(discriminator="kind")
 ]
 
 
@@ -519,8 +545,9 @@ class CaseConfig(StrictModel):
 
     @model_validator(mode="after")
     def _teeth_need_ct(self):
-        if self.input.kind == "mask" and self.prosthesis.teeth == "hu":
-            raise ValueError("prosthesis.teeth = hu finds the teeth in the CT, but input.kind = mask has no CT: "
+        if self.input.kind in ("mask", "mesh") and self.prosthesis.teeth == "hu":
+            raise ValueError(f"prosthesis.teeth = hu finds the teeth in the CT, but input.kind = {self.input.kind} "
+                             "has no CT: "
                              "use teeth: auto (none for a mask), plane with prosthesis.occlusal_plane, or none")
         return self
 
@@ -544,7 +571,7 @@ class StudyConfig(StrictModel):
 # --------------------------------------------------------------------------- loading
 
 
-_INPUT_KINDS = {"phantom", "dicom", "volume", "raw", "mask"}
+_INPUT_KINDS = {"phantom", "dicom", "volume", "raw", "mask", "mesh"}
 
 
 def _format_errors(err: ValidationError, source: str) -> str:

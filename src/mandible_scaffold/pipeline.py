@@ -92,6 +92,24 @@ def run_reconstruct(settings: SurfaceSettings, mask_path: str | Path, out_mesh: 
     write_json(qa, out_qa)
 
 
+def run_import_mesh(inp, out_mesh: str | Path, out_qa: str | Path, max_shells: int = 1) -> None:
+    """A surface mesh file (``input.kind: mesh``) → ``original.stl`` (LPS mm, cuts capped) and its QA.
+
+    ``max_shells`` is 2 when a segmental defect leaves two stumps; the import report (capped cuts,
+    dropped fragments, warnings) is ``original.qa.json`` → ``mesh_import``."""
+    from .meshinput import import_mesh
+    from .meshqa import require_qa, snap_to_stl_precision, write_json, write_mesh
+
+    mesh, report = import_mesh(inp.path, inp, max_pieces=max_shells)
+    mesh = snap_to_stl_precision(mesh)
+    qa = require_qa(mesh, stage="import_mesh (original.stl)", max_shells=max_shells)
+    for w in report["warnings"]:
+        log.warning("%s", w["message"])
+    write_mesh(mesh, out_mesh)
+    write_json({**qa, "mesh_import": {k: v for k, v in report.items() if k != "warnings"},
+                "warnings": report["warnings"]}, out_qa)
+
+
 def _volume_report(volume) -> dict:
     meta = {k: v for k, v in volume.meta.items() if k != "warnings"}
     return {

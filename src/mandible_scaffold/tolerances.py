@@ -219,3 +219,16 @@ MASK_MAX_FOREGROUND_FRACTION = 0.5
 #: Lattice values of the printed parts (fabrication.printed_with) and of the design agree when they
 #: differ by less than this (mm): the weighed masses then belong to this design.
 FABRICATION_LATTICE_TOL_MM = 1e-6
+
+# --------------------------------------------------------------------------- mesh input (input.kind: mesh)
+#: Pieces of an input mesh whose convex hull holds less than this are loose fragments (a tooth,
+#: a bone chip, a segmentation island), dropped and reported, mm³. The smallest real stump of a
+#: segmental defect (a condylar process) has a hull of several cm³.
+MESH_MIN_FRAGMENT_MM3 = 1000.0
+#: A boundary loop whose vertices all lie within this of their best-fit plane is a resection cut
+#: (capped planar), mm.
+MESH_CUT_PLANARITY_MM = 0.25
+#: A non-planar boundary loop at most this long is an export glitch, closed, mm.
+MESH_SMALL_HOLE_MM = 6.0
+#: Faces within this of a plane (all three corners) are on a cut face (open samples), mm.
+MESH_CUT_FACE_TOL_MM = 1e-3

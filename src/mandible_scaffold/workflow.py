@@ -31,6 +31,7 @@ STAGE_MODULES: dict[str, tuple[str, ...]] = {
     "import_ct": ("ctio", "dicom", "volume"),
     "segment": ("segmentation", "ctio", "volume"),
     "reconstruct": ("surface", "meshqa", "volume"),
+    "import_mesh": ("meshinput", "meshqa"),
     "repair": ("repair", "defect", "symmetry", "surface", "meshqa"),
     "prosthesis": ("prosthesis", "defect", "symmetry", "surface", "meshqa", "volume"),
     "scaffold": ("lattice", "meshqa"),
@@ -138,6 +139,17 @@ class Study:
             raise ConfigError(f"case '{case_id}': input.path = '{inp.path}' not found")
         return [str(inp.path)]
 
+    def mesh_source(self, case_id: str) -> dict[str, str]:
+        """Input of the mesh import: the case's mesh file; for any other kind a file no rule makes,
+        so Snakemake builds ``original.stl`` by the reconstruct rule instead (see rules/mesh.smk)."""
+        inp = self.cases[case_id].input
+        if inp.kind != "mesh":
+            return {"mesh": f"results/{case_id}/.input-kind-{inp.kind}-is-not-a-mesh"}
+        if not Path(inp.path).is_file():
+            raise ConfigError(f"case '{case_id}': input.path = '{inp.path}' not found (relative paths are "
+                              "relative to the project root)")
+        return {"mesh": str(inp.path)}
+
     def has_defect(self, case_id: str) -> bool:
         return self.cases[case_id].defect is not None
 
@@ -163,7 +175,7 @@ class Study:
         case = self.cases[case_id]
         base = f"results/{case_id}"
         inputs = {"repair": f"{base}/repair.stl", "plane": f"{base}/plane.json"}
-        if case.input.kind != "mask" and case.prosthesis.teeth in ("auto", "hu", "plane"):
+        if case.input.kind not in ("mask", "mesh") and case.prosthesis.teeth in ("auto", "hu", "plane"):
             inputs["ct"] = f"{base}/ct.nrrd"
         return inputs
 
@@ -175,8 +187,10 @@ class Study:
 
     def report_artefacts(self, case_id: str) -> list[str]:
         """Names of :data:`mandible_scaffold.report.ARTEFACTS` this case produces."""
-        names = ["original", "original_qa", "mask", "segmentation"]
-        if self.cases[case_id].input.kind != "mask":
+        names = ["original", "original_qa"]
+        if self.cases[case_id].input.kind != "mesh":   # a mesh input has no mask and no CT
+            names += ["mask", "segmentation"]
+        if self.cases[case_id].input.kind not in ("mask", "mesh"):
             names.append("ct")
         if self.has_defect(case_id):
             names += ["mirror", "repair", "repair_qa", "plane", "prosthesis", "prosthesis_qa",
