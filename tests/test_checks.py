@@ -144,3 +144,31 @@ def test_study_summary_lists_warnings_and_keeps_earlier_cases(tmp_path):
     assert "segmentation_quality_low" in rows[0]["warning_codes"]
     page = (res / "_study" / "index.html").read_text()
     assert "Warnings (check before printing)" in page and page.count("pore size 2000 µm") == 2
+
+
+def test_stage_outputs_honour_the_umask(tmp_path):
+    import os
+    import stat
+    import tempfile
+
+    out = tmp_path / "results" / "c1" / "scaffold.stl"
+    out.parent.mkdir(parents=True)
+    old = os.umask(0o022)
+    try:
+        with stage_logging(tmp_path / "logs" / "scaffold.log", "scaffold", "c1", outputs=[out, out.parent / "report"],
+                           accept=()):
+            fd, tmp = tempfile.mkstemp(dir=out.parent)  # what every atomic writer does: mode 0600
+            os.close(fd)
+            os.replace(tmp, out)
+            (out.parent / "report").mkdir()
+            fd, tmp = tempfile.mkstemp(dir=out.parent / "report")
+            os.close(fd)
+        assert stat.S_IMODE(out.stat().st_mode) == 0o644
+        assert stat.S_IMODE(Path(tmp).stat().st_mode) == 0o644
+        assert stat.S_IMODE((out.parent / "report").stat().st_mode) == 0o755
+        # the study summary and report pages are written with the mode too
+        write_study_summary(["c1"], results=tmp_path / "results", logs=tmp_path / "logs", expected=())
+        for f in (tmp_path / "results" / "_study").iterdir():
+            assert stat.S_IMODE(f.stat().st_mode) == 0o644, f
+    finally:
+        os.umask(old)

@@ -336,7 +336,9 @@ def test_read_input_relative_path(tmp_path, monkeypatch):
     write_series(ramp_volume(), tmp_path / "ct")
     monkeypatch.chdir(tmp_path)
     out = read_input(DicomInput(kind="dicom", path="ct"))
-    assert out.shape == (12, 10, 8) and out.meta["source"] == str((tmp_path / "ct").resolve())
+    # recorded as given, relative to the project: no absolute path in the results (clones agree)
+    assert out.shape == (12, 10, 8) and out.meta["source"] == "ct"
+    assert read_input(DicomInput(kind="dicom", path=tmp_path / "ct")).meta["source"] == "ct"
 
 
 # --------------------------------------------------------------------------- raw

@@ -109,3 +109,28 @@ def test_case_provenance_record(series, tmp_path):
     assert len(sw["mandible_scaffold_source_sha256"]) == 16
     assert disk["benchmarks"]["stages"]["segment"]["s"] == pytest.approx(2.5)
     assert rec["input"] == disk["input"]
+
+
+def test_run_metadata_moves_out_of_results(tmp_path):
+    from mandible_scaffold.provenance import case_provenance, separate_run_metadata, split_run_metadata
+
+    clean, run = split_run_metadata({"volume_mm3": 1.0, "timing_s": {"a": 0.5},
+                                     "report": {"total_s": 3.2, "cells": 7, "timings_s": {"x": 1}}})
+    assert clean == {"volume_mm3": 1.0, "report": {"cells": 7}}
+    assert run == {"timing_s": {"a": 0.5}, "report.total_s": 3.2, "report.timings_s": {"x": 1}}
+
+    res, logs = tmp_path / "results" / "c", tmp_path / "logs" / "c"
+    res.mkdir(parents=True)
+    logs.mkdir(parents=True)
+    qa = res / "scaffold.qa.json"
+    qa.write_text(json.dumps({"volume_mm3": 2.0, "report": {"total_s": 4.0}}))
+    plain = res / "metrics.json"
+    plain.write_text(json.dumps({"porosity": 0.6}))
+    before = plain.read_bytes()
+    moved = separate_run_metadata([qa, plain], logs / "scaffold.run.json")
+    assert moved == {"scaffold.qa.json": {"report.total_s": 4.0}}
+    assert json.loads(qa.read_text()) == {"volume_mm3": 2.0, "report": {}}
+    assert plain.read_bytes() == before, "a result without run metadata is left as it is"
+    (logs / "scaffold.benchmark.tsv").write_text("s\th:m:s\n1.0\t0:00:01\n")
+    prov = case_provenance({"case": {"id": "c"}}, [], [logs / "scaffold.benchmark.tsv"])
+    assert prov["stage_run_metadata"] == {"scaffold": {"scaffold.qa.json": {"report.total_s": 4.0}}}

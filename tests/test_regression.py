@@ -183,7 +183,11 @@ def test_reproducibility_diff_sees_differences(tmp_path):
         (d / "segmentation.json").write_text(json.dumps({"volume_mm3": volume, "timing_s": {"x": seconds}}))
         (d / "metrics.json").write_text(json.dumps({"porosity": {"practical": {"value": 0.6}}}))
         (d / "part.stl").write_bytes(b"\0" * 84)
-    assert reg.reproducibility_diff(a, b) == [], "timings are volatile"
+    # results hold no timings (stages move them to logs/): one left in a result is a difference
+    assert reg.reproducibility_diff(a, b) == ["segmentation.json.timing_s.x: 1.5 != 2.5"]
+    for d in (a, b):
+        (d / "segmentation.json").write_text(json.dumps({"volume_mm3": 100.0}))
+    assert reg.reproducibility_diff(a, b) == []
     (b / "metrics.json").write_text(json.dumps({"porosity": {"practical": {"value": 0.6000001}}}))
     (b / "part.stl").write_bytes(b"\0" * 83 + b"\1")
     problems = reg.reproducibility_diff(a, b)

@@ -42,25 +42,30 @@ DOWNSTREAM = {"repair", "prosthesis", "scaffold", "metrics", "export", "report_c
 
 @pytest.fixture(scope="module")
 def project(tmp_path_factory):
-    """A copy of the workflow files (not results) in a temporary folder."""
+    """A copy of the workflow files (not results) in a temporary folder, with a snapshot of the
+    package (``pkg/``, first on PYTHONPATH of every run): code hashes then stay what they were
+    at the start, whatever else changes in the source tree meanwhile."""
     dst = tmp_path_factory.mktemp("project")
     for name in ("Snakefile", "rules", "scripts", "config"):
         src = ROOT / name
         (shutil.copytree if src.is_dir() else shutil.copy)(src, dst / name)
+    shutil.copytree(Path(workflow.__file__).parent, dst / "pkg" / "mandible_scaffold",
+                    ignore=shutil.ignore_patterns("__pycache__"))
     return dst
 
 
-def snakemake(project, configfile, *args, check=True):
+def snakemake(project, configfile, *args, check=True, env=None):
     cmd = [sys.executable, "-m", "snakemake", "--cores", "2", "--configfile", str(configfile), *args]
-    proc = subprocess.run(cmd, cwd=project, capture_output=True, text=True, timeout=900)
+    env = {"PYTHONPATH": str(Path(project) / "pkg"), **(env or {})}
+    proc = subprocess.run(cmd, cwd=project, capture_output=True, text=True, timeout=900, env={**os.environ, **env})
     if check and proc.returncode != 0:
         raise AssertionError(f"snakemake failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
     return proc
 
 
-def planned_jobs(project, configfile):
+def planned_jobs(project, configfile, env=None):
     """Rule names Snakemake would run now (dry run)."""
-    proc = snakemake(project, configfile, "-n", "--quiet", "rules")
+    proc = snakemake(project, configfile, "-n", "--quiet", "rules", env=env)
     text = proc.stdout + proc.stderr
     if "Nothing to be done" in text:
         return {}
@@ -112,6 +117,17 @@ def test_run_then_cache_then_rerun_only_what_changed(project):
     write_yaml(cfg, changed)
     assert set(planned_jobs(project, cfg)) == {"phantom", "import_ct", "segment", "reconstruct"} | DOWNSTREAM
 
+    # code hashes follow the imports: tolerances.py is imported by nearly every stage, not by the phantom
+    write_yaml(cfg, small_case(defect=True))
+    pkg = project / "pkg_edited"
+    shutil.copytree(project / "pkg", pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    env = {"PYTHONPATH": str(pkg)}
+    assert planned_jobs(project, cfg, env) == {}, "an identical copy of the package reruns nothing"
+    tol_file = pkg / "mandible_scaffold" / "tolerances.py"
+    tol_file.write_text(tol_file.read_text().replace("BONE_HU_MIN = 516.0", "BONE_HU_MIN = 520.0"))
+    assert "BONE_HU_MIN = 520.0" in tol_file.read_text()
+    assert set(planned_jobs(project, cfg, env)) == {"import_ct", "segment", "reconstruct"} | DOWNSTREAM
+
 
 def test_code_change_invalidates_its_stage(monkeypatch, tmp_path):
     fake = tmp_path / "surface.py"
@@ -123,6 +139,18 @@ def test_code_change_invalidates_its_stage(monkeypatch, tmp_path):
     after = {stage: workflow.code_hash(stage) for stage in workflow.STAGE_MODULES}
     assert before["reconstruct"] != after["reconstruct"]
     assert before["segment"] == after["segment"] and before["phantom"] == after["phantom"]
+
+
+def test_stage_code_is_the_import_closure():
+    mods = {stage: workflow.stage_modules(stage) for stage in workflow.STAGE_MODULES}
+    assert all("config" not in m for m in mods.values()), "settings models are params, not code"
+    assert "lattice" in mods["metrics"] and "lattice" in mods["export"]
+    assert "volume" in mods["repair"] and "volume" in mods["report_case"]
+    for stage in ("import_ct", "segment", "reconstruct", "repair", "prosthesis", "scaffold", "metrics", "export"):
+        assert "tolerances" in mods[stage], stage
+    assert "tolerances" not in mods["phantom"] and "segmentation" not in mods["scaffold"]
+    # a module imported only inside a function counts: report -> render
+    assert "render" in mods["report_case"]
 
 
 def test_bad_case_fails_dry_run_with_clear_message(project):

@@ -96,13 +96,26 @@ def _read(path: Path) -> dict | None:
 
 
 def json_warnings(path: str | Path, stage: str | None = None) -> list[dict]:
-    """The normalised warnings of one stage JSON (none when the file is missing or has none)."""
+    """The normalised warnings of one stage JSON: its top-level ``"warnings"`` and those of its
+    nested ``"report"`` (the ``*.qa.json`` files keep the stage's own report there); none when the
+    file is missing or has none."""
     path = Path(path)
-    data = _read(path)
-    entries = (data or {}).get("warnings") or []
-    if not isinstance(entries, list):
-        entries = [entries]
+    data = _read(path) or {}
+    entries = []
+    for holder in (data, data.get("report")):
+        got = holder.get("warnings") if isinstance(holder, dict) else None
+        if got:
+            entries += got if isinstance(got, list) else [got]
     return [normalize(e, stage, path.name) for e in entries]
+
+
+_PREFIX = re.compile(r"^[A-Za-z][\w -]{0,30}: ")
+
+
+def _core(message: str) -> str:
+    """A message without a leading ``"lattice: "``-style prefix: a later stage that passes on an
+    earlier stage's warning adds one."""
+    return _PREFIX.sub("", message, count=1)
 
 
 def stage_warnings(case_dir: str | Path, stage: str, files: Iterable[str | Path] | None = None) -> list[dict]:
@@ -113,8 +126,22 @@ def stage_warnings(case_dir: str | Path, stage: str, files: Iterable[str | Path]
 
 
 def case_warnings(case_dir: str | Path) -> list[dict]:
-    """Every warning of a case, in pipeline order, each with its ``stage``."""
-    return _unique(w for stage in STAGE_JSON for w in stage_warnings(case_dir, stage))
+    """Every warning of a case, in pipeline order, each with its ``stage``; one passed on by a
+    later stage (metrics repeating the lattice's) is listed once, at the stage that found it."""
+    out, seen = [], set()
+    for stage in STAGE_JSON:
+        for w in stage_warnings(case_dir, stage):
+            if _core(w["message"]) not in seen:
+                out.append(w)
+            seen.add(_core(w["message"]))
+    return out
+
+
+def upstream_messages(case_dir: str | Path, stage: str) -> set[str]:
+    """Messages (without prefixes) of the warnings of the stages before ``stage``."""
+    names = list(STAGE_JSON)
+    before = names[:names.index(stage)] if stage in names else []
+    return {_core(w["message"]) for st in before for w in stage_warnings(case_dir, st)}
 
 
 def _unique(items: Iterable[dict]) -> list[dict]:
@@ -163,7 +190,11 @@ def report_stage(case_id: str, stage: str, files: Iterable[str | Path], accept: 
     the case does not accept, with how to accept each. Returns the warnings."""
     stream = sys.stderr if stream is None else stream
     accept = list(accept)
+    files = [Path(f) for f in files]
     found = stage_warnings(None, stage, files)
+    if files:  # what an earlier stage found (and printed) is not printed again
+        seen = upstream_messages(files[0].parent, stage)
+        found = [w for w in found if _core(w["message"]) not in seen or w.get("serious")]
     for w in found:
         line = console_line(case_id, w, accept)
         print(line, file=stream)

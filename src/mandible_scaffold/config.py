@@ -574,13 +574,14 @@ class StudyConfig(StrictModel):
 _INPUT_KINDS = {"phantom", "dicom", "volume", "raw", "mask", "mesh"}
 
 
-def _format_errors(err: ValidationError, source: str) -> str:
+def _format_errors(err: ValidationError, source: str, key_lines: dict | None = None) -> str:
     lines = [f"{source}: invalid configuration ({err.error_count()} problem(s)):"]
     for e in err.errors():
         loc = list(e["loc"])
         if loc[:1] == ["input"] and len(loc) > 1 and loc[1] in _INPUT_KINDS:
             del loc[1]  # the discriminated union's tag is not a key the user wrote
-        loc = ".".join(map(str, loc))
+        where = _line_of(key_lines, loc)
+        loc = ".".join(map(str, loc)) + (f" (line {where})" if where else "")
         value = e.get("input")
         shown = json.dumps(value, default=str) if not isinstance(value, dict) else "{...}"
         if len(shown) > 80:
@@ -603,29 +604,73 @@ def deep_merge(base: dict, override: dict) -> dict:
     return out
 
 
+def _line_of(key_lines: dict | None, loc: list) -> int | None:
+    """Line of the deepest key of ``loc`` that the YAML file holds (None without a map)."""
+    if not key_lines:
+        return None
+    for n in range(len(loc), 0, -1):
+        line = key_lines.get(tuple(str(k) for k in loc[:n]))
+        if line is not None:
+            return line
+    return None
+
+
+def yaml_key_lines(path: str | Path) -> dict[tuple[str, ...], int]:
+    """``{key path: 1-based line}`` of every mapping key and list item of a YAML file (empty
+    when it cannot be read), so validation errors can point at the line to change."""
+    try:
+        root = yaml.compose(Path(path).read_text())
+    except (OSError, yaml.YAMLError):
+        return {}
+    out: dict[tuple[str, ...], int] = {}
+
+    def walk(node, prefix):
+        if isinstance(node, yaml.MappingNode):
+            for key, val in node.value:
+                k = prefix + (str(key.value),)
+                out[k] = key.start_mark.line + 1
+                walk(val, k)
+        elif isinstance(node, yaml.SequenceNode):
+            for i, val in enumerate(node.value):
+                k = prefix + (str(i),)
+                out[k] = val.start_mark.line + 1
+                walk(val, k)
+
+    walk(root, ())
+    return out
+
+
 def read_yaml(path: str | Path) -> dict:
-    """Read a YAML mapping, with errors that name the file."""
+    """Read a YAML mapping, with errors that name the file (and the line of a syntax error)."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"{path}: configuration file not found")
     try:
         data = yaml.safe_load(path.read_text())
     except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+        mark = getattr(exc, "problem_mark", None) or getattr(exc, "context_mark", None)
+        start = getattr(exc, "context_mark", None)
+        at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        if start is not None and mark is not None and start.line != mark.line:
+            at += f" (in what starts at line {start.line + 1}, column {start.column + 1})"
+        what = " ".join(filter(None, [getattr(exc, "context", None), getattr(exc, "problem", None)])) or str(exc)
+        raise ConfigError(f"{path}: not valid YAML{at}: {what}. Check the indentation (spaces, not tabs) and "
+                          f"the brackets and quotes on that line and the one before.") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping of sections at the top level, got {type(data).__name__}")
     return data
 
 
-def parse_settings(model: type[StrictModel], data, source: str):
+def parse_settings(model: type[StrictModel], data, source: str, key_lines: dict | None = None):
     """``data`` validated as ``model`` (returned as is when it already is one); a
-    :class:`ConfigError` naming ``source``, the key paths and the values otherwise."""
+    :class:`ConfigError` naming ``source``, the key paths (with their line in the file when
+    ``key_lines``, :func:`yaml_key_lines`, is given) and the values otherwise."""
     if isinstance(data, model):
         return data
     try:
         return model.model_validate(data)
     except ValidationError as err:
-        raise ConfigError(_format_errors(err, source)) from None
+        raise ConfigError(_format_errors(err, source, key_lines)) from None
 
 
 def parse_lattice(data, source: str = "lattice") -> LatticeSettings:
@@ -638,43 +683,46 @@ def parse_fabrication(data, source: str = "fabrication") -> FabricationSettings:
     return parse_settings(FabricationSettings, data, source)
 
 
-def parse_case(data: dict, source: str = "<config>") -> CaseConfig:
+def parse_case(data: dict, source: str = "<config>", key_lines: dict | None = None) -> CaseConfig:
     """Validate one case mapping; raise :class:`ConfigError` naming ``source``, key paths and values."""
-    return parse_settings(CaseConfig, data, source)
+    return parse_settings(CaseConfig, data, source, key_lines)
 
 
 def load_case(path: str | Path) -> CaseConfig:
     """Read and validate one case YAML file."""
-    return parse_case(read_yaml(path), str(path))
+    return parse_case(read_yaml(path), str(path), yaml_key_lines(path))
 
 
 def load_study(config: dict, source: str = "<snakemake config>") -> dict[str, CaseConfig]:
     """Turn Snakemake's ``config`` dict (one case, or a study) into ``{case_id: CaseConfig}``.
 
     A mapping with a ``case`` section is a single case; one with ``cases`` is a study.
-    Case ids must be unique within a study.
+    Case ids must be unique within a study. When ``source`` is the YAML file the config was
+    read from, errors give the line of each bad key.
     """
+    lines = yaml_key_lines(source) if Path(source).is_file() else {}
     if "cases" in config:
         try:
             study = StudyConfig.model_validate(config)
         except ValidationError as err:
-            raise ConfigError(_format_errors(err, source)) from None
+            raise ConfigError(_format_errors(err, source, lines)) from None
         cases: dict[str, CaseConfig] = {}
         for n, entry in enumerate(study.cases):
             if isinstance(entry, str):
-                data, where = read_yaml(entry), entry
+                data, where, entry_lines = read_yaml(entry), entry, yaml_key_lines(entry)
             else:
                 entry = dict(entry)
                 base = entry.pop("from", None)
                 where = f"{source}: cases[{n}]" + (f" (from {base})" if base else "")
                 data = deep_merge(read_yaml(base), entry) if base else entry
-            case = parse_case(deep_merge(study.defaults, data), where)
+                entry_lines = {k[2:]: v for k, v in lines.items() if k[:2] == ("cases", str(n)) and len(k) > 2}
+            case = parse_case(deep_merge(study.defaults, data), where, entry_lines)
             if case.case.id in cases:
                 raise ConfigError(f"{where}: case id '{case.case.id}' is used twice in the study; ids must be unique")
             cases[case.case.id] = case
         return cases
     if "case" in config:
-        case = parse_case(config, source)
+        case = parse_case(config, source, lines)
         return {case.case.id: case}
     raise ConfigError(f"{source}: neither a case (needs a 'case' section) nor a study (needs 'cases'); "
                       f"top-level keys found: {sorted(config) or 'none'}")

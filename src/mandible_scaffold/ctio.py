@@ -76,6 +76,29 @@ def read_input(settings) -> Volume:
 
 # =========================================================================== DICOM
 
+
+def source_path(path) -> str:
+    """A path for the outputs: relative to the working folder (the project root) when inside it,
+    else as given. Results then hold no absolute project path and repeat across clones."""
+    path = Path(path)
+    if path.is_absolute():
+        try:
+            return path.resolve().relative_to(Path.cwd().resolve()).as_posix()
+        except ValueError:
+            return str(path)
+    return path.as_posix()
+
+
+def volume_file_hint(path: Path) -> str:
+    """A hint for a NIfTI/NRRD file given where a DICOM folder is expected ('' otherwise)."""
+    name = Path(path).name.lower()
+    kinds = {".nii": "NIfTI", ".nii.gz": "NIfTI", ".nrrd": "NRRD", ".nhdr": "NRRD", ".mha": "MetaImage"}
+    for suffix, what in kinds.items():
+        if name.endswith(suffix):
+            return (f". It is a {what} file, not a DICOM series: use `input.kind: volume` for a CT in HU "
+                    f"(or `input.kind: mask` for a segmentation)")
+    return ""
+
 _DICOM_SUFFIXES = {".dcm", ".dicom", ".dic", ".ima"}
 
 
@@ -249,7 +272,7 @@ def read_dicom_series(path, series_uid: str | None = None, on_tilt: str = "corre
         try:
             uid_of_file = str(pydicom.dcmread(folder, stop_before_pixels=True).SeriesInstanceUID)
         except Exception as exc:
-            raise InputError(f"{folder}: not a readable DICOM file ({exc})") from None
+            raise InputError(f"{folder}: not a readable DICOM file ({exc}){volume_file_hint(folder)}") from None
         folder, series_uid = folder.parent, series_uid or uid_of_file
     if not folder.is_dir():
         raise InputError(f"{folder}: DICOM folder not found (input.path; relative paths are relative to "
@@ -544,7 +567,7 @@ def read_dicom_series(path, series_uid: str | None = None, on_tilt: str = "corre
     affine = affine_from([dx, dy, spacing], origin, np.column_stack([row_dir, col_dir, normal]))
     d0 = items[0][1]
     meta = {
-        "source": str(folder.resolve()),
+        "source": source_path(folder),
         "kind": "dicom",
         "warnings": found,
         "dicom": {
@@ -636,7 +659,7 @@ def _read_array_file(path) -> Volume:
         affine = np.diag([-1.0, -1.0, 1.0, 1.0]) @ img.affine  # RAS -> LPS
         data = np.asarray(data)
     _check_orthogonal(path, affine)
-    return Volume(data, affine, {"source": str(path.resolve()), "kind": kind, "notes": notes})
+    return Volume(data, affine, {"source": source_path(path), "kind": kind, "notes": notes})
 
 
 def _to_hu(data: np.ndarray, slope: float, offset: float) -> np.ndarray:
@@ -728,7 +751,7 @@ def read_raw(settings) -> Volume:
                                  f"{ni} x {nj} x {dtype.itemsize} bytes for one slice of dtype '{settings.dtype}'); "
                                  f"check input.shape, input.dtype and input.header_bytes")
             data[:, :, k] = np.fromfile(f, dtype=dtype, count=ni * nj, offset=header).reshape(nj, ni).T
-        source = [str(Path(f).resolve()) for f in files]
+        source = [source_path(f) for f in files]
     else:
         f = Path(pattern)
         if not f.is_file():
@@ -741,7 +764,7 @@ def read_raw(settings) -> Volume:
                              f"check input.shape, input.dtype and input.header_bytes")
         raw = np.fromfile(f, dtype=dtype, count=ni * nj * nk, offset=header).reshape(nk, nj, ni)
         data = np.ascontiguousarray(raw.transpose(2, 1, 0)).astype(dtype.newbyteorder("="))
-        source = [str(f.resolve())]
+        source = [source_path(f)]
     hu = _to_hu(data, settings.hu_slope, settings.hu_offset)
     direction = orientation_matrix(settings.orientation)
     affine = affine_from(settings.spacing_mm, settings.origin_mm, direction)

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import InputSettings, PhantomSettings, SegmentationSettings, SurfaceSettings
-from .errors import InputError
+from .errors import InputError, QAError
 from .volume import load_nrrd, save_volume
 
 log = logging.getLogger(__name__)
@@ -85,7 +85,15 @@ def run_reconstruct(settings: SurfaceSettings, mask_path: str | Path, out_mesh: 
     mask = load_nrrd(mask_path)
     mask = mask.with_data(mask.data > 0)
     mesh = snap_to_stl_precision(mask_to_mesh(mask, settings))
-    qa = require_qa(mesh, stage="reconstruct (original.stl)", max_shells=max_shells)
+    try:
+        qa = require_qa(mesh, stage="reconstruct (original.stl)", max_shells=max_shells)
+    except QAError as exc:
+        if max_shells == 1 and "shells, at most 1 allowed" in str(exc):
+            raise QAError(f"{exc}. A mandible in two pieces is what a CT taken after a resection shows: add a "
+                          f"`defect` section to the case (the two resection planes, or a box) so the two stumps "
+                          f"are expected and repaired; otherwise check the segmentation (a loose fragment "
+                          f"above segmentation.min_island_mm3).") from None
+        raise
     qa["mask_volume_mm3"] = float(np.count_nonzero(mask.data) * mask.voxel_volume)
     qa["volume_vs_mask"] = qa["volume_mm3"] / qa["mask_volume_mm3"] - 1.0
     write_mesh(mesh, out_mesh)

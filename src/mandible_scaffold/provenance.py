@@ -240,6 +240,73 @@ def _number(text) -> float | None:
     return val if math.isfinite(val) else None
 
 
+# --------------------------------------------------------------------------- run metadata
+
+#: Keys of stage JSONs that record the run, not the result (wall-clock times, load, dates): moved
+#: out of ``results/`` into ``logs/{case}/{stage}.run.json`` when a stage ends, and gathered into
+#: ``provenance.json``. Every other file under ``results/`` then repeats byte for byte between
+#: runs, clones and executors (local, SLURM).
+RUN_METADATA_KEYS = frozenset({
+    "timing_s", "timings_s", "timings", "total_s", "seconds", "elapsed_s", "wall_s", "wall_time_s",
+    "generation_seconds", "created_utc", "written_utc", "mean_load", "load_average", "hostname",
+})
+
+
+def split_run_metadata(obj, prefix: str = ""):
+    """``(result, run)``: ``obj`` without the :data:`RUN_METADATA_KEYS` (at any depth of nested
+    dicts), and ``{dotted key: value}`` of what was taken out."""
+    run: dict = {}
+    if not isinstance(obj, dict):
+        return obj, run
+    out = {}
+    for k, v in obj.items():
+        key = f"{prefix}{k}"
+        if k in RUN_METADATA_KEYS:
+            run[key] = v
+        elif isinstance(v, dict):
+            out[k], sub = split_run_metadata(v, key + ".")
+            run.update(sub)
+        else:
+            out[k] = v
+    return out, run
+
+
+def separate_run_metadata(json_files: Iterable[str | os.PathLike], run_file: str | os.PathLike) -> dict:
+    """Take the run metadata out of a stage's JSON outputs (rewritten atomically when they held
+    any) into ``run_file`` (``{file name: {dotted key: value}}``, written only when there is
+    something). Returns what was moved."""
+    from .meshqa import write_json
+
+    moved: dict = {}
+    for f in json_files:
+        f = Path(f)
+        try:
+            data = json.loads(f.read_text())
+        except (OSError, ValueError):
+            continue
+        clean, run = split_run_metadata(data)
+        if run:
+            write_json(clean, f)
+            moved[f.name] = run
+    if moved:
+        write_json(moved, run_file)
+    else:
+        Path(run_file).unlink(missing_ok=True)
+    return moved
+
+
+def run_metadata(logs_dir: str | os.PathLike) -> dict:
+    """``{stage: {file: {key: value}}}`` of the ``*.run.json`` files in a case's logs folder."""
+    logs_dir = Path(logs_dir)
+    out = {}
+    for f in sorted(logs_dir.glob("*.run.json")) if logs_dir.is_dir() else []:
+        try:
+            out[f.name[: -len(".run.json")]] = json.loads(f.read_text())
+        except (OSError, ValueError):
+            continue
+    return out
+
+
 # --------------------------------------------------------------------------- all together
 
 
@@ -253,6 +320,10 @@ def case_provenance(case_config_json, input_files: Iterable[str | os.PathLike] =
     """
     data = _config_data(case_config_json)
     cid = case_id or (data.get("case") or {}).get("id")
+    benchmark_files = [Path(f) for f in benchmark_files]
+    stage_runs: dict = {}
+    for folder in sorted({f.parent for f in benchmark_files}):
+        stage_runs.update(run_metadata(folder))
     return {
         "case": cid,
         "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -260,6 +331,7 @@ def case_provenance(case_config_json, input_files: Iterable[str | os.PathLike] =
         "input": input_hash(input_files),
         "software": software_versions(),
         "benchmarks": stage_benchmarks(benchmark_files),
+        "stage_run_metadata": stage_runs,
         "config": data,
     }
 

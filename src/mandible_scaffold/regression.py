@@ -92,20 +92,9 @@ HASHED_SUFFIXES: tuple[str, ...] = (".stl", ".3mf", ".nrrd")
 #: by file (relative to ``results/<case>/``) and dotted key path, with why. Dropped before two
 #: runs are compared. ``metrics.json`` has none: every figure in it must repeat exactly.
 VOLATILE_KEYS: dict[str, dict[str, str]] = {
-    "metrics.json": {},
-    "segmentation.json": {
-        "timing_s": "wall-clock seconds of each segmentation step (machine load)",
-    },
-    "scaffold.qa.json": {
-        "report.timings_s": "wall-clock seconds of each lattice step (machine load)",
-        "report.total_s": "wall-clock seconds of the lattice stage (machine load)",
-    },
-    "ct.json": {
-        "meta.source": "absolute path of the DICOM folder read: differs with the project folder",
-    },
-    "phantom/truth/truth.json": {
-        "generation_seconds": "wall-clock seconds to generate the phantom (machine load)",
-    },
+    # Run metadata (times, load, dates) is moved out of results/ when each stage ends
+    # (provenance.RUN_METADATA_KEYS -> logs/{case}/{stage}.run.json) and paths are relative to the
+    # project: only the run's own record differs.
     "provenance.json": {
         "*": "the run's record (time, host, durations, environment): only written with the report, "
              "not compared",

@@ -45,6 +45,7 @@ from typing import Iterable, Mapping, Sequence
 import numpy as np
 
 from .errors import ConfigError, InputError
+from .outputs import default_mode
 
 log = logging.getLogger(__name__)
 
@@ -543,6 +544,7 @@ def _write_text(path: Path, text: str) -> Path:
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             fh.write(text)
+        os.chmod(tmp, default_mode())  # mkstemp makes 0600 whatever the umask
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -906,6 +908,7 @@ def _write_csv(path: Path, rows: list[dict], columns: list[str]) -> None:
             w.writeheader()
             for r in rows:
                 w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in columns})
+        os.chmod(tmp, default_mode())
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -1093,8 +1096,8 @@ def write_study_summary(case_ids: Sequence[str], results: str | os.PathLike = "r
         print(f"study summary of {len(case_ids)} case(s): {out_dir / 'index.html'}; Snakemake report of the "
               f"{len(done)} case(s) with a report: snakemake --report report.zip $(cat {out_dir / 'report_targets.txt'})")
     else:
-        print(f"study summary of {len(case_ids)} case(s): {out_dir / 'index.html'} (no case report yet: "
-              f"the run stopped before report_case, e.g. at a target such as repair.stl)")
+        print(f"study summary of {len(case_ids)} case(s): {out_dir / 'index.html'} (no case has a report yet: "
+              f"the run ended before report_case, at a target such as repair.stl or at an error)")
     return out_dir / "index.html"
 
 

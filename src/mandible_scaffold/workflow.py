@@ -46,8 +46,14 @@ STAGE_ENTRY = {stage: f"run_{stage}" for stage in STAGE_MODULES}
 WILDCARD_CASE = r"[A-Za-z0-9_-]+"
 
 
+#: Modules left out of the import closure: the settings models (settings are params of their
+#: own, section by section, so editing config.py reruns nothing by itself).
+CLOSURE_EXCLUDED = frozenset({"config"})
+
+
 def code_hash(stage: str) -> str:
-    """SHA-256 (16 hex) of the code a stage runs: its library modules and its pipeline entry.
+    """SHA-256 (16 hex) of the code a stage runs: its pipeline entry and every library module it
+    imports, directly or through other modules (:func:`stage_modules`).
 
     Settings are not part of it (they are params of their own, section by section), so
     editing config.py or another stage's entry point reruns nothing by itself.
@@ -55,11 +61,152 @@ def code_hash(stage: str) -> str:
     from . import pipeline
 
     h = hashlib.sha256()
-    for name in STAGE_MODULES[stage]:
+    for name in stage_modules(stage):
         h.update(name.encode())
         h.update(module_file(name).read_bytes())
-    h.update(inspect.getsource(getattr(pipeline, STAGE_ENTRY[stage])).encode())
+    for name in _entry_helpers(pipeline, STAGE_ENTRY[stage]):  # the entry first, then its helpers
+        h.update(inspect.getsource(getattr(pipeline, name)).encode())
     return h.hexdigest()[:16]
+
+
+def _entry_helpers(pipeline, entry: str) -> list[str]:
+    """The entry function and the private pipeline helpers it calls (``_load_mesh``, ...),
+    transitively: their source is part of the stage's code."""
+    import ast
+
+    seen, todo = [], [entry]
+    while todo:
+        name = todo.pop(0)
+        if name in seen:
+            continue
+        seen.append(name)
+        tree = ast.parse(inspect.getsource(getattr(pipeline, name)).lstrip())
+        todo += sorted({n.id for n in ast.walk(tree) if isinstance(n, ast.Name) and n.id != name
+                        and inspect.isfunction(getattr(pipeline, n.id, None))
+                        and getattr(pipeline, n.id).__module__ == pipeline.__name__})
+    return seen
+
+
+def stage_modules(stage: str) -> list[str]:
+    """Library modules a stage's result depends on, sorted: the transitive closure of the imports
+    inside the package, from the stage's pipeline entry (the pipeline-level names its body uses,
+    the modules it imports) and :data:`STAGE_MODULES`, without :data:`CLOSURE_EXCLUDED`."""
+    from . import pipeline
+
+    roots = set(STAGE_MODULES.get(stage, ())) | _entry_imports(pipeline, STAGE_ENTRY[stage])
+    return sorted(import_closure(roots))
+
+
+def import_closure(roots) -> set[str]:
+    """``roots`` and every package module they import, at module level or inside functions,
+    followed transitively; names relative to the package (``"lattice"``)."""
+    seen: set[str] = set()
+    todo = [r for r in roots if r not in CLOSURE_EXCLUDED]
+    while todo:
+        name = todo.pop()
+        if name in seen:
+            continue
+        seen.add(name)
+        todo += [m for m in _module_imports(name) if m not in seen and m not in CLOSURE_EXCLUDED]
+    return seen
+
+
+def _package_name(module: str | None, level: int, current: str) -> str | None:
+    """``from <level dots><module> import ...`` in package module ``current`` -> a name relative
+    to the package (or None when it points outside it)."""
+    pkg = __package__ or "mandible_scaffold"
+    if level:
+        base = importlib.util.resolve_name("." * level + (module or ""), f"{pkg}.{current}".rpartition(".")[0])
+    else:
+        base = module or ""
+    if base == pkg:
+        return ""
+    return base[len(pkg) + 1:] if base.startswith(pkg + ".") else None
+
+
+def _imports_of_tree(tree, current: str) -> set[str]:
+    import ast
+
+    out: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            base = _package_name(node.module, node.level, current)
+            if base is None:
+                continue
+            for alias in node.names:
+                # `from . import tolerances` names a module; `from .x import f` names module x
+                sub = f"{base}.{alias.name}" if base else alias.name
+                if _is_module(sub):
+                    out.add(sub)
+                elif base and _is_module(base):  # a missing module fails the stage itself, not the hash
+                    out.add(base)
+        elif isinstance(node, ast.Import):
+            for alias in node.names:
+                rel = _package_name(alias.name, 0, current)
+                if rel and _is_module(rel):
+                    out.add(rel)
+    return out
+
+
+def _is_module(name: str) -> bool:
+    root = Path(__file__).resolve().parent
+    return (root / (name.replace(".", "/") + ".py")).is_file() or (root / name.replace(".", "/") / "__init__.py").is_file()
+
+
+def _module_imports(name: str) -> set[str]:
+    import ast
+
+    return _imports_of_tree(ast.parse(module_file(name).read_text()), name)
+
+
+def _entry_imports(pipeline, entry: str) -> set[str]:
+    """Modules an entry function of :mod:`pipeline` uses: those it imports in its body, and those
+    whose names, imported at the top of pipeline.py, appear in it."""
+    import ast
+
+    func = ast.parse(inspect.getsource(getattr(pipeline, entry)).lstrip())
+    out = _imports_of_tree(func, "pipeline")
+    used = {n.id for n in ast.walk(func) if isinstance(n, ast.Name)}
+    top = ast.parse(Path(pipeline.__file__).read_text())
+    for node in top.body:
+        if isinstance(node, ast.ImportFrom):
+            base = _package_name(node.module, node.level, "pipeline")
+            if base and _is_module(base) and any((a.asname or a.name) in used for a in node.names):
+                out.add(base)
+    return out
+
+
+def configfiles_from_argv(argv=None) -> list[str]:
+    """The files after ``--configfile``/``--configfiles`` on a Snakemake command line."""
+    argv = list(sys.argv if argv is None else argv)
+    out, taking = [], False
+    for arg in argv[1:]:
+        if arg in ("--configfile", "--configfiles"):
+            taking = True
+        elif arg.startswith(("--configfile=", "--configfiles=")):
+            out.append(arg.split("=", 1)[1])
+            taking = False
+        elif arg.startswith("-"):
+            taking = False
+        elif taking:
+            out.append(arg)
+    return out
+
+
+def config_source(config: dict, configfiles=None) -> str:
+    """What to call Snakemake's ``config`` in error messages: the one config file it was read
+    from (when its content is exactly ``config``), else the files, else ``<snakemake config>``."""
+    files = [str(f) for f in (configfiles_from_argv() if configfiles is None else configfiles)]
+    if len(files) == 1 and Path(files[0]).is_file():
+        try:
+            if read_yaml(files[0]) == dict(config):
+                return files[0]
+        except ConfigError:
+            pass
+        return f"{files[0]} (with --config overrides)"
+    if files:
+        return f"<snakemake config from {', '.join(files)}>"
+    return "<snakemake config>"
 
 
 def module_file(name: str) -> Path:
@@ -78,10 +225,13 @@ class Study:
         self._sources: dict[str, list[str]] = {}
 
     @classmethod
-    def from_snakemake(cls, config: dict) -> "Study":
-        """Build from Snakemake's ``config``; empty means the built-in sample study."""
+    def from_snakemake(cls, config: dict, configfiles=None) -> "Study":
+        """Build from Snakemake's ``config``; empty means the built-in sample study.
+
+        ``configfiles``: the ``--configfile`` files (default: read from the command line), so
+        that errors name the file and line instead of Snakemake's merged config."""
         if config:
-            return cls(load_study(dict(config)))
+            return cls(load_study(dict(config), config_source(config, configfiles)))
         return cls(load_study(read_yaml(DEFAULT_CONFIG), str(DEFAULT_CONFIG)))
 
     @property
@@ -127,8 +277,11 @@ class Study:
         if inp.kind == "dicom":
             root = Path(inp.path)
             if not root.is_dir():
+                from .ctio import volume_file_hint
+
                 raise ConfigError(f"case '{case_id}': input.path = '{inp.path}' is not a folder "
-                                  f"(run from the project root; relative paths are relative to it)")
+                                  f"(run from the project root; relative paths are relative to it)"
+                                  + volume_file_hint(root))
             return sorted(str(p) for p in root.rglob("*") if p.is_file())
         if inp.kind == "raw":
             files = sorted(glob.glob(inp.path))
@@ -254,6 +407,8 @@ def stage_logging(log_path: str | Path, stage: str, case_id: str, outputs=None, 
     removes its outputs.
     """
     from .checks import report_stage
+    from .outputs import honour_umask
+    from .provenance import separate_run_metadata
 
     log_path = Path(log_path)
     log_path.parent.mkdir(parents=True, exist_ok=True)
@@ -271,7 +426,11 @@ def stage_logging(log_path: str | Path, stage: str, case_id: str, outputs=None, 
             warnings.simplefilter("always")
             yield log
         files, accepted = _job_outputs_and_accept(case_id, outputs, accept)
-        report_stage(case_id, stage, [f for f in files if f.endswith(".json")], accepted)
+        json_files = [f for f in files if f.endswith(".json") and Path(f).name != "provenance.json"]
+        # wall-clock times and the like go to logs/, so results repeat byte for byte
+        separate_run_metadata(json_files, log_path.with_name(f"{stage}.run.json"))
+        honour_umask(files)  # atomic writes make 0600 files; results follow the umask
+        report_stage(case_id, stage, json_files, accepted)
     except ScaffoldError as exc:
         log.error("%s", exc)
         print(f"[{case_id}/{stage}] ERROR: {exc}", file=sys.stderr)

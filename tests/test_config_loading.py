@@ -1,0 +1,74 @@
+"""Config errors name the file and the YAML line; empty sections mean defaults; hints for
+common mistakes (a NIfTI file given as a DICOM series)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mandible_scaffold.config import load_case, load_study, read_yaml
+from mandible_scaffold.errors import ConfigError, InputError
+from mandible_scaffold.workflow import Study, config_source, configfiles_from_argv
+
+
+def test_validation_errors_give_file_and_line(tmp_path):
+    f = tmp_path / "case.yaml"
+    f.write_text("case: {id: p1}\ninput:\n  kind: phantom\n  phantom:\n    seed: -1\nlattice:\n  radius_mm: 2\n")
+    with pytest.raises(ConfigError) as err:
+        load_case(f)
+    msg = str(err.value)
+    assert msg.startswith(f"{f}: invalid configuration")
+    assert "input.phantom.seed (line 5) = -1" in msg and "lattice (line 6)" in msg
+
+
+def test_yaml_syntax_error_gives_line(tmp_path):
+    f = tmp_path / "broken.yaml"
+    f.write_text("case: {id: p1}\ninput:\n  kind: phantom\nfabrication:\n  beam_diameter_mm: [1, 2\n")
+    with pytest.raises(ConfigError, match=rf"{f.name}: not valid YAML at line \d+.*starts at line 5"):
+        read_yaml(f)
+    f.write_text("case:\n  id: p1\n   description: x\n")
+    with pytest.raises(ConfigError, match=r"not valid YAML at line 3, column"):
+        read_yaml(f)
+
+
+def test_snakemake_config_named_by_its_file(tmp_path):
+    f = tmp_path / "c.yaml"
+    f.write_text("case: {id: p1}\ninput: {kind: phantom}\nlattice: {radius_mm: 2}\n")
+    config = read_yaml(f)
+    argv = ["snakemake", "--cores", "2", "--configfile", str(f), "-n"]
+    assert configfiles_from_argv(argv) == [str(f)]
+    assert config_source(config, [str(f)]) == str(f)
+    assert config_source({**config, "x": 1}, [str(f)]).endswith("(with --config overrides)")
+    assert config_source(config, []) == "<snakemake config>"
+    with pytest.raises(ConfigError, match=rf"(?s)^{f}: invalid configuration.*lattice \(line 3\)"):
+        Study.from_snakemake(config, [str(f)])
+
+
+def test_study_case_lines_point_into_the_study_file(tmp_path):
+    f = tmp_path / "study.yaml"
+    f.write_text("cases:\n  - case: {id: a}\n    input: {kind: phantom}\n  - case: {id: b}\n"
+                 "    input: {kind: phantom}\n    lattice:\n      spacing_mm: -3\n")
+    with pytest.raises(ConfigError, match=r"(?s)cases\[1\].*lattice.spacing_mm \(line 7\) = -3"):
+        load_study(read_yaml(f), str(f))
+
+
+def test_empty_section_means_defaults(tmp_path):
+    f = tmp_path / "case.yaml"
+    f.write_text("case: {id: p1}\ninput: {kind: phantom}\nfabrication:\nlattice:\nprosthesis:\n")
+    case = load_case(f)
+    assert case.fabrication.beam_diameter_mm == 0.4 and case.lattice.radius_mm == 1.0
+    assert case.prosthesis.teeth == "auto"
+
+
+def test_nifti_given_as_dicom_suggests_volume(tmp_path):
+    import nibabel as nib
+
+    from mandible_scaffold.ctio import read_dicom_series
+
+    f = tmp_path / "ct.nii.gz"
+    nib.save(nib.Nifti1Image(np.zeros((3, 3, 3), np.int16), np.eye(4)), f)
+    with pytest.raises(InputError, match=r"NIfTI file, not a DICOM series: use `input.kind: volume`"):
+        read_dicom_series(f)
+    study = Study(load_study({"case": {"id": "n"}, "input": {"kind": "dicom", "path": str(f)}}))
+    with pytest.raises(ConfigError, match=r"is not a folder.*input.kind: volume"):
+        study.ct_source("n")
