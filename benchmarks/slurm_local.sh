@@ -9,12 +9,13 @@
 #     -c FILE     --configfile for the study (default: none, the workflow's default config)
 #     -o LIST     output folders or files to compare, relative to DIR, comma-separated
 #                 (default: results)
-#     -x REGEX    paths to leave out of the comparison (default: '\.benchmark\.tsv$|\.log$')
+#     -x REGEX    paths to leave out of the comparison (default: the files that record a run, see
+#                 EXCLUDE below: each case's provenance.json, its report pages and the study summary)
 #     -r DIR      report folder (default: /tmp/slurm_local): manifests, diff, timings, slurm.conf
 #     -n          set up and check the cluster only, run nothing
 #     -k          stop the cluster daemons started by this script, then exit
 #   e.g. the three-case study:
-#     bash benchmarks/slurm_local.sh -c config/study_three.yaml
+#     bash benchmarks/slurm_local.sh -c config/studies/three_phantoms.yaml
 #
 # What it does:
 #   1. apt-get update; apt-get install slurm-wlm munge (only when slurmctld is missing).
@@ -41,7 +42,12 @@ WORKDIR="$ROOT"
 SNAKEFILE=""
 CONFIGFILE=""
 OUTPUTS="results"
-EXCLUDE='\.benchmark\.tsv$|\.log$'
+# Files under results/ that exist to record a run (when, where, how long): every other result file
+# must be byte-identical between the local and the SLURM run. Stage times and the like are kept out
+# of the results by the workflow (logs/{case}/{stage}.run.json, gathered into provenance.json).
+EXCLUDE='(^|/)provenance\.json$|(^|/)report/|(^|/)_study/|\.benchmark\.tsv$|\.log$'
+EXCLUDE_WHY="provenance.json (the run's record: date, host, stage times and memory), report/ (pages that show that record and the date), _study/ (the study summary: times, memory, date)"
+DEFAULT_EXCLUDE="$EXCLUDE"
 REPORT=/tmp/slurm_local
 SETUP_ONLY=0
 STOP=0
@@ -191,6 +197,9 @@ IFS=, read -r -a OUTS <<< "$OUTPUTS"
 manifest() {  # sha256 of every file under the output paths, sorted, minus the excluded ones
   find "${OUTS[@]}" -type f 2>/dev/null | grep -Ev "$EXCLUDE" | LC_ALL=C sort | xargs -r sha256sum
 }
+excluded() {  # the files left out of the comparison
+  find "${OUTS[@]}" -type f 2>/dev/null | grep -E "$EXCLUDE" | LC_ALL=C sort
+}
 snapshot() {  # copy of the outputs, for the detailed comparison of JSON files
   rm -rf "$REPORT/$1"; mkdir -p "$REPORT/$1"
   find "${OUTS[@]}" -type f -name '*.json' 2>/dev/null | while read -r f; do
@@ -203,8 +212,11 @@ t0=$(date +%s.%N)
   || { tail -30 "$REPORT/local.log"; die "local run failed (log: $REPORT/local.log)"; }
 t1=$(date +%s.%N)
 manifest > "$REPORT/local.sha256"
+excluded > "$REPORT/excluded.txt"
 snapshot local
 [ -s "$REPORT/local.sha256" ] || die "the local run wrote no outputs under: $OUTPUTS"
+say "comparing $(wc -l < "$REPORT/local.sha256") files; excluded $(wc -l < "$REPORT/excluded.txt") (list: $REPORT/excluded.txt) matching '$EXCLUDE'"
+[ "$EXCLUDE" = "$DEFAULT_EXCLUDE" ] && say "excluded because they record the run, not its result: $EXCLUDE_WHY"
 
 say "SLURM run: ${SMK[*]} --profile $ROOT/profiles/slurm --latency-wait 5 ${EXTRA[*]:-}"
 t2=$(date +%s.%N)

@@ -172,3 +172,12 @@ def test_stage_outputs_honour_the_umask(tmp_path):
             assert stat.S_IMODE(f.stat().st_mode) == 0o644, f
     finally:
         os.umask(old)
+
+
+def test_porosity_far_from_design_is_serious():
+    ok = {"porosity": {"practical": {"value": 0.6266}, "theoretical_polygonal": {"value": 0.6255}}}
+    assert checks.porosity_design_warnings(ok) == []
+    far = {"porosity": {"practical": {"value": 0.30}, "theoretical_polygonal": {"value": 0.6255}}}
+    (w,) = checks.porosity_design_warnings(far)
+    assert w["serious"] and w["code"] == "porosity_far_from_design" and "30.0 %" in w["message"]
+    assert checks.porosity_design_warnings({}) == []

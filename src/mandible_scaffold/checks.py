@@ -278,3 +278,34 @@ def fabrication_for_design(fabrication, lattice):
 
 def _g(value) -> str:
     return "–" if value is None else f"{value:g} g"
+
+
+# --------------------------------------------------------------------------- porosity vs design
+
+
+def porosity_design_warnings(metrics: Mapping) -> list[dict]:
+    """A serious warning when the scaffold's measured (practical) porosity is far from the design
+    (the polygonal theoretical value): the mesh is not the lattice that was asked for."""
+    from . import tolerances as tol
+
+    por = metrics.get("porosity") if isinstance(metrics, Mapping) else None
+    if not isinstance(por, Mapping):
+        return []
+
+    def value(key):
+        v = por.get(key)
+        v = v.get("value") if isinstance(v, Mapping) else v
+        return float(v) if isinstance(v, (int, float)) else None
+
+    prac, design = value("practical"), value("theoretical_polygonal")
+    if prac is None or not design:
+        return []
+    rel = prac / design - 1.0
+    if abs(rel) <= tol.POROSITY_DESIGN_MAX_REL_DIFF:
+        return []
+    return [warning(
+        "porosity_far_from_design",
+        f"the scaffold's porosity from its mesh volumes is {prac * 100:.1f} %, the design's (exact union of "
+        f"the channels) {design * 100:.1f} %: {rel * 100:+.0f} %, beyond ±{tol.POROSITY_DESIGN_MAX_REL_DIFF * 100:.0f} %. "
+        f"The mesh is not the lattice asked for (failed Boolean, lost channels, a very small or thin "
+        f"prosthesis); look at the scaffold and its section before printing.", serious=True)]

@@ -234,6 +234,9 @@ def run_metrics(case_id: str, lattice, fabrication, paths: dict, out_metrics: st
         metrics["repair"] = {k: plane.get(k) for k in ("position", "side", "method", "point", "normal",
                                                         "rms_mm", "confidence", "inlier_fraction")}
     metrics["prosthesis"] = {k: v for k, v in prosthesis_qa.get("report", {}).items() if k != "qa"}
+    from .checks import porosity_design_warnings
+
+    metrics.setdefault("warnings", []).extend(porosity_design_warnings(metrics))
     for w in metrics.get("warnings", []):
         log.warning("%s", w)
     write_json(metrics, out_metrics)

@@ -85,8 +85,13 @@ CI_SUFFIX = "_ci"
 #: Workflow files copied into a temporary project to run a case (results are not copied).
 WORKFLOW_FILES: tuple[str, ...] = ("Snakefile", "rules", "scripts", "config")
 
-#: Output files whose bytes must repeat run after run.
+#: Output files whose bytes must repeat run after run (kept for callers; every file is hashed).
 HASHED_SUFFIXES: tuple[str, ...] = (".stl", ".3mf", ".nrrd")
+
+#: Files under ``results/`` that exist to record a run (when, where, how long), the only ones
+#: allowed to differ between runs, clones and executors; ``benchmarks/slurm_local.sh`` leaves out
+#: the same (its EXCLUDE).
+RUN_RECORDS = re.compile(r"(^|/)provenance\.json$|(^|/)report/|(^|/)_study/")
 
 #: Fields of a case's JSON outputs that legitimately differ between two runs of the same case,
 #: by file (relative to ``results/<case>/``) and dotted key path, with why. Dropped before two
@@ -466,11 +471,16 @@ def file_hash(path: str | Path, ignore_nrrd_date: bool = False) -> str:
 
 
 def output_hashes(case_dir: str | Path, ignore_nrrd_date: bool = False) -> dict[str, str]:
-    """SHA-256 of every ``.stl``, ``.3mf`` and ``.nrrd`` under ``case_dir`` (print files and the
-    phantom's ground truth included), by path relative to it."""
+    """SHA-256 of every file under ``case_dir`` (meshes, volumes, print files, the phantom's
+    DICOM series and ground truth) except the JSON files (compared key by key) and the
+    :data:`RUN_RECORDS`, by path relative to it."""
     case_dir = Path(case_dir)
-    return {p.relative_to(case_dir).as_posix(): file_hash(p, ignore_nrrd_date)
-            for p in sorted(case_dir.rglob("*")) if p.is_file() and p.suffix in HASHED_SUFFIXES}
+    out = {}
+    for p in sorted(case_dir.rglob("*")):
+        rel = p.relative_to(case_dir).as_posix()
+        if p.is_file() and p.suffix != ".json" and not RUN_RECORDS.search(rel):
+            out[rel] = file_hash(p, ignore_nrrd_date)
+    return out
 
 
 def _drop(obj, dotted: str):

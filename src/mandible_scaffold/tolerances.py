@@ -232,3 +232,8 @@ MESH_CUT_PLANARITY_MM = 0.25
 MESH_SMALL_HOLE_MM = 6.0
 #: Faces within this of a plane (all three corners) are on a cut face (open samples), mm.
 MESH_CUT_FACE_TOL_MM = 1e-3
+#: The scaffold's porosity from mesh volumes (practical) may differ from the design's (exact union
+#: of the n-gonal channels) by this fraction of the design value before it is a serious warning:
+#: boundary cells move it by a few percent (phantom sample: +0.2 %); more means the lattice or
+#: the Boolean went wrong.
+POROSITY_DESIGN_MAX_REL_DIFF = 0.15
