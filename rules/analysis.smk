@@ -4,6 +4,8 @@
 rule metrics:
     input:
         unpack(lambda w: STUDY.metrics_inputs(w.case)),
+        scaffold_mesh="results/{case}/scaffold.stl",
+        prosthesis_mesh="results/{case}/prosthesis.stl",
     output:
         metrics="results/{case}/metrics.json",
     params:
@@ -14,9 +16,9 @@ rule metrics:
         "logs/{case}/metrics.log",
     benchmark:
         "logs/{case}/metrics.benchmark.tsv"
-    threads: 1
+    threads: 2
     resources:
-        mem_mb=1000,
+        mem_mb=3000,
         runtime=5,
     script:
         "../scripts/metrics.py"
@@ -25,6 +27,7 @@ rule metrics:
 rule export:
     input:
         scaffold="results/{case}/scaffold.stl",
+        scaffold_qa="results/{case}/scaffold.qa.json",
         prosthesis="results/{case}/prosthesis.stl",
     output:
         scaffold_stl="results/{case}/print/{case}_scaffold.stl",

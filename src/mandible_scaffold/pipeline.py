@@ -210,6 +210,23 @@ def run_export(case_id: str, scaffold_path: str | Path, prosthesis_path: str | P
     return export_for_printing(case_id, meshes, out_dir, three_mf_path=out_3mf)
 
 
+def _add_properties(metrics: dict, lattice, fabrication, scaffold_stl, prosthesis_stl) -> None:
+    """metrics.json ``properties`` (pores, struts, interconnectivity, stiffness, permeability, ...,
+    :mod:`mandible_scaffold.properties`) and their out-of-band warnings."""
+    import time
+
+    from .config import parse_fabrication, parse_lattice
+    from .properties import load_triangles, scaffold_properties
+
+    s, fab = parse_lattice(lattice), parse_fabrication(fabrication or {})
+    t0 = time.perf_counter()
+    res = scaffold_properties(load_triangles(scaffold_stl), load_triangles(prosthesis_stl), float(s.radius_mm),
+                              float(s.spacing_mm), beam_diameter_mm=float(fab.beam_diameter_mm))
+    res["properties"]["seconds"] = round(time.perf_counter() - t0, 2)
+    metrics["properties"] = res["properties"]
+    metrics.setdefault("warnings", []).extend(res["warnings"])
+
+
 def run_metrics(case_id: str, lattice, fabrication, paths: dict, out_metrics: str | Path) -> dict:
     """``metrics.json``: porosities (paper, exact, polygonal, mesh, print), pores, SLS checks,
     and the key figures of every earlier stage, read from their QA and report files."""
@@ -234,6 +251,8 @@ def run_metrics(case_id: str, lattice, fabrication, paths: dict, out_metrics: st
         metrics["repair"] = {k: plane.get(k) for k in ("position", "side", "method", "point", "normal",
                                                         "rms_mm", "confidence", "inlier_fraction")}
     metrics["prosthesis"] = {k: v for k, v in prosthesis_qa.get("report", {}).items() if k != "qa"}
+    if "scaffold_mesh" in paths and "prosthesis_mesh" in paths:
+        _add_properties(metrics, lattice, fabrication, paths["scaffold_mesh"], paths["prosthesis_mesh"])
     from .checks import porosity_design_warnings
 
     metrics.setdefault("warnings", []).extend(porosity_design_warnings(metrics))

@@ -609,6 +609,7 @@ def case_index_html(case_id: str, figures: Mapping[str, Path], tables: Mapping[s
         missing = [n for n in MESHES if n not in present]
         parts.append(f"<p class=\"note\">Stages with results: {html.escape(', '.join(present) or 'none')}."
                      + (f" Not in this case: {html.escape(', '.join(missing))}." if missing else "") + "</p>")
+    parts.append(case_view_html(artefacts))
     for name, path in figures.items():
         _, _, title, caption = FIGURES[name]
         rel = Path(os.path.relpath(path, out_dir)).as_posix()
@@ -618,6 +619,22 @@ def case_index_html(case_id: str, figures: Mapping[str, Path], tables: Mapping[s
     for name, table in tables.items():
         parts.append(f"<h2 id=\"table-{name}\">{html.escape(table['title'])}</h2>{table_html(table)}")
     return _page(f"Case {case_id}", "\n".join(parts))
+
+
+def case_view_html(artefacts: Mapping[str, str | os.PathLike] | None) -> str:
+    """The interactive, offline 3-D view and the property-band chart (:mod:`mandible_scaffold.viewer`)
+    of the meshes and metrics.json present; a note instead when they cannot be made, so the rest of
+    the report stands."""
+    from . import viewer
+
+    if not artefacts:
+        return ""
+    have = {n: str(p) for n, p in artefacts.items() if p is not None and Path(p).is_file()}
+    try:
+        return viewer.case_view_section(have)
+    except Exception as exc:  # noqa: BLE001 - a report notes what it could not draw
+        log.warning("3-D view not made: %s", exc)
+        return f"<p class=\"problems\">3-D view not made: {html.escape(str(exc))}</p>"
 
 
 def case_checks(artefacts: Mapping[str, str | os.PathLike], provenance: Mapping | None = None):

@@ -237,3 +237,101 @@ MESH_CUT_FACE_TOL_MM = 1e-3
 #: boundary cells move it by a few percent (phantom sample: +0.2 %); more means the lattice or
 #: the Boolean went wrong.
 POROSITY_DESIGN_MAX_REL_DIFF = 0.15
+
+# --------------------------------------------------------------------------- scaffold properties
+#: Voxels across the thinnest designed feature min(2r, t - 2r) for the property voxelisation: a
+#: local-thickness diameter is quantised to about a voxel, so 6 keeps it within ~17 % of that feature.
+PROPERTY_VOXELS_PER_FEATURE = 6
+#: Most voxels in one analysis region (each of the interior and boundary cubes): ~1.5 s of porespy
+#: local thickness per phase on 2 cores; the voxel is coarsened rather than exceeding it.
+PROPERTY_REGION_MAX_VOXELS = 144 ** 3
+#: Side of an analysis region in lattice cells (capped by the part's bounding box).
+PROPERTY_REGION_CELLS = 8.0
+#: Recommended pore size (mm) for bone ingrowth, and the least (Karageorgiou & Kaplan 2005).
+PORE_RECOMMENDED_MM = (0.300, 0.600)
+PORE_MIN_MM = 0.100
+#: Share of the pore space that must connect to the outside.
+INTERCONNECTIVITY_MIN = 0.99
+#: Diameter (mm) of the smallest opening through which loose SLS powder (grains ~50-100 µm, in clumps)
+#: is taken to leave a pore when the part is blasted clean; an assumption, stated in metrics.json.
+POWDER_ESCAPE_MM = 0.3
+#: Largest share of the pore volume that may hold trapped powder.
+TRAPPED_POWDER_MAX = 0.01
+#: Bulk modulus (GPa) of the sintered material when fabrication gives none: PCL, 0.3-0.4 GPa.
+SOLID_MODULUS_GPA = 0.35
+#: Trabecular bone: Young's modulus (GPa) and intrinsic permeability (m^2).
+TRABECULAR_MODULUS_GPA = (0.01, 2.0)
+TRABECULAR_PERMEABILITY_M2 = (1e-11, 1e-8)
+# Local refinement bounds around the global optimum: angles (deg), scale factor range per axis,
+# shift (mm).
+PRIOR_REFINE_ANGLE_DEG = 12.0
+PRIOR_REFINE_SCALE_RANGE = (0.85, 1.18)
+PRIOR_REFINE_SHIFT_MM = 12.0
+
+# --------------------------------------------------------------------------- one-stump defects
+#: A one-stump defect (ramus, angle, condyle or the whole half behind a body cut) may hold up to
+#: this fraction of the repaired or mirrored mandible (one half, plus the part of the arch behind
+#: a cut in front of the canine).
+DEFECT_ONE_STUMP_MAX_VOLUME_FRACTION = 0.65
+#: The one-stump region is bounded by the meshes' bounds grown by this, mm.
+DEFECT_ONE_STUMP_PAD_MM = 20.0
+#: Warp of the mirrored segment onto the stumps (config.RepairSettings.warp_*): stump bone within
+#: this of a cut is fitted (mm) ...
+REPAIR_WARP_FIT_MM = 20.0
+#: ... mirror vertices within this of a cut are the thin-plate control points (mm) ...
+REPAIR_WARP_BAND_MM = 4.0
+#: ... with one stump the fit fades out over this beyond the cut (mm; the condyle is 60-100 mm away) ...
+REPAIR_WARP_BLEND_MM = 25.0
+#: ... and the spline's smoothing (sum of squared misfit against bending energy).
+REPAIR_WARP_SMOOTHING = 1.0
+# A seed point must lie where the fitted prior is at least this likely mandible.
+PRIOR_SEED_MIN_P = 0.3
+#: Symmetry fit with a defect: refits after re-selecting the samples whose mirror image lands
+#: outside the defect (the selection moves with the mirror).
+SYMMETRY_EXCLUSION_ROUNDS = 3
+
+# --------------------------------------------------------------------------- segmentation quality
+# Adult mandible volume (cm^3): clinical segmentations hold 32-94 cm^3 (shared masks); the score
+# falls to 0 at half the lower and 1.5x the upper bound.
+QUALITY_VOLUME_CM3 = (25.0, 130.0)
+# Dice of the mask with the mean mandible fitted to it: 0 at the first, 1 at the second value.
+QUALITY_SHAPE_DICE = (0.45, 0.65)
+# Median mirrored share by arch sector: 0 at the first, 1 at the second value.
+QUALITY_SYMMETRY = (0.4, 0.7)
+# A condyle is present when the mask comes within this distance (mm) of the fitted top.
+QUALITY_CONDYLE_MM = 10.0
+# Arch sectors (deg about the arch centre) and the body's half angle; the inferior-border band
+# (mm above the lowest point of the mean mandible in a sector) and the share of it the mask must
+# cover.
+QUALITY_ARCH_SECTOR_DEG = 12.0
+QUALITY_BODY_HALF_ANGLE_DEG = 60.0
+QUALITY_BORDER_BAND_MM = 6.0
+QUALITY_BORDER_MIN_COVER = 0.4
+# Default threshold of the plausibility score (segmentation.min_quality).
+QUALITY_MIN_SCORE = 0.5
+# Coarse grids: voxels (geometric mean edge, mm) larger than this lose the thin cortex to partial
+# volume; the mandible is then found with the shape prior, and the lower HU bound adapted.
+COARSE_VOXEL_MM = 2.0
+# The paper's window assumes voxels of at most this size (mm, its 1 mm slice rule); at a voxel of
+# edge s a cortex this thick fills about CORTEX_MM / s of it, so the lower bound is brought that
+# far toward soft tissue.
+CORTEX_MM = 1.0
+# Soft tissue level (HU) is the median of the body's voxels in this range.
+SOFT_TISSUE_HU_RANGE = (-100.0, 150.0)
+# The shape-prior mask: bone above the adapted bound where the fitted prior is at least this.
+PRIOR_BAND_P = 0.05
+QUALITY_GRID_MM = 1.5  # the quality checks run on a mask resampled to about this grid (mm)
+#: The scaffold's porosity from mesh volumes (practical) may differ from the design's (exact union
+#: of the n-gonal channels) by this fraction of the design value before it is a serious warning:
+#: boundary cells move it by a few percent (phantom sample: +0.2 %); more means the lattice or
+#: the Boolean went wrong.
+POROSITY_DESIGN_MAX_REL_DIFF = 0.15
+#: Defect across the midline (teeth: hu): the crest is read on the stumps up to this far (mm) beyond
+#: the defect's bounding box along each axis, so at least one tooth beside each cut is in view
+#: (a premolar is 7 mm wide) ...
+TEETH_MIDLINE_STUMP_REACH_MM = 8.0
+#: ... from repair-surface points more than this (mm) outside the region: the lofted repair over the
+#: defect carries the stumps' crowns, not the crest.
+TEETH_MIDLINE_REGION_MARGIN_MM = 1.0
+# Template points used by the local refinement (a subset: the optimum moves far less than a voxel).
+PRIOR_REFINE_POINTS = 8000

@@ -35,9 +35,9 @@ STAGE_MODULES: dict[str, tuple[str, ...]] = {
     "repair": ("repair", "defect", "symmetry", "surface", "meshqa"),
     "prosthesis": ("prosthesis", "defect", "symmetry", "surface", "meshqa", "volume"),
     "scaffold": ("lattice", "meshqa"),
-    "metrics": ("analysis", "porosity"),
+    "metrics": ("analysis", "porosity", "properties"),
     "export": ("export",),
-    "report_case": ("report", "render", "provenance", "meshqa"),
+    "report_case": ("report", "render", "provenance", "meshqa", "viewer"),
 }
 
 #: The entry point in :mod:`mandible_scaffold.pipeline` of each stage.
