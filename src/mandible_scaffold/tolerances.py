@@ -262,3 +262,10 @@ SOLID_MODULUS_GPA = 0.35
 #: Trabecular bone: Young's modulus (GPa) and intrinsic permeability (m^2).
 TRABECULAR_MODULUS_GPA = (0.01, 2.0)
 TRABECULAR_PERMEABILITY_M2 = (1e-11, 1e-8)
+#: Defect across the midline (teeth: hu): the crest is read on the stumps up to this far (mm) beyond
+#: the defect's bounding box along each axis, so at least one tooth beside each cut is in view
+#: (a premolar is 7 mm wide) ...
+TEETH_MIDLINE_STUMP_REACH_MM = 8.0
+#: ... from repair-surface points more than this (mm) outside the region: the lofted repair over the
+#: defect carries the stumps' crowns, not the crest.
+TEETH_MIDLINE_REGION_MARGIN_MM = 1.0
