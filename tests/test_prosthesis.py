@@ -238,3 +238,52 @@ def test_fit_crest_plane_level_across_a_straight_row():
     assert fit["point"][2] == pytest.approx(-9.0, abs=0.05)
     with pytest.raises(InputError):
         fit_crest_plane(pts[:2], np.array([0, 0, 1.0]))
+
+
+# --------------------------------------------------------------------------- defect across the midline
+
+
+def truth_crowns_left(mesh, ph):
+    """(crown volume of the truth in the defect, of it inside ``mesh``), mm³: lower-tooth voxels
+    removed by the defect that lie outside the bone envelope (the crowns)."""
+    lab, dm = ph.labels.data, ph.defect_mask.data
+    idx = np.argwhere((lab == P.LOWER_TEETH) & dm)
+    pts = ph.labels.index_to_world(idx.astype(float))
+    sdf, _ = _envelope_sdf(pts)
+    crown = pts[sdf > 0]
+    vv = float(np.prod(ph.labels.spacing))
+    return len(crown) * vv, int(np.count_nonzero(mesh.contains(crown))) * vv
+
+
+@pytest.fixture(scope="module")
+def midline():
+    s = PhantomSettings(shape=(160, 160, 70), pixel_spacing_mm=1.25, slice_spacing_mm=1.6,
+                        defect=PhantomDefect(side="midline", length_mm=40))
+    ph = P.make_phantom(s)
+    repair = mask_to_mesh(ph.intact_mandible)   # holds the incisors, as the lofted repair holds crowns
+    planes = ph.truth["defect"]["resection_planes"]
+    ds = DefectSettings(planes=[dict(point=p["point"], normal=p["normal"]) for p in planes], side="midline")
+    plane = ph.truth["mid_sagittal_plane"]
+    return {"ph": ph, "repair": repair, "region": defect_region(repair, ds, plane), "plane": plane}
+
+
+def test_midline_teeth_removed_at_the_stump_crest(midline):
+    """Mirroring brings no teeth into a defect across the midline: the crest is read on the
+    stumps and the crowns above it go, as in a lateral defect (at most 2 % of the truth left)."""
+    ph = midline["ph"]
+    mesh, rep = make_prosthesis(midline["repair"], midline["region"], ProsthesisSettings(teeth="hu"),
+                                ct=ph.ct, plane=midline["plane"])
+    teeth = rep["teeth"]
+    assert teeth["crest_cut"] and teeth["occlusal_direction"][2] > 0.95
+    lo, hi = teeth["crest_mm"]          # along the occlusal direction over the region
+    assert hi - lo < 5.0, teeth["crest_mm"]
+    truth, left = truth_crowns_left(mesh, ph)
+    assert truth > 500, "the defect held crowns"
+    assert left <= 0.02 * truth, (left, truth)
+    # the bone below the crest stays: within 5 % of the truth envelope
+    env = ph.truth["defect"]["removed_envelope_mm3"]
+    assert abs(rep["volume_mm3"] - env) < 0.05 * env, (rep["volume_mm3"], env)
+    assert mesh.is_volume and rep["shells"] == 1
+    # without removal the crowns are there: the check can fail
+    kept, _ = make_prosthesis(midline["repair"], midline["region"], ProsthesisSettings(teeth="none"))
+    assert truth_crowns_left(kept, ph)[1] > 0.5 * truth

@@ -255,6 +255,126 @@ def find_crowns(repair: trimesh.Trimesh, part_mesh: trimesh.Trimesh, region_box,
     return out
 
 
+def crosses_midline(region: DefectRegion, plane: Optional[dict]) -> bool:
+    """Whether the defect region spans the mid-sagittal plane (paper Position 3)."""
+    if plane is None or region.kind == "one_stump":
+        return False
+    from .defect import classify_position
+
+    return classify_position(region, plane) == 3
+
+
+def find_crest_cut(repair: trimesh.Trimesh, region: DefectRegion, region_box, ct: Volume,
+                   settings: ProsthesisSettings) -> dict:
+    """Everything above the alveolar crest over a defect across the midline, from the stumps' teeth.
+
+    Mirroring cannot bring teeth into such a defect (its mirror image is itself), and the repair
+    model there is lofted between stump sections that hold the crowns: the prosthesis would rise
+    to the crown tips. The crest is read where it still exists, on the stumps: repair-surface points
+    next to (not on) the teeth of the CT as given, outside the region; its height map across the
+    occlusal direction is interpolated linearly over the defect between the two stumps (nearest
+    value beyond them). Everything higher than the crest minus ``teeth_hu.clearance_mm`` is removed.
+
+    Returns ``removal`` (bool Volume on a sub-grid of the CT, None when no teeth are found), ``up``,
+    ``crest_points``, ``crest_mm`` (min, max crest height over the region along ``up``) and numbers.
+    """
+    from scipy.interpolate import griddata
+
+    th = settings.teeth_hu
+    # at least one tooth of each stump beside its cut must be in the box
+    pad = max(th.reach_mm, th.crest_shell_mm + th.crest_radius_mm) + 2.0 + float(ct.spacing.max()) \
+        + tol.TEETH_MIDLINE_STUMP_REACH_MM
+    lo, hi = np.asarray(region_box[0]) - pad, np.asarray(region_box[1]) + pad
+    sub = _sub_grid(ct, lo, hi)
+    out = {"removal": None, "up": None, "crest_points": np.zeros((0, 3)), "enamel_mm3": 0.0,
+           "teeth_mask_mm3": 0.0, "n_crest_points": 0, "crest_mm": None, "method": "stump crest across the midline"}
+    if sub is None:
+        raise InputError(f"prosthesis.teeth = hu: the CT does not cover the defect region "
+                         f"{np.round(region_box[0], 1).tolist()}..{np.round(region_box[1], 1).tolist()} LPS mm")
+    sl, aff = sub
+    shape = tuple(s_.stop - s_.start for s_ in sl)
+    out["grid"] = [int(v) for v in shape]
+    sp = np.linalg.norm(aff[:3, :3], axis=0)
+    vv = float(np.prod(sp))
+    hu = np.asarray(ct.data[sl], np.float32)
+    P = _grid_points(shape, aff).reshape(shape + (3,))
+    seeds = hu >= th.enamel_min_hu
+    out["enamel_mm3"] = float(seeds.sum() * vv)
+    if not seeds.any():
+        return out
+    cand = (hu >= th.dentine_min_hu) | seeds
+    lab, _ = ndi.label(cand, structure=np.ones((3, 3, 3), bool))
+    keep = np.unique(lab[seeds])
+    teeth = np.isin(lab, keep[keep > 0]) & (ndi.distance_transform_edt(~seeds, sampling=sp) <= th.reach_mm)
+    out["teeth_mask_mm3"] = float(teeth.sum() * vv)
+
+    if settings.occlusal_plane is not None:
+        up = unit(settings.occlusal_plane.normal)
+    else:
+        # each stump: from its cut section's centroid to the enamel beside it, across the arch
+        ups = []
+        E = P[seeds]
+        for sec in region.sections:
+            near = E[np.linalg.norm(E - sec.centroid, axis=1) < tol.TEETH_MIDLINE_STUMP_REACH_MM + 10.0]
+            if len(near):
+                v = near.mean(axis=0) - sec.centroid
+                v = v - (v @ sec.tangent) * sec.tangent
+                if np.linalg.norm(v) > 1.0:
+                    ups.append(unit(v))
+        if not ups:
+            raise InputError("prosthesis.teeth = hu: a defect across the midline needs teeth on the stumps to find "
+                             "the alveolar crest, and none were found beside the cuts; give "
+                             "prosthesis.occlusal_plane (teeth: plane) or use teeth: none")
+        up = unit(np.mean(ups, axis=0))
+    out["up"] = up
+    e1, e2 = _basis(up)
+
+    d_teeth = ndi.distance_transform_edt(~teeth, sampling=sp).astype(np.float32)
+    V = np.asarray(repair.vertices, float)
+    V = V[np.all((V >= lo) & (V <= hi), axis=1)]
+    V = V[~region.contains(V, margin=tol.TEETH_MIDLINE_REGION_MARGIN_MM)]  # stump bone only
+    ijk = (V - aff[:3, 3]) @ np.linalg.inv(aff[:3, :3]).T
+    dv = ndi.map_coordinates(d_teeth, ijk.T, order=1, mode="nearest")
+    half_diag = 0.5 * float(np.linalg.norm(sp))
+    cp = V[(dv > th.crest_exclusion_mm + half_diag) & (dv < th.crest_shell_mm + half_diag)]
+    out["n_crest_points"] = int(len(cp))
+    if len(cp) < 3:
+        raise QAError(f"{STAGE}: teeth were found on the stumps, but the repair model has no bone surface next to "
+                      "them outside the defect: the repair model and the CT do not match; check the frame, or use "
+                      "teeth: plane with prosthesis.occlusal_plane, or teeth: none")
+
+    h = P @ up
+    cell = float(sp.min())
+    Pu, Pv = P @ e1, P @ e2
+    u0, v0 = float(Pu.min()), float(Pv.min())
+    nu = int(np.ceil((Pu.max() - u0) / cell)) + 2
+    nv = int(np.ceil((Pv.max() - v0) / cell)) + 2
+    NEG = np.float32(-1e9)
+    crest = np.full((nu, nv), NEG, np.float32)
+    cu = np.clip(((cp @ e1 - u0) / cell).round().astype(int), 0, nu - 1)
+    cv = np.clip(((cp @ e2 - v0) / cell).round().astype(int), 0, nv - 1)
+    np.maximum.at(crest, (cu, cv), (cp @ up).astype(np.float32))
+    r = int(np.ceil(th.crest_radius_mm / cell))
+    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+    crest = ndi.maximum_filter(crest, footprint=(xx ** 2 + yy ** 2) <= r * r, mode="constant", cval=NEG)
+    known = crest > NEG / 2
+    gi, gj = np.nonzero(known)
+    allij = np.stack(np.mgrid[0:nu, 0:nv], axis=-1).reshape(-1, 2)
+    lin = griddata(np.c_[gi, gj], crest[known], allij, method="linear").reshape(nu, nv)
+    near = griddata(np.c_[gi, gj], crest[known], allij, method="nearest").reshape(nu, nv)
+    crest = np.where(known, crest, np.where(np.isfinite(lin), lin, near)).astype(np.float32)
+    iu = np.clip(((Pu - u0) / cell).round().astype(int), 0, nu - 1)
+    iv = np.clip(((Pv - v0) / cell).round().astype(int), 0, nv - 1)
+    local = crest[iu, iv]
+    removal = h > local - th.clearance_mm
+    inreg = region.contains(P.reshape(-1, 3)).reshape(shape)
+    if inreg.any():
+        out["crest_mm"] = [float(local[inreg].min()), float(local[inreg].max())]
+    out["removal"] = Volume(removal, aff, {"kind": "crest_removal", "source": "prosthesis"})
+    out["crest_points"] = cp
+    return out
+
+
 def fit_crest_plane(points: np.ndarray, up: np.ndarray, ridge_mm2: float = 1.0) -> dict:
     """Plane h = a + b·u + c·v (h along ``up``) fitted to crest points, slopes lightly damped
     (``ridge_mm2`` per point) so a nearly straight row of teeth leaves the plane level across it."""
@@ -341,7 +461,14 @@ def make_prosthesis(repair: trimesh.Trimesh, region: DefectRegion, settings: Pro
     solid_volume = float(part.volume())
     teeth_rep: dict = {"method": s.teeth, "removed_mm3": 0.0}
 
-    if s.teeth in ("hu", "plane") and not (s.teeth == "plane" and s.occlusal_plane is not None):
+    midline = s.teeth == "hu" and crosses_midline(region, plane)
+    if midline:
+        bb = np.asarray(part.bounding_box(), float)
+        cr = find_crest_cut(repair, region, (bb[:3], bb[3:]), ct, s)
+        teeth_rep.update(crest_cut=cr["method"], enamel_mm3=cr["enamel_mm3"], teeth_mask_mm3=cr["teeth_mask_mm3"],
+                         n_crest_points=cr["n_crest_points"], crest_mm=cr["crest_mm"],
+                         occlusal_direction=None if cr["up"] is None else cr["up"].tolist(), ct_grid=cr["grid"])
+    elif s.teeth in ("hu", "plane") and not (s.teeth == "plane" and s.occlusal_plane is not None):
         part_mesh = to_trimesh(part)
         arch = None
         if region.kind == "planes" and len(region.sections) == 2:
@@ -353,7 +480,9 @@ def make_prosthesis(repair: trimesh.Trimesh, region: DefectRegion, settings: Pro
                          occlusal_direction=None if cr["up"] is None else cr["up"].tolist(), ct_grid=cr["grid"])
     if s.teeth == "hu":
         if cr["removal"] is None:
-            teeth_rep["note"] = "no tooth crown found above the alveolar crest near the region (edentulous?)"
+            teeth_rep["note"] = ("no teeth on the stumps: the alveolar crest across the midline is unknown "
+                                 "(edentulous?)" if midline else
+                                 "no tooth crown found above the alveolar crest near the region (edentulous?)")
         else:
             from .surface import mask_to_mesh
 
