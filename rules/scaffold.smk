@@ -1,11 +1,13 @@
 # Paper step 4: Cartesian lattice negative, subtracted from the prosthesis -> scaffold.stl.
+# negative.npz holds the negative as its cells (exact, small); lattice.negative 'mesh' (or 'auto' on
+# coarse lattices) also writes negative.stl beside it, which nothing downstream reads.
 
 
 rule scaffold:
     input:
         prosthesis="results/{case}/prosthesis.stl",
     output:
-        negative="results/{case}/negative.stl",
+        negative="results/{case}/negative.npz",
         scaffold="results/{case}/scaffold.stl",
         qa="results/{case}/scaffold.qa.json",
     params:

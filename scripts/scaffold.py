@@ -6,4 +6,4 @@ from mandible_scaffold.workflow import stage_logging
 sm = snakemake  # noqa: F821 (injected by Snakemake)
 with stage_logging(sm.log[0], "scaffold", sm.wildcards.case):
     run_scaffold(LatticeSettings.model_validate(sm.params.settings), sm.input.prosthesis,
-                 sm.output.negative, sm.output.scaffold, sm.output.qa)
+                 sm.output.negative, sm.output.scaffold, sm.output.qa, mem_mb=sm.resources.get("mem_mb"))

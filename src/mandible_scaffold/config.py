@@ -459,6 +459,18 @@ class LatticeSettings(StrictModel):
                           "of the prosthesis' bounding box in the lattice frame.")
     max_triangles: int = Field(tol.LATTICE_MAX_TRIANGLES, gt=0,
                                description="Refuse to build a negative or scaffold estimated above this many triangles.")
+    max_memory_gb: Optional[float] = Field(
+        None, gt=0, description="Refuse to build a scaffold whose estimated peak memory (GB) is above this; "
+                                "default: the scaffold rule's resources.mem_mb (no limit when called as a library).")
+    negative: Literal["auto", "mesh", "cells"] = Field(
+        "auto", description="How the scaffold stage stores the lattice negative (negative.npz, always): 'cells' "
+                            "its cell indices only (exact; lattice.NegativeCells.mesh() tiles it), 'mesh' also "
+                            "as negative.stl beside it, 'auto' 'mesh' for lattices up to "
+                            "negative_mesh_max_triangles, else 'cells'.")
+    negative_mesh_max_triangles: int = Field(
+        tol.LATTICE_NEGATIVE_MESH_MAX_TRIANGLES, gt=0,
+        description="With negative 'auto': largest negative (triangles) also written as negative.stl.")
+
 
     @model_validator(mode="after")
     def _struts_exist(self):

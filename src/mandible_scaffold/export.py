@@ -30,6 +30,7 @@ import os
 import re
 import tempfile
 import zipfile
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping, Optional
 from xml.sax.saxutils import escape, quoteattr
@@ -53,6 +54,7 @@ _REL_TYPE = "http://schemas.microsoft.com/3dmanufacturing/2013/01/3dmodel"
 _ZIP_TIME = (1980, 1, 1, 0, 0, 0)        # earliest zip date: fixed, so bytes are reproducible
 _PART_PATTERN = r"^[a-z][a-z0-9_-]*$"
 _BATCH = 65536
+_DEFLATE_LEVEL = 1
 
 _CONTENT_TYPES = (
     '<?xml version="1.0" encoding="UTF-8"?>\n'
@@ -163,6 +165,70 @@ def layout_side_by_side(meshes: list[trimesh.Trimesh], gap_mm: Optional[float]) 
     return shifts
 
 
+def _ascii_records(pieces: list[bytes], fields: list[np.ndarray]) -> bytes:
+    """Concatenate, per row, ``pieces[0] field0 pieces[1] field1 ... pieces[-1]`` into one bytes
+    object; field j is an (N, W) uint8 array of characters, 0 for "no character" (the padding of
+    variable-width numbers). Vectorised text output: one padded table, then the zeros dropped."""
+    n = len(fields[0])
+    widths = [len(p) for p in pieces] + [f.shape[1] for f in fields]
+    table = np.zeros((n, sum(widths)), np.uint8)
+    col = 0
+    for j, piece in enumerate(pieces):
+        if piece:
+            table[:, col:col + len(piece)] = np.frombuffer(piece, np.uint8)
+            col += len(piece)
+        if j < len(fields):
+            w = fields[j].shape[1]
+            table[:, col:col + w] = fields[j]
+            col += w
+    flat = table.ravel()
+    return flat[flat != 0].tobytes()
+
+
+def _int_field(x: np.ndarray, width: int = 10) -> np.ndarray:
+    """Decimal digits of non-negative integers, right-aligned in ``width`` columns, 0-padded."""
+    x = np.array(x, np.int64)
+    chars = np.zeros((len(x), width), np.uint8)
+    for w in range(width - 1, -1, -1):
+        chars[:, w] = x % 10 + 48
+        x //= 10
+        if w and not x.any():
+            break
+    # leading zeros are padding; the last column always keeps its digit (the value 0)
+    head = chars[:, :-1]
+    head[np.cumprod((head == 48) | (head == 0), axis=1).astype(bool)] = 0
+    return chars
+
+
+def _float32_field(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """float32 values as ``[-]d.dddddddde±XX``: 9 significant digits, which read back as the same
+    float32 (9 digits identify every float32); (N, 15) characters, 0 where there is no sign."""
+    v = np.asarray(v, np.float32).astype(np.float64)
+    a = np.abs(v)
+    nz = a > 0
+    e = np.zeros(len(v), np.int64)
+    e[nz] = np.floor(np.log10(a[nz])).astype(np.int64)
+    m = np.zeros(len(v), np.int64)
+    m[nz] = np.rint(a[nz] / 10.0 ** (e[nz] - 8)).astype(np.int64)
+    low, high = m < 100_000_000, m >= 1_000_000_000     # log10 off by one at a power of ten
+    low &= nz
+    m[high], e[high] = np.rint(a[high] / 10.0 ** (e[high] - 7)).astype(np.int64), e[high] + 1
+    m[low], e[low] = np.rint(a[low] / 10.0 ** (e[low] - 9)).astype(np.int64), e[low] - 1
+    digits = _int_field(m, 9)
+    digits[digits == 0] = 48                  # m has 9 digits; only 0 itself is padded
+    ee = _int_field(np.abs(e), 2)
+    ee[ee == 0] = 48
+    chars = np.empty((len(v), 15), np.uint8)
+    chars[:, 0] = np.where(np.signbit(v) & nz, ord("-"), 0)
+    chars[:, 1] = digits[:, 0]
+    chars[:, 2] = ord(".")
+    chars[:, 3:11] = digits[:, 1:]
+    chars[:, 11] = ord("e")
+    chars[:, 12] = np.where(e < 0, ord("-"), ord("+"))
+    chars[:, 13:15] = ee
+    return chars
+
+
 def _model_chunks(case_id: str, names: list[str], meshes: list[trimesh.Trimesh], shifts: list[np.ndarray],
                   metadata: Mapping[str, str]):
     """The 3D/3dmodel.model XML as a stream of str chunks."""
@@ -174,15 +240,21 @@ def _model_chunks(case_id: str, names: list[str], meshes: list[trimesh.Trimesh],
     for oid, (name, m) in enumerate(zip(names, meshes), start=1):
         yield f'  <object id="{oid}" type="model" name={quoteattr(f"{case_id}_{name}")} partnumber={quoteattr(name)}>\n'
         yield '   <mesh>\n    <vertices>\n'
-        V = np.asarray(m.vertices, np.float64) + 0.0
+        V = np.asarray(m.vertices)
+        single = V.dtype == np.float32       # read from an STL: its own shortest decimals are exact
+        V = V + V.dtype.type(0.0) if single else np.asarray(V, np.float64) + 0.0
         for s in range(0, len(V), _BATCH):
             b = V[s:s + _BATCH]
-            yield ('     <vertex x="{!r}" y="{!r}" z="{!r}"/>\n' * len(b)).format(*b.reshape(-1).tolist())
+            if single:
+                yield _ascii_records([b'     <vertex x="', b'" y="', b'" z="', b'"/>\n'],
+                                     [_float32_field(b[:, i]) for i in range(3)])
+            else:
+                yield ('     <vertex x="{!r}" y="{!r}" z="{!r}"/>\n' * len(b)).format(*b.reshape(-1).tolist())
         yield '    </vertices>\n    <triangles>\n'
         F = np.asarray(m.faces, np.int64)
         for s in range(0, len(F), _BATCH):
             b = F[s:s + _BATCH]
-            yield ('     <triangle v1="{}" v2="{}" v3="{}"/>\n' * len(b)).format(*b.reshape(-1).tolist())
+            yield ('     <triangle v1="%d" v2="%d" v3="%d"/>\n' * len(b)) % tuple(b.reshape(-1).tolist())
         yield '    </triangles>\n   </mesh>\n  </object>\n'
     yield ' </resources>\n <build>\n'
     for oid, (name, sh) in enumerate(zip(names, shifts), start=1):
@@ -193,6 +265,9 @@ def _model_chunks(case_id: str, names: list[str], meshes: list[trimesh.Trimesh],
 def _zipinfo(name: str) -> zipfile.ZipInfo:
     zi = zipfile.ZipInfo(name, date_time=_ZIP_TIME)
     zi.compress_type = zipfile.ZIP_DEFLATED
+    # deflate level 1: a third of the time of the default 6 on fine lattices, ~30 % bigger files
+    # (ZipFile's compresslevel does not reach entries given as ZipInfo)
+    setattr(zi, "compress_level" if "compress_level" in zipfile.ZipInfo.__slots__ else "_compresslevel", _DEFLATE_LEVEL)
     zi.create_system = 3                      # fixed (the default depends on the platform)
     zi.external_attr = 0o100644 << 16
     return zi
@@ -235,7 +310,7 @@ def write_3mf(path: str | os.PathLike, case_id: str, parts: Mapping[str, trimesh
             z.writestr(_zipinfo("_rels/.rels"), _RELS.encode("utf-8"))
             with z.open(_zipinfo(_MODEL_PATH), "w", force_zip64=size_estimate > 2 ** 31 - 2 ** 26) as f:
                 for chunk in _model_chunks(case_id, names, meshes, shifts, meta):
-                    f.write(chunk.encode("utf-8"))
+                    f.write(chunk if isinstance(chunk, bytes) else chunk.encode("utf-8"))
         os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     finally:
@@ -291,4 +366,75 @@ def export_for_printing(case_id: str, meshes: Mapping[str, trimesh.Trimesh], out
     three_mf = Path(three_mf_path) if three_mf_path is not None else out_dir / f"{case_id}.3mf"
     out["3mf"] = write_3mf(three_mf, case_id, {n: meshes[n] for n in names},
                            gap_mm=gap_mm, description=description, check=False)
+    return out
+
+
+# --------------------------------------------------------------------------- from the stages' STL files
+
+
+@dataclass
+class StlPart:
+    """One part read from a binary STL: welded float32 ``vertices`` (V, 3), ``faces`` (F, 3), the
+    file's bytes (its triangle records are copied into the print file as they are)."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    raw: bytes
+    path: Path
+
+    @property
+    def bounds(self) -> np.ndarray:
+        return np.stack([self.vertices.min(axis=0), self.vertices.max(axis=0)]).astype(np.float64)
+
+
+def read_part(path: str | os.PathLike, part: str, sha256: Optional[str] = None,
+              expect: Optional[Mapping[str, int]] = None) -> StlPart:
+    """Read one part's STL for printing; check it once.
+
+    With ``sha256`` (the digest its stage wrote into its QA after checking the mesh) the file must
+    have exactly those bytes, and, with ``expect`` (``n_vertices``, ``n_faces`` of that QA), weld to
+    exactly that mesh; it is not checked again. Without, it gets the full :func:`check_printable`.
+    """
+    import hashlib
+
+    from .meshqa import read_stl_arrays
+
+    path = Path(path)
+    V, F, raw = read_stl_arrays(path)
+    if sha256 is not None:
+        digest = hashlib.sha256(raw).hexdigest()
+        if digest != sha256:
+            raise InputError(f"part '{part}': {path} has changed since its stage checked it (SHA-256 {digest[:12]}…, "
+                             f"the QA recorded {sha256[:12]}…); re-run the stage that made it")
+        got = {"n_vertices": len(V), "n_faces": len(F)}
+        bad = {k: (got[k], v) for k, v in (expect or {}).items() if k in got and got[k] != v}
+        if bad:
+            raise InputError(f"part '{part}': {path} reads back as {got}, its QA says "
+                             f"{ {k: v[1] for k, v in bad.items()} }; re-run the stage that made it")
+    else:
+        check_printable(trimesh.Trimesh(V, F, process=False), part)
+    return StlPart(vertices=V, faces=F, raw=raw, path=path)
+
+
+def export_stl_parts(case_id: str, parts: Mapping[str, StlPart], out_dir: str | os.PathLike, *,
+                     three_mf_path: str | os.PathLike | None = None, gap_mm: Optional[float] = 10.0,
+                     description: Optional[str] = None, require: tuple[str, ...] = PART_ORDER) -> dict[str, Path]:
+    """:func:`export_for_printing` for parts read by :func:`read_part`: each print STL is the part's
+    file with the case header (triangle records copied, not re-encoded); the 3MF holds the welded
+    float32 meshes, each coordinate as its shortest exact decimal. Same outputs and names."""
+    _check_case_id(case_id)
+    missing = [p for p in require if p not in parts]
+    if missing:
+        raise InputError(f"export of case {case_id}: missing part(s) {missing}; the paper prints "
+                         f"{' and '.join(require)} side by side (got {sorted(parts)})")
+    names = _ordered_parts(parts)
+    out_dir = Path(out_dir)
+    out: dict[str, Path] = {}
+    for n in names:
+        p = out_dir / f"{case_id}_{n}.stl"
+        _write_atomic(p, stl_header(case_id, n) + parts[n].raw[80:])
+        out[n] = p
+    three_mf = Path(three_mf_path) if three_mf_path is not None else out_dir / f"{case_id}.3mf"
+    out["3mf"] = write_3mf(three_mf, case_id, {n: parts[n] for n in names}, gap_mm=gap_mm,
+                           description=description, check=False)
     return out

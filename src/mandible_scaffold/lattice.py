@@ -150,6 +150,29 @@ def check_solid(vertices: np.ndarray, faces: np.ndarray, name: str, *, error=QAE
     return info
 
 
+def check_manifold(man: m3d.Manifold, vertices: np.ndarray, name: str, *, error=QAError) -> dict:
+    """Validate a solid built by this module before a Boolean, from its manifold3d form alone.
+
+    manifold3d's constructor pairs every halfedge with its reverse, so ``status() == NoError``
+    already means closed, oriented and edge-manifold (what :func:`edges_paired` tests); with finite
+    vertices and a positive volume that is trimesh's ``is_volume``, without a second pass over the
+    edges. Input meshes (the prosthesis) go through :func:`check_solid` instead.
+    """
+    status = man.status()
+    problems = []
+    if not np.isfinite(vertices).all():
+        problems.append("non-finite vertex coordinates")
+    if status != m3d.Error.NoError:
+        problems.append(f"manifold3d status {status.name}")
+    vol = float(man.volume()) if status == m3d.Error.NoError else float("nan")
+    if not problems and not vol > 0:
+        problems.append(f"volume {vol:.6g} mm^3 is not positive (inside out?)")
+    if problems:
+        raise error(f"{name} ({man.num_tri()} triangles) is not a valid closed solid: " + "; ".join(problems))
+    return {"triangles": int(man.num_tri()), "manifold_status": status.name, "volume_mm3": vol,
+            "checks": ["manifold3d status (halfedges paired: closed, oriented)", "volume > 0"]}
+
+
 # --------------------------------------------------------------------------- sample solid
 
 
@@ -502,6 +525,85 @@ def tile_cells(cell: UnitCell, cells: np.ndarray, origin: np.ndarray, *, caps: b
                   open_cell=open_cell, open_side=open_side, open_ring=open_ring)
 
 
+# --------------------------------------------------------------------------- the negative, compactly
+
+
+_NPZ_TIME = (1980, 1, 1, 0, 0, 0)        # fixed zip entry times: same cells, same bytes
+
+
+@dataclass
+class NegativeCells:
+    """The lattice negative as the cells it covers: exact, and a few bytes per cell.
+
+    The negative of a tiled lattice is determined by its unit cell (r, t, n), the lattice frame and
+    origin, and the set of cells: :meth:`mesh` tiles it (the same solid :func:`make_scaffold` would
+    return with ``with_negative=True``). A fine lattice's negative has 10^7 triangles (hundreds of
+    MB of STL) but 10^5 cells (a few hundred kB here).
+    """
+
+    settings: LatticeSettings
+    cells: np.ndarray        # (N, 3) int node indices, lattice frame
+    origin: np.ndarray       # (3,) lattice-frame mm of node (0, 0, 0)
+    frame_axes: np.ndarray   # (3, 3) columns: lattice axes in world coordinates
+
+    def mesh(self) -> trimesh.Trimesh:
+        """The negative as a closed trimesh in the world frame (channels clipped to the cells)."""
+        s = self.settings
+        cell = unit_cell(s.radius_mm, s.spacing_mm, s.segments)
+        til = tile_cells(cell, np.asarray(self.cells, np.int64), np.asarray(self.origin, float), caps=True)
+        R = np.asarray(self.frame_axes, float)
+        V = til.vertices @ R.T if not np.array_equal(R, np.eye(3)) else til.vertices
+        return trimesh.Trimesh(V, til.faces, process=False)
+
+    @property
+    def volume_mm3(self) -> float:
+        s = self.settings
+        return len(self.cells) * unit_cell(s.radius_mm, s.spacing_mm, s.segments).volume
+
+    def save(self, path) -> None:
+        """Write as ``.npz`` (numpy arrays; settings as JSON), atomically and byte-reproducibly."""
+        import io
+        import json
+        import os
+        import tempfile
+        import zipfile
+        from pathlib import Path
+
+        arrays = {"cells": np.asarray(self.cells, np.int32), "origin_mm": np.asarray(self.origin, np.float64),
+                  "frame_axes": np.asarray(self.frame_axes, np.float64),
+                  "settings_json": np.frombuffer(json.dumps(self.settings.model_dump(mode="json"),
+                                                            sort_keys=True).encode(), np.uint8)}
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+        os.close(fd)
+        try:
+            with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as z:
+                for key, arr in arrays.items():
+                    buf = io.BytesIO()
+                    np.lib.format.write_array(buf, np.ascontiguousarray(arr), allow_pickle=False)
+                    zi = zipfile.ZipInfo(f"{key}.npy", date_time=_NPZ_TIME)
+                    zi.compress_type, zi.create_system, zi.external_attr = zipfile.ZIP_DEFLATED, 3, 0o100644 << 16
+                    z.writestr(zi, buf.getvalue())
+                os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+
+    @classmethod
+    def load(cls, path) -> "NegativeCells":
+        """Read a file written by :meth:`save` (``np.load`` reads it too)."""
+        import json
+
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                settings = LatticeSettings.model_validate(json.loads(bytes(z["settings_json"]).decode()))
+                return cls(settings=settings, cells=z["cells"].astype(np.int64), origin=z["origin_mm"],
+                           frame_axes=z["frame_axes"])
+        except (OSError, KeyError, ValueError) as exc:
+            raise InputError(f"{path}: not a lattice negative file written by the scaffold stage ({exc})") from None
+
+
 # --------------------------------------------------------------------------- frames, cells, estimates
 
 
@@ -603,12 +705,69 @@ def classify_cells(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray, 
             "surface_cells": np.argwhere(surf) + i0, "interior_cells": np.argwhere(interior) + i0}
 
 
-def _estimate(cell: UnitCell, n_surface: int, n_interior: int, prosthesis_faces: int, n_open_walls: int) -> dict:
+def _estimate(cell: UnitCell, n_surface: int, n_interior: int, prosthesis_faces: int, n_open_walls: int,
+              surface_mask: Optional[np.ndarray] = None, interior_mask: Optional[np.ndarray] = None) -> dict:
+    """Triangle counts before building: the (unmerged) negative and scaffold bounds of the budget,
+    and, given the cell masks, the tilings as :func:`make_scaffold` builds them (walls merged)."""
     core = len(cell.core_faces)
     neg = (n_surface + n_interior) * core + n_open_walls * (cell.n - 2)
     scaffold = (n_surface + n_interior) * core + prosthesis_faces
-    return {"cells_surface": int(n_surface), "cells_interior": int(n_interior), "core_triangles": int(core),
-            "negative_triangles": int(neg), "scaffold_triangles": int(scaffold)}
+    out = {"cells_surface": int(n_surface), "cells_interior": int(n_interior), "core_triangles": int(core),
+           "negative_triangles": int(neg), "scaffold_triangles": int(scaffold)}
+    if surface_mask is not None and interior_mask is not None:
+        wm = wall_merge(cell.r, cell.t, cell.n)
+        save = [0, 0, 0] if wm is None else [len(wm.drop_plus[a]) + len(wm.drop_minus[a]) - len(wm.faces[a])
+                                             for a in range(3)]
+
+        def merged(mask):
+            shared = sum(int(np.count_nonzero(mask[tuple(slice(1, None) if d == a else slice(None) for d in range(3))]
+                                              & mask[tuple(slice(None, -1) if d == a else slice(None)
+                                                           for d in range(3))])) * save[a] for a in range(3))
+            return int(np.count_nonzero(mask)) * core - shared
+
+        boolean = merged(surface_mask) + _open_wall_count(surface_mask) * (cell.n - 2)
+        inner = merged(interior_mask)
+        # about half of each surface cell's channels lie inside the prosthesis (the surface splits
+        # the cells it crosses), plus the prosthesis surface between the channels
+        out.update(boolean_negative_triangles=int(boolean), interior_triangles=int(inner),
+                   scaffold_triangles_expected=int(inner + tol.LATTICE_SURFACE_CELL_INSIDE * boolean
+                                                   + prosthesis_faces))
+    return out
+
+
+def estimate_memory(est: dict, cell: UnitCell, with_negative: bool = False) -> dict:
+    """Peak resident memory of :func:`make_scaffold` plus the scaffold stage's QA and STL writing,
+    estimated from the cell counts (:func:`_estimate` with masks), before anything is built.
+
+    Two phases, whichever is bigger: the Boolean (the tiled surface-cell negative as arrays and as a
+    manifold3d mesh, the prosthesis and the result: ``LATTICE_MEM_BOOLEAN_BYTES`` per negative
+    triangle) and the assembly with QA (the scaffold's arrays, the interior tiling, the shells and
+    the QA's edge sort: ``LATTICE_MEM_SCAFFOLD_BYTES`` per scaffold triangle), on top of the
+    interpreter with its libraries (``LATTICE_MEM_BASE_MB``). A full mesh negative adds its own
+    tiling (``LATTICE_MEM_NEGATIVE_BYTES`` per triangle). Returns MB figures and the inputs.
+    """
+    b_tri = est.get("boolean_negative_triangles", est["negative_triangles"])
+    s_tri = est.get("scaffold_triangles_expected", est["scaffold_triangles"])
+    boolean = tol.LATTICE_MEM_BOOLEAN_BYTES * b_tri / 1e6
+    assemble = tol.LATTICE_MEM_SCAFFOLD_BYTES * s_tri / 1e6
+    negative = tol.LATTICE_MEM_NEGATIVE_BYTES * est["negative_triangles"] / 1e6 if with_negative else 0.0
+    peak = tol.LATTICE_MEM_BASE_MB + max(boolean, assemble + negative)
+    return {"peak_mb": round(peak), "base_mb": tol.LATTICE_MEM_BASE_MB, "boolean_mb": round(boolean),
+            "assemble_qa_mb": round(assemble), "negative_mesh_mb": round(negative),
+            "boolean_negative_triangles": int(b_tri), "scaffold_triangles_expected": int(s_tri)}
+
+
+def _check_memory(mem: dict, limit_gb: Optional[float], source: str, s: LatticeSettings, est: dict) -> None:
+    if limit_gb is None or mem["peak_mb"] <= 1000.0 * limit_gb:
+        return
+    cells = est["cells_surface"] + est["cells_interior"]
+    raise ConfigError(
+        f"lattice r = {s.radius_mm} mm, t = {s.spacing_mm} mm, n = {s.segments}: the scaffold stage would need about "
+        f"{mem['peak_mb'] / 1000:.1f} GB of memory ({cells:,} cells, about {mem['scaffold_triangles_expected']:,} "
+        f"scaffold triangles; Boolean phase {mem['boolean_mb'] / 1000:.1f} GB, assembly and QA "
+        f"{mem['assemble_qa_mb'] / 1000:.1f} GB), above the limit of {limit_gb:g} GB ({source}). Use a larger "
+        f"spacing_mm (memory scales about as 1/t^3 at a fixed r/t), fewer segments (now {s.segments}; about linear), "
+        f"or raise {source} if the machine has the memory")
 
 
 def _open_wall_count(mask_cells: np.ndarray) -> int:
@@ -642,7 +801,7 @@ def estimate_triangles(bounds_min, bounds_max, settings: SettingsLike,
     V = np.asarray(prosthesis.vertices, float) @ R
     cls = classify_cells(V, np.asarray(prosthesis.faces), origin, s.spacing_mm)
     return _estimate(cell, len(cls["surface_cells"]), len(cls["interior_cells"]), len(prosthesis.faces),
-                     _open_wall_count(cls["surface"] | cls["interior"]))
+                     _open_wall_count(cls["surface"] | cls["interior"]), cls["surface"], cls["interior"])
 
 
 def _check_budget(est: dict, s: LatticeSettings) -> None:
@@ -788,7 +947,9 @@ def _shells(verts, faces, n_result_faces, inner: Optional[Tiling], inner_cluster
     if nres:
         g = coo_matrix((np.ones(2 * nres, np.int8), (np.concatenate([rf[:, 0], rf[:, 1]]),
                                                      np.concatenate([rf[:, 1], rf[:, 2]]))), shape=(nv_res, nv_res))
-        n_res_comp, vlab = connected_components(g, directed=False)
+        # weak components of the directed edge graph: the undirected components, without scipy
+        # first symmetrising millions of edges
+        n_res_comp, vlab = connected_components(g.tocsr(), directed=True, connection="weak")
     else:
         n_res_comp, vlab = 0, np.zeros(0, np.int64)
     n_cl = int(inner_cluster.max()) + 1 if inner is not None and len(inner_cluster) else 0
@@ -825,13 +986,23 @@ def _prosthesis_shells(pm: m3d.Manifold) -> tuple[int, int]:
     return sum(v > 0 for v in vols), sum(v <= 0 for v in vols)
 
 
-def make_scaffold(prosthesis: trimesh.Trimesh, settings: SettingsLike, *, with_negative: bool = True,
-                  name: str = "prosthesis"):
+def make_scaffold(prosthesis: trimesh.Trimesh, settings: SettingsLike, *, with_negative: Union[bool, str] = True,
+                  name: str = "prosthesis", check_result: bool = True, memory_limit_gb: Optional[float] = None,
+                  memory_limit_source: str = "memory_limit_gb"):
     """Scaffold = prosthesis − lattice negative; returns ``(scaffold, negative, report)``.
 
-    ``negative`` (None without ``with_negative``) is the tiled union of the channels over every cell
-    meeting the prosthesis, in the world frame. ``report`` is JSON-ready: settings, frame, cell
-    counts, estimate, volumes, shells, fragments removed, enclosed pores, timings.
+    ``negative``: with ``with_negative=True`` the tiled union of the channels over every cell
+    meeting the prosthesis, in the world frame (a trimesh, as big as the scaffold or bigger); with
+    ``"cells"`` the same solid as a :class:`NegativeCells` (its cell indices, a few bytes per cell;
+    ``.mesh()`` builds it); None with False. ``report`` is JSON-ready: settings, frame, cell
+    counts, triangle and memory estimates, volumes, shells, fragments removed, enclosed pores,
+    timings.
+
+    ``check_result=False`` skips the final closed-solid check of the scaffold, for callers that
+    run the full mesh QA on it anyway (the scaffold stage). Before anything big is built the peak
+    memory is estimated (:func:`estimate_memory`) and, when above ``memory_limit_gb`` (default:
+    ``lattice.max_memory_gb``, or no limit), refused with a :class:`ConfigError` that names the
+    estimate, the limit (``memory_limit_source``) and what to change.
     """
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
@@ -861,16 +1032,20 @@ def make_scaffold(prosthesis: trimesh.Trimesh, settings: SettingsLike, *, with_n
     cls = classify_cells(Lv, Pf, origin, t)
     surf_cells, int_cells = cls["surface_cells"], cls["interior_cells"]
     est = _estimate(cell, len(surf_cells), len(int_cells), len(Pf),
-                    _open_wall_count(cls["surface"] | cls["interior"]))
+                    _open_wall_count(cls["surface"] | cls["interior"]), cls["surface"], cls["interior"])
     t0 = lap("classify_cells", t0)
     _check_budget(est, s)
+    mem = estimate_memory(est, cell, with_negative=with_negative is True)
+    limit, source = (memory_limit_gb, memory_limit_source) if memory_limit_gb is not None else (
+        s.max_memory_gb, "lattice.max_memory_gb")
+    _check_memory(mem, limit, source, s, est)
 
     # the Boolean part: surface cells only
     Lm = _to_manifold(Lv, Pf) if rotated else pm
     til_s = tile_cells(cell, surf_cells, origin, caps=True, merge_shared=True)
     t0 = lap("tile_surface", t0)
     nm = _to_manifold(til_s.vertices, til_s.faces)
-    n_info = check_solid(til_s.vertices, til_s.faces, "lattice negative (surface cells)", manifold=nm)
+    n_info = check_manifold(nm, til_s.vertices, "lattice negative (surface cells)")
     t0 = lap("check_negative", t0)
     res = Lm - nm
     if res.status() != m3d.Error.NoError:
@@ -890,7 +1065,7 @@ def make_scaffold(prosthesis: trimesh.Trimesh, settings: SettingsLike, *, with_n
             allc = np.concatenate([surf_cells, int_cells])
             til_a = tile_cells(cell, allc, origin, caps=True, merge_shared=True)
             nm = _to_manifold(til_a.vertices, til_a.faces)
-            check_solid(til_a.vertices, til_a.faces, "lattice negative (all cells)", manifold=nm)
+            check_manifold(nm, til_a.vertices, "lattice negative (all cells)")
             res = Lm - nm
             if res.status() != m3d.Error.NoError:
                 raise QAError(f"{name} − lattice negative: manifold3d subtraction failed ({res.status().name})")
@@ -922,18 +1097,22 @@ def make_scaffold(prosthesis: trimesh.Trimesh, settings: SettingsLike, *, with_n
     if rotated:
         verts = verts @ R.T
     t0 = lap("shells", t0)
-    s_info = check_solid(verts, faces, f"scaffold of {name}")
+    if check_result:
+        s_info = check_solid(verts, faces, f"scaffold of {name}")
+    else:   # the caller's mesh QA checks closedness; the volume is still needed here
+        s_info = {"triangles": int(len(faces)), "volume_mm3": signed_volume(verts, faces),
+                  "checks": ["volume (closedness left to the caller's mesh QA)"]}
     t0 = lap("check_scaffold", t0)
     scaffold = trimesh.Trimesh(verts, faces, process=False)
 
     negative = None
-    neg_volume = None
-    if with_negative:
-        allc = np.concatenate([surf_cells, int_cells]) if len(int_cells) else surf_cells
-        til_a = tile_cells(cell, allc, origin, caps=True)
-        nv = til_a.vertices @ R.T if rotated else til_a.vertices
-        negative = trimesh.Trimesh(nv, til_a.faces, process=False)
-        neg_volume = len(allc) * cell.volume      # cells' solids have disjoint interiors
+    allc = np.concatenate([surf_cells, int_cells]) if len(int_cells) else surf_cells
+    neg_volume = len(allc) * cell.volume      # cells' solids have disjoint interiors
+    if with_negative == "cells":
+        negative = NegativeCells(settings=s, cells=np.ascontiguousarray(allc, np.int64), origin=origin,
+                                 frame_axes=np.asarray(R, float))
+    elif with_negative:
+        negative = NegativeCells(settings=s, cells=allc, origin=origin, frame_axes=np.asarray(R, float)).mesh()
         t0 = lap("negative", t0)
 
     vp, vs = p_info["volume_mm3"], s_info["volume_mm3"]
@@ -958,8 +1137,9 @@ def make_scaffold(prosthesis: trimesh.Trimesh, settings: SettingsLike, *, with_n
         "cells": {"surface": int(len(surf_cells)), "interior": int(len(int_cells)),
                   "bounding_box": int(np.prod(cls["shape"] - 2))},
         "estimate": est,
+        "memory_estimate": mem,
         "triangles": {"prosthesis": int(len(Pf)), "boolean_negative": int(len(til_s.faces)),
-                      "negative": int(len(negative.faces)) if negative is not None else None,
+                      "negative": int(len(negative.faces)) if isinstance(negative, trimesh.Trimesh) else None,
                       "scaffold": int(len(faces))},
         "volume_prosthesis_mm3": vp,
         "volume_scaffold_mm3": vs,

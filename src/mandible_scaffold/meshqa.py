@@ -15,16 +15,19 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
-from scipy.sparse import coo_matrix
+from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import connected_components
 
 from .errors import QAError
 
 
-def _vertex_manifold(mesh: trimesh.Trimesh) -> bool:
-    """True when the faces around every vertex form a single fan (one disc or half-disc)."""
-    faces = np.asarray(mesh.faces)
-    nv = len(mesh.vertices)
+def _vertex_manifold(faces: np.ndarray, nv: int) -> bool:
+    """True when the faces around every vertex form a single fan (one disc or half-disc).
+
+    General form, for any mesh (open, non-manifold): :func:`mesh_qa_arrays` uses the cheaper
+    corner-cycle count of closed oriented meshes and calls this only for the others.
+    """
+    faces = np.asarray(faces)
     if len(faces) == 0:
         return True
     # Faces around each vertex, and edges between consecutive faces of that vertex: for every
@@ -48,6 +51,153 @@ def _vertex_manifold(mesh: trimesh.Trimesh) -> bool:
     return bool(np.all(counts[used] == 1))
 
 
+def _face_areas_normals(vertices: np.ndarray, faces: np.ndarray, chunk: int = 1_000_000):
+    """Per-face area (mm^2) and unit normal (float64; zero for degenerate faces), in chunks."""
+    area = np.empty(len(faces))
+    normal = np.empty((len(faces), 3))
+    for s in range(0, len(faces), chunk):
+        f = faces[s:s + chunk]
+        v0 = vertices[f[:, 0]]
+        c = np.cross(vertices[f[:, 1]] - v0, vertices[f[:, 2]] - v0)
+        n2 = np.sqrt(np.einsum("ij,ij->i", c, c))
+        area[s:s + len(f)] = 0.5 * n2
+        with np.errstate(invalid="ignore", divide="ignore"):
+            normal[s:s + len(f)] = np.where(n2[:, None] > 0, c / n2[:, None], 0.0)
+    return area, normal
+
+
+def _signed_volume(vertices: np.ndarray, faces: np.ndarray, chunk: int = 1_000_000) -> float:
+    c = vertices.mean(axis=0)
+    total = 0.0
+    for s in range(0, len(faces), chunk):
+        f = faces[s:s + chunk]
+        a, b, d = (vertices[f[:, i]] - c for i in range(3))
+        total += float(np.einsum("ij,ij->", a, np.cross(b, d))) / 6.0
+    return total
+
+
+def mesh_qa_arrays(vertices: np.ndarray, faces: np.ndarray, *,
+                   manifold3d_max_faces: int | None = None) -> dict:
+    """:func:`mesh_qa` of a mesh given as arrays: ``vertices`` (V, 3) mm, ``faces`` (F, 3) int.
+
+    Everything is computed from one sort of the F*3 undirected edge keys, so no trimesh caches
+    (face adjacency, edge tables) are built: edge counts give ``watertight`` and
+    ``edge_manifold``, the direction bits of each edge pair ``winding_consistent``, consecutive
+    faces of an edge the shells. On closed, oriented meshes the fans are counted as cycles of the
+    corner permutation "next face around the vertex" (one cycle per used vertex), else by the
+    general wedge union of :func:`_vertex_manifold`. The same figures as trimesh's properties.
+
+    manifold3d's own check (the ``Manifold`` constructor costs ~2 µs per triangle) runs on meshes
+    up to ``manifold3d_max_faces`` triangles (default ``tolerances.QA_MANIFOLD3D_MAX_FACES``);
+    above it ``manifold3d_status`` is ``"skipped"`` and ``manifold`` rests on the equivalent edge
+    pairing and vertex-fan checks (what manifold3d's NotManifold test checks).
+    """
+    import manifold3d
+
+    from . import tolerances as tol
+
+    V = np.asarray(vertices, dtype=np.float64)
+    F = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    nf, nv_all = len(F), max(len(V), 1)
+    limit = tol.QA_MANIFOLD3D_MAX_FACES if manifold3d_max_faces is None else manifold3d_max_faces
+    if nf == 0:
+        return {"watertight": False, "winding_consistent": False, "is_volume": False, "edge_manifold": False,
+                "vertex_manifold": False, "manifold3d_status": "empty", "manifold": False, "shells": 0,
+                "genus": [], "euler": [], "volume_mm3": None, "area_mm2": 0.0,
+                "bbox_min_mm": [0.0] * 3, "bbox_max_mm": [0.0] * 3, "extent_mm": [0.0] * 3,
+                "n_vertices": int(len(V)), "n_faces": 0, "degenerate_faces": 0}
+    # corner i = (face i // 3, slot i % 3), directed edge a[i] -> b[i]
+    a = F.ravel()
+    b = F[:, [1, 2, 0]].ravel()
+    ukey = np.minimum(a, b) * nv_all + np.maximum(a, b)
+    order = np.argsort(ukey, kind="stable")
+    us = ukey[order]
+    starts = np.flatnonzero(np.concatenate([[True], us[1:] != us[:-1]]))
+    counts = np.diff(np.append(starts, len(us)))
+    n_edges = len(starts)
+    edge_manifold = bool(np.all(counts == 2))
+    watertight = edge_manifold          # trimesh: every edge in exactly two faces
+    up = a[order] > b[order]            # direction bit of each corner's edge, in key order
+    # every edge of two faces runs once each way; with more or fewer faces it cannot
+    pair = counts == 2
+    s2 = starts[pair]
+    winding = bool(np.all(up[s2] != up[s2 + 1]))
+    # shells: faces joined through every edge they share (consecutive corners in key order)
+    same = us[1:] == us[:-1]
+    fa, fb = order[:-1][same] // 3, order[1:][same] // 3
+    graph = coo_matrix((np.ones(len(fa), np.int8), (fa, fb)), shape=(nf, nf)).tocsr()
+    n_shells, labels = connected_components(graph, directed=True, connection="weak")
+    del graph, fa, fb, same
+    vertex_used = np.zeros(nv_all, bool)
+    vertex_used[a] = True
+    if watertight and winding:
+        # twin corner of each corner (the other direction of its edge) and the corner cycle
+        # c -> twin(previous corner of c's face): the faces around c's vertex, in order; one
+        # out-edge per corner, so the graph is a permutation given straight as CSR
+        twin = np.empty(3 * nf, np.int64)
+        twin[order[0::2]] = order[1::2]
+        twin[order[1::2]] = order[0::2]
+        nxt = twin[np.arange(3 * nf).reshape(-1, 3)[:, [2, 0, 1]].ravel()]
+        del twin
+        cyc = csr_matrix((np.ones(3 * nf, np.int8), nxt, np.arange(3 * nf + 1)), shape=(3 * nf, 3 * nf))
+        n_cycles, _ = connected_components(cyc, directed=True, connection="weak")
+        vertex_manifold = n_cycles == int(vertex_used.sum())
+        del nxt, cyc
+    else:
+        vertex_manifold = _vertex_manifold(F, nv_all)
+    # Euler characteristic per shell, V - E + F
+    f_count = np.bincount(labels, minlength=n_shells)
+    corner_label = np.repeat(labels, 3)
+    if vertex_manifold:     # each vertex lies in one shell
+        vertex_label = np.zeros(nv_all, np.int64)
+        vertex_label[a] = corner_label
+        v_count = np.bincount(vertex_label[vertex_used], minlength=n_shells)
+    else:
+        vert_label_keys = np.unique(corner_label.astype(np.int64) * nv_all + a)
+        v_count = np.bincount(vert_label_keys // nv_all, minlength=n_shells)
+    e_count = np.bincount(corner_label[order[starts]], minlength=n_shells)
+    euler = [int(c) for c in (v_count - e_count + f_count)]
+    genus = [(2 - chi) // 2 if chi % 2 == 0 else None for chi in euler]
+    del order, us, up, ukey, a, b, corner_label
+
+    status = "skipped"
+    if nf <= limit:
+        try:
+            man = manifold3d.Manifold(manifold3d.Mesh(vert_properties=np.asarray(V, np.float32),
+                                                      tri_verts=np.asarray(F, np.uint32)))
+            status = str(man.status()).split(".")[-1]
+            del man
+        except Exception as exc:  # manifold3d refuses some inputs outright
+            status = f"error: {exc}"
+    area, _ = _face_areas_normals(V, F)
+    used_v = V[vertex_used[:len(V)]]
+    lo, hi = used_v.min(axis=0), used_v.max(axis=0)
+    volume = _signed_volume(V, F) if watertight else None
+    finite = bool(np.isfinite(V).all())
+    is_volume = bool(watertight and winding and finite and volume is not None and volume > 0)
+    return {
+        "watertight": watertight,
+        "winding_consistent": winding,
+        "is_volume": is_volume,
+        "edge_manifold": edge_manifold,
+        "vertex_manifold": bool(vertex_manifold),
+        "manifold3d_status": status,
+        "manifold": bool(edge_manifold and vertex_manifold and status in ("NoError", "skipped")),
+        "shells": int(n_shells),
+        "genus": genus,
+        "euler": euler,
+        "volume_mm3": volume,
+        "area_mm2": float(area.sum()),
+        "bbox_min_mm": [float(v) for v in lo],
+        "bbox_max_mm": [float(v) for v in hi],
+        "extent_mm": [float(v) for v in hi - lo],
+        "n_vertices": int(len(V)),
+        "n_faces": int(nf),
+        "n_edges": int(n_edges),
+        "degenerate_faces": int(np.count_nonzero(area <= 1e-12)),
+    }
+
+
 def mesh_qa(mesh: trimesh.Trimesh) -> dict:
     """JSON-ready quality report of a triangle mesh (lengths in mm).
 
@@ -55,65 +205,10 @@ def mesh_qa(mesh: trimesh.Trimesh) -> dict:
     ``vertex_manifold``, ``manifold3d_status``, ``manifold``, ``shells``, ``genus`` (per shell,
     from the Euler characteristic V - E + F = 2 - 2g of each closed shell), ``euler``,
     ``volume_mm3``, ``area_mm2``, ``bbox_min_mm``, ``bbox_max_mm``, ``extent_mm``,
-    ``n_vertices``, ``n_faces``, ``degenerate_faces``.
+    ``n_vertices``, ``n_faces``, ``n_edges``, ``degenerate_faces``. Computed on the arrays
+    (:func:`mesh_qa_arrays`).
     """
-    import manifold3d
-
-    faces = np.asarray(mesh.faces)
-    nv_all = max(len(mesh.vertices), 1)
-    # Undirected edges as int64 keys lo * nv + hi, one per face corner (face i owns rows i, i+F, i+2F).
-    ends = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    edge_keys = ends[:, 0].astype(np.int64) * nv_all + ends[:, 1]
-    _, edge_count = np.unique(edge_keys, return_counts=True)
-    edge_manifold = bool(len(edge_count) and np.all(edge_count == 2))
-    vertex_manifold = _vertex_manifold(mesh) if len(faces) else False
-
-    status = "empty"
-    if len(faces):
-        try:
-            man = manifold3d.Manifold(manifold3d.Mesh(
-                vert_properties=np.asarray(mesh.vertices, np.float32),
-                tri_verts=np.asarray(faces, np.uint32)))
-            status = str(man.status()).split(".")[-1]
-        except Exception as exc:  # manifold3d refuses some inputs outright
-            status = f"error: {exc}"
-
-    labels = (trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(faces))
-              if len(faces) else np.zeros(0, int))
-    # Euler characteristic per shell, V - E + F, counted with one bincount each.
-    n_shells = int(labels.max()) + 1 if len(faces) else 0
-    corner_label = np.tile(labels, 3)
-    f_count = np.bincount(labels, minlength=n_shells)
-    vert_label_keys = np.unique(corner_label.astype(np.int64) * nv_all + faces.T.ravel()) if len(faces) else []
-    v_count = np.bincount(np.asarray(vert_label_keys, np.int64) // nv_all, minlength=n_shells)
-    edge_first = np.unique(edge_keys, return_index=True)[1] if len(faces) else []
-    e_count = np.bincount(corner_label[edge_first], minlength=n_shells) if len(faces) else np.zeros(0, int)
-    euler = [int(c) for c in (v_count - e_count + f_count)]
-    genus = [(2 - chi) // 2 if chi % 2 == 0 else None for chi in euler]
-
-    lo, hi = (mesh.bounds if len(faces) else (np.zeros(3), np.zeros(3)))
-    area_faces = mesh.area_faces if len(faces) else np.zeros(0)
-    watertight = bool(mesh.is_watertight) if len(faces) else False
-    return {
-        "watertight": watertight,
-        "winding_consistent": bool(mesh.is_winding_consistent) if len(faces) else False,
-        "is_volume": bool(mesh.is_volume) if len(faces) else False,
-        "edge_manifold": edge_manifold,
-        "vertex_manifold": bool(vertex_manifold),
-        "manifold3d_status": status,
-        "manifold": bool(edge_manifold and vertex_manifold and status == "NoError"),
-        "shells": int(len(genus)),
-        "genus": genus,
-        "euler": euler,
-        "volume_mm3": float(mesh.volume) if watertight else None,
-        "area_mm2": float(area_faces.sum()),
-        "bbox_min_mm": [float(v) for v in lo],
-        "bbox_max_mm": [float(v) for v in hi],
-        "extent_mm": [float(v) for v in np.asarray(hi) - np.asarray(lo)],
-        "n_vertices": int(len(mesh.vertices)),
-        "n_faces": int(len(faces)),
-        "degenerate_faces": int(np.count_nonzero(area_faces <= 1e-12)),
-    }
+    return mesh_qa_arrays(mesh.vertices, mesh.faces)
 
 
 def require_qa(mesh: trimesh.Trimesh, stage: str, max_shells: int | None = 1) -> dict:
@@ -132,12 +227,12 @@ def require_qa(mesh: trimesh.Trimesh, stage: str, max_shells: int | None = 1) ->
             failed.append("not edge-manifold")
         if not qa["vertex_manifold"]:
             failed.append("not vertex-manifold (a vertex joins separate fans)")
-        if qa["manifold3d_status"] != "NoError":
+        if qa["manifold3d_status"] not in ("NoError", "skipped"):
             failed.append(f"manifold3d status {qa['manifold3d_status']}")
         if qa["volume_mm3"] is not None and qa["volume_mm3"] <= 0:
             failed.append(f"volume {qa['volume_mm3']:g} mm^3 is not positive (normals point inward)")
         if not qa["is_volume"] and not failed:
-            failed.append("trimesh does not consider it a volume")
+            failed.append("not a volume (non-finite vertices)")
         if max_shells is not None and qa["shells"] > max_shells:
             failed.append(f"{qa['shells']} shells, at most {max_shells} allowed")
     if failed:
@@ -154,6 +249,46 @@ def _atomic_target(path: str | os.PathLike) -> tuple[Path, Path]:
     return path, Path(tmp)
 
 
+def weld_float32(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distinct float32 positions of ``vertices`` and, per vertex, its row in them.
+
+    Returns ``(unique (U, 3) float32, inverse (V,) int64)``; the unique rows come in the order of
+    their first occurrence, so a mesh without coincidences keeps its vertex order. Keyed by a 64-bit
+    hash of the three float32 bit patterns (-0.0 taken as 0.0) and verified bit for bit, so a hash
+    collision can never merge two distinct positions: ~10x faster than a row-wise ``np.unique``.
+    """
+    v32 = np.ascontiguousarray(np.asarray(vertices, dtype=np.float32) + np.float32(0.0))
+    n = len(v32)
+    if n == 0:
+        return v32.reshape(0, 3), np.zeros(0, np.int64)
+    bits = v32.view(np.uint32).astype(np.uint64)
+    with np.errstate(over="ignore"):
+        h = (bits[:, 0] * np.uint64(0x9E3779B97F4A7C15)) ^ (bits[:, 1] << np.uint64(21)) ^ (bits[:, 1] >> np.uint64(11))
+        h = (h ^ (h >> np.uint64(31))) * np.uint64(0xBF58476D1CE4E5B9)
+        h ^= bits[:, 2] * np.uint64(0x94D049BB133111EB)
+        h = (h ^ (h >> np.uint64(29))) * np.uint64(0xBF58476D1CE4E5B9)
+        h ^= h >> np.uint64(32)
+    order = np.argsort(h)
+    hs = h[order]
+    new_group = np.concatenate([[True], hs[1:] != hs[:-1]])
+    rows = bits[order]
+    # within a hash group, rows must match bit for bit (else a hash collision: the slow exact path)
+    inside = ~new_group[1:]
+    if not np.all(rows[1:][inside] == rows[:-1][inside]):
+        _, first, inverse = np.unique(v32, axis=0, return_index=True, return_inverse=True)
+        rank = np.empty(len(first), np.int64)
+        rank[np.argsort(first, kind="stable")] = np.arange(len(first))
+        return v32[np.sort(first)], rank[inverse.reshape(-1)]
+    starts = np.flatnonzero(new_group)
+    first = np.minimum.reduceat(order, starts)           # first occurrence of each position
+    group = np.empty(n, np.int64)
+    group[order] = np.cumsum(new_group) - 1
+    by_first = np.argsort(first)
+    rank = np.empty(len(first), np.int64)
+    rank[by_first] = np.arange(len(first))
+    return v32[first[by_first]], rank[group]
+
+
 def snap_to_stl_precision(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     """The mesh as a binary STL will hold it: vertices rounded to float32 and welded.
 
@@ -161,29 +296,84 @@ def snap_to_stl_precision(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     whose corners then coincide is dropped. Checking this mesh (not the float64 one) means the
     QA written next to an STL is true of the STL. Returns ``mesh`` itself when nothing changes.
     """
-    v32 = np.asarray(mesh.vertices, dtype=np.float32)
-    uniq, inverse = np.unique(v32, axis=0, return_inverse=True)
-    if len(uniq) == len(v32):
+    uniq, inverse = weld_float32(mesh.vertices)
+    if len(uniq) == len(mesh.vertices):
         return mesh
-    faces = inverse.reshape(-1)[np.asarray(mesh.faces)]
+    faces = inverse[np.asarray(mesh.faces)]
     keep = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
-    snapped = trimesh.Trimesh(uniq.astype(np.float64), faces[keep], process=False)
-    snapped.remove_unreferenced_vertices()
-    snapped.metadata["snapped_to_float32"] = {"vertices_welded": int(len(v32) - len(uniq)),
+    faces = faces[keep]
+    used = np.zeros(len(uniq), bool)
+    used[faces.ravel()] = True
+    remap = np.cumsum(used) - 1
+    snapped = trimesh.Trimesh(uniq[used].astype(np.float64), remap[faces], process=False)
+    snapped.metadata["snapped_to_float32"] = {"vertices_welded": int(len(mesh.vertices) - len(uniq)),
                                              "faces_dropped": int((~keep).sum())}
     return snapped
 
 
-def write_mesh(mesh: trimesh.Trimesh, path: str | os.PathLike) -> None:
-    """Write ``mesh`` as binary STL (millimetres, LPS), atomically."""
+#: numpy layout of one binary STL triangle record (50 bytes).
+STL_RECORD = np.dtype([("normal", "<f4", (3,)), ("vertices", "<f4", (3, 3)), ("attr", "<u2")])
+
+
+def stl_records(vertices: np.ndarray, faces: np.ndarray, start: int = 0, stop: int | None = None) -> np.ndarray:
+    """Binary STL records of ``faces[start:stop]``: unit normals (from float64) and float32 corners."""
+    V = np.asarray(vertices)
+    f = np.asarray(faces)[start:stop]
+    rec = np.zeros(len(f), STL_RECORD)
+    _, normal = _face_areas_normals(np.asarray(V, np.float64), f)
+    rec["normal"] = normal
+    rec["vertices"] = V[f]
+    return rec
+
+
+def write_mesh(mesh: trimesh.Trimesh, path: str | os.PathLike, header: bytes = b"",
+               chunk: int = 1_000_000) -> str:
+    """Write ``mesh`` as binary STL (millimetres, LPS), atomically; returns the file's SHA-256.
+
+    Streamed in chunks of ``chunk`` triangles straight from the arrays (no whole-file bytes
+    object). ``header``: up to 80 bytes (zero padded; must not start with ``solid``).
+    """
+    import hashlib
+
+    if len(header) > 80 or header[:5].lower() == b"solid":
+        raise ValueError("STL header: at most 80 bytes, not starting with 'solid'")
+    V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
     path, tmp = _atomic_target(path)
+    digest = hashlib.sha256()
     try:
-        data = trimesh.exchange.stl.export_stl(mesh)
-        tmp.write_bytes(data)
+        with open(tmp, "wb") as fh:
+            head = header.ljust(80, b"\0") + np.uint32(len(F)).tobytes()
+            fh.write(head)
+            digest.update(head)
+            for s in range(0, len(F), chunk):
+                data = stl_records(V, F, s, s + chunk).tobytes()
+                fh.write(data)
+                digest.update(data)
         os.replace(tmp, path)
     finally:
         if tmp.exists():
             tmp.unlink()
+    return digest.hexdigest()
+
+
+def read_stl_arrays(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, bytes]:
+    """A binary STL as an indexed mesh: ``(vertices (U, 3) float32, faces (F, 3) int64, raw bytes)``.
+
+    Corners with bit-identical coordinates become one vertex (:func:`weld_float32`), which is
+    how the files written by :func:`write_mesh` from a welded mesh read back exactly.
+    """
+    from .errors import InputError
+
+    raw = Path(path).read_bytes()
+    if len(raw) < 84:
+        raise InputError(f"{path}: {len(raw)} bytes, too short for a binary STL (84-byte header and count)")
+    count = int(np.frombuffer(raw, "<u4", 1, 80)[0])
+    if len(raw) != 84 + 50 * count:
+        raise InputError(f"{path}: not a binary STL ({len(raw)} bytes for {count} triangles, expected "
+                         f"{84 + 50 * count}); write it again with the stage that made it")
+    rec = np.frombuffer(raw, STL_RECORD, count, 84)
+    uniq, inverse = weld_float32(rec["vertices"].reshape(-1, 3))
+    return uniq, inverse.reshape(-1, 3), raw
 
 
 def _jsonable(obj):

@@ -187,27 +187,65 @@ def run_prosthesis(defect, settings, repair_path: str | Path, plane_path: str | 
 
 
 def run_scaffold(settings, prosthesis_path: str | Path, out_negative: str | Path, out_scaffold: str | Path,
-                 out_qa: str | Path) -> None:
-    """Scaffold (paper §4.1): prosthesis − Cartesian lattice negative → ``scaffold.stl``."""
+                 out_qa: str | Path, mem_mb: float | None = None) -> dict:
+    """Scaffold (paper §4.1): prosthesis − Cartesian lattice negative → ``scaffold.stl``.
+
+    The negative is written as its cells (``negative.npz``, :class:`~mandible_scaffold.lattice.NegativeCells`)
+    and, with ``lattice.negative`` 'mesh' (or 'auto' on coarse lattices), also as ``negative.stl`` beside it.
+    QA runs on the arrays of the mesh as the STL holds it; the STL is written once, and its SHA-256 goes
+    into ``scaffold.qa.json`` (the export stage checks it instead of re-checking the mesh). ``mem_mb``:
+    the rule's memory (resources.mem_mb), the limit of the memory estimate unless
+    ``lattice.max_memory_gb`` is set.
+    """
+    import os
+
     from .lattice import make_scaffold
-    from .meshqa import mesh_qa, require_qa, snap_to_stl_precision, write_json, write_mesh
+    from .meshqa import require_qa, snap_to_stl_precision, write_json, write_mesh
 
     prosthesis = _load_mesh(prosthesis_path, "scaffold")
-    scaffold, negative, report = make_scaffold(prosthesis, settings)
-    scaffold, negative = snap_to_stl_precision(scaffold), snap_to_stl_precision(negative)
+    limit, source = None, "resources.mem_mb of the scaffold rule"
+    if settings.max_memory_gb is None and mem_mb:
+        limit = float(mem_mb) / 1000.0
+    scaffold, cells, report = make_scaffold(prosthesis, settings, with_negative="cells", check_result=False,
+                                            memory_limit_gb=limit, memory_limit_source=source)
+    scaffold = snap_to_stl_precision(scaffold)
     qa = require_qa(scaffold, stage="scaffold (scaffold.stl)")
-    write_mesh(negative, out_negative)
-    write_mesh(scaffold, out_scaffold)
-    write_json({**qa, "negative": mesh_qa(negative), "report": report}, out_qa)
+    neg_tri = report["estimate"]["negative_triangles"]
+    want_mesh = settings.negative == "mesh" or (settings.negative == "auto"
+                                                and neg_tri <= settings.negative_mesh_max_triangles)
+    negative_stl = Path(out_negative).with_suffix(".stl")
+    negative = {"file": Path(out_negative).name, "cells": int(len(cells.cells)), "volume_mm3": cells.volume_mm3,
+                "triangles_as_mesh": None, "stl": None}
+    cells.save(out_negative)
+    if want_mesh:
+        mesh = snap_to_stl_precision(cells.mesh())
+        negative.update(triangles_as_mesh=int(len(mesh.faces)), stl=negative_stl.name,
+                        stl_sha256=write_mesh(mesh, negative_stl))
+        del mesh
+    elif negative_stl.exists():     # a stale mesh of an earlier, coarser lattice
+        os.unlink(negative_stl)
+    sha = write_mesh(scaffold, out_scaffold)
+    qa["stl"] = {"sha256": sha, "bytes": 84 + 50 * qa["n_faces"]}
+    write_json({**qa, "negative": negative, "report": report}, out_qa)
+    return qa
 
 
 def run_export(case_id: str, scaffold_path: str | Path, prosthesis_path: str | Path, out_dir: str | Path,
-               out_3mf: str | Path) -> dict:
-    """SLS print files (paper §4.3): binary STL of scaffold and prosthesis named by case, one 3MF (mm)."""
-    from .export import export_for_printing
+               out_3mf: str | Path, scaffold_qa_path: str | Path | None = None) -> dict:
+    """SLS print files (paper §4.3): binary STL of scaffold and prosthesis named by case, one 3MF (mm).
 
-    meshes = {"scaffold": _load_mesh(scaffold_path, "export"), "prosthesis": _load_mesh(prosthesis_path, "export")}
-    return export_for_printing(case_id, meshes, out_dir, three_mf_path=out_3mf)
+    Each STL is read once. The scaffold, checked by its own stage, is verified by the SHA-256 and
+    counts its ``scaffold.qa.json`` recorded instead of being checked again; the prosthesis (small)
+    is checked in full. The print STLs are the stage files with the case header.
+    """
+    from .export import export_stl_parts, read_part
+
+    qa = json.loads(Path(scaffold_qa_path).read_text()) if scaffold_qa_path else {}
+    sha = (qa.get("stl") or {}).get("sha256")
+    parts = {"scaffold": read_part(scaffold_path, "scaffold", sha256=sha,
+                                   expect={k: qa[k] for k in ("n_vertices", "n_faces") if k in qa} if sha else None),
+             "prosthesis": read_part(prosthesis_path, "prosthesis")}
+    return export_stl_parts(case_id, parts, out_dir, three_mf_path=out_3mf)
 
 
 def _add_properties(metrics: dict, lattice, fabrication, scaffold_stl, prosthesis_stl) -> None:

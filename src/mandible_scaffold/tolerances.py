@@ -114,6 +114,25 @@ LATTICE_INSIDE_PROBES = 3
 #: Meshes with at most this many triangles are also checked with trimesh ``is_volume`` and a
 #: manifold3d round trip; larger ones with the equivalent vectorised edge-pairing test only.
 LATTICE_FULL_CHECK_MAX_TRIANGLES = 3_000_000
+#: With lattice.negative 'auto', negatives up to this many triangles are also written as an STL (the
+#: paper's r 1, t 3 lattice: ~0.35 M triangles, 17 MB); a fine lattice's (10^7 triangles, 600 MB of
+#: STL that nothing downstream reads) is kept as its cells only.
+LATTICE_NEGATIVE_MESH_MAX_TRIANGLES = 2_000_000
+#: Fraction of the surface cells' channel triangles that end up in the scaffold (the prosthesis
+#: surface cuts the cells it crosses about in half); for the triangle and memory estimates.
+LATTICE_SURFACE_CELL_INSIDE = 0.5
+#: Peak memory model of the scaffold stage (lattice.estimate_memory): the interpreter with numpy,
+#: scipy, trimesh and manifold3d loaded (MB), bytes per triangle of the surface-cell negative in the
+#: Boolean phase, per scaffold triangle in the assembly and QA phase, and per triangle of a full
+#: mesh negative. Measured with benchmarks/bench_stages.py --memory (several lattices and solids).
+LATTICE_MEM_BASE_MB = 250.0
+LATTICE_MEM_BOOLEAN_BYTES = 500.0
+LATTICE_MEM_SCAFFOLD_BYTES = 300.0
+LATTICE_MEM_NEGATIVE_BYTES = 120.0
+#: Mesh QA runs manifold3d's own check (about 2 µs per triangle) on meshes up to this many
+#: triangles; bigger ones (fine-lattice scaffolds) rest on the equivalent edge-pairing and
+#: vertex-fan checks of meshqa.mesh_qa_arrays.
+QA_MANIFOLD3D_MAX_FACES = 3_000_000
 #: Relative tolerance on the volume when comparing a tiled negative with a Boolean union.
 LATTICE_VOLUME_REL_TOL = 1e-6
 #: Porosity (fraction) and pore size (mm) ranges recommended for bone scaffolds (paper §4.2).
