@@ -211,3 +211,36 @@ def test_nrrd_date_is_the_only_thing_ignored(tmp_path):
     assert reg.file_hash(tmp_path / "a.nrrd", True) == reg.file_hash(tmp_path / "b.nrrd", True)
     (tmp_path / "c.nrrd").write_bytes(other + b"\n\n" + body[:-1] + bytes([body[-1] ^ 1]))
     assert reg.file_hash(tmp_path / "a.nrrd", True) != reg.file_hash(tmp_path / "c.nrrd", True)
+
+
+def truth_crowns(case_dir):
+    """Points (LPS mm) of the phantom's lower-tooth crowns in the defect: lower-tooth voxels of the
+    truth's defect mask outside the bone envelope; and the voxel volume (mm³)."""
+    from mandible_scaffold import phantom as P
+    from mandible_scaffold.volume import load_nrrd
+
+    truth = json.loads((case_dir / "phantom" / "truth" / "truth.json").read_text())
+    labels = load_nrrd(case_dir / "phantom" / "truth" / "labels.nrrd")
+    defect = load_nrrd(case_dir / "phantom" / "truth" / "defect.nrrd")
+    pts = labels.index_to_world(np.argwhere((labels.data == P.LOWER_TEETH) & (defect.data > 0)).astype(float))
+    pose = np.asarray(truth["pose"]["head_to_scanner"], float)
+    head = (np.c_[pts, np.ones(len(pts))] @ np.linalg.inv(pose).T)[:, :3] / truth["pose"]["scale"]
+    S, N = P.arch().lookup(head[:, 0].astype(np.float32), head[:, 1].astype(np.float32))
+    sdf = P.mandible_sdf(head[:, 0].astype(np.float32), head[:, 1].astype(np.float32),
+                         head[:, 2].astype(np.float32), S, N)
+    return pts[sdf > 0], float(np.prod(labels.spacing))
+
+
+@pytest.mark.workflow
+@pytest.mark.parametrize("name", reg.SAMPLE_CASES)
+def test_sample_prosthesis_keeps_no_crowns(runs, name):
+    """Teeth are removed from the midline prosthesis as from the lateral one: at most 2 % of the
+    truth crowns in the defect are left in it."""
+    import trimesh
+
+    case_dir = finished(runs["first"][name])
+    crowns, vv = truth_crowns(case_dir)
+    assert len(crowns) * vv > 300, "the defect held crowns"
+    mesh = trimesh.load(case_dir / "prosthesis.stl", force="mesh")
+    left = int(np.count_nonzero(mesh.contains(crowns)))
+    assert left <= 0.02 * len(crowns), f"{name}: {left * vv:.0f} of {len(crowns) * vv:.0f} mm³ of crowns left"
