@@ -72,3 +72,12 @@ def test_nifti_given_as_dicom_suggests_volume(tmp_path):
     study = Study(load_study({"case": {"id": "n"}, "input": {"kind": "dicom", "path": str(f)}}))
     with pytest.raises(ConfigError, match=r"is not a folder.*input.kind: volume"):
         study.ct_source("n")
+
+
+def test_readme_says_how_to_resume_an_interrupted_run():
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = text[text.index("### When a run is interrupted"):]
+    section = section[:section.index("\n### ", 5)]
+    assert "--unlock" in section and "--rerun-incomplete" in section
