@@ -3,6 +3,7 @@
 The browser test skips when no chromium is installed (.ci/run installs the Debian package).
 """
 
+import json
 import re
 import shutil
 import subprocess
@@ -87,3 +88,19 @@ def test_view_draws_offline_in_chromium(tmp_path):
     grey = (np.abs(r - b) < 20) & (r > 60) & (r < 215)
     assert sand.mean() > 0.01, f"scaffold not drawn ({sand.mean():.4f} of the centre)"
     assert grey.mean() > 0.03, f"mandible not drawn ({grey.mean():.4f} of the centre)"
+
+
+def test_band_chart_marks_values_and_bands(tmp_path):
+    props = {"pore_size": {"value": 2.0, "unit": "mm", "method": "m",
+                           "band": {"low": 0.3, "high": 0.6, "unit": "mm", "source": "s", "in_band": False}},
+             "stiffness": {"value": 0.05, "unit": "GPa", "method": "m",
+                           "band": {"low": 0.01, "high": 2.0, "unit": "GPa", "source": "s", "in_band": True}},
+             "specific_surface": {"value": 2.5, "unit": "mm^-1", "method": "m", "band": None}}
+    chart = viewer.band_chart_html(props)
+    assert "2000 µm" in chart and "0.05 GPa" in chart           # the values, in display units
+    assert "#c0392b" in chart and "#1f4e9e" in chart             # out of band red, in band blue
+    assert "specific surface" not in chart                        # no band, no row
+    metrics = tmp_path / "metrics.json"
+    metrics.write_text(json.dumps({"properties": props}))
+    section = viewer.case_view_section({"metrics": str(metrics)})
+    assert "target bands" in section and "plotly" in section.lower()

@@ -202,7 +202,8 @@ def analysis_regions(prosthesis: np.ndarray, r: float, t: float, max_voxels: int
                      cells: float = None) -> list[dict]:
     """The boxes to voxelise, for prosthesis triangles ``(m, 3, 3)``: the whole part when it fits in
     a cube of ``cells`` lattice cells, else ``interior`` at its centre of mass and ``boundary`` on its
-    surface point nearest to that, each such a cube, with the voxel size of :func:`voxel_size_mm`.
+    surface point nearest to that, each such a cube (one cube between them when the surface is within
+    half a cube of the centre), with the voxel size of :func:`voxel_size_mm`.
     Returns ``[{name, grid, reason, centre_mm}]``."""
     max_voxels = tol.PROPERTY_REGION_MAX_VOXELS if max_voxels is None else max_voxels
     cells = tol.PROPERTY_REGION_CELLS if cells is None else cells
@@ -224,7 +225,11 @@ def analysis_regions(prosthesis: np.ndarray, r: float, t: float, max_voxels: int
     h, reason = voxel_size_mm(r, t, max_voxels, side ** 3)
     n = int(math.ceil(side / h))
     out = []
-    for name, c in (("interior", com), ("boundary", nearest)):
+    pairs = [("interior", com), ("boundary", nearest)]
+    if np.max(np.abs(nearest - com)) < 0.5 * side:
+        # the surface is within half a cube of the centre: one cube holds both kinds of cell
+        pairs = [("interior and boundary", 0.5 * (com + nearest))]
+    for name, c in pairs:
         origin = np.clip(c - 0.5 * n * h, lo - h, np.maximum(hi - n * h + h, lo - h))
         out.append({"name": name, "grid": Grid(origin=origin, h=h, shape=(n, n, n)), "reason": reason,
                     "centre_mm": [float(x) for x in origin + 0.5 * n * h]})

@@ -27,8 +27,8 @@ log = logging.getLogger(__name__)
 
 #: Display budget (triangles) per mesh: ~12 bytes a face and ~6 a vertex once base64-coded, so the
 #: five meshes and plotly.js (4.8 MB) stay well under 20 MB.
-DISPLAY_FACES = {"original": 60_000, "mirror": 40_000, "repair": 60_000, "prosthesis": 40_000,
-                 "scaffold": 200_000}
+DISPLAY_FACES = {"original": 50_000, "mirror": 30_000, "repair": 40_000, "prosthesis": 30_000,
+                 "scaffold": 120_000}
 
 #: Above this many faces, vertex clustering instead of quadric collapse (O(n), seconds not minutes).
 CLUSTER_ABOVE_FACES = 1_500_000
@@ -218,21 +218,79 @@ def load_display_meshes(paths: Mapping[str, Optional[str]], budgets: Mapping[str
     Returns ``(meshes, info)`` with ``info[name] = {"faces": full, "shown": decimated}``."""
     import trimesh
 
+    from .properties import load_triangles
+
     meshes, info = {}, {}
     for name in STYLE:
         p = paths.get(name)
         if not p:
             continue
-        try:
-            m = trimesh.load(str(p), force="mesh")
-        except (OSError, ValueError) as exc:
-            raise InputError(f"{p}: not readable as a mesh for the 3-D view ({exc})") from exc
-        if not isinstance(m, trimesh.Trimesh) or len(m.faces) == 0:
-            raise InputError(f"{p}: no triangles for the 3-D view")
-        v, f = decimate(m.vertices, m.faces, budgets.get(name, 60_000))
+        tri = load_triangles(p)      # the STL as stored: fast, unwelded
+        budget = budgets.get(name, 50_000)
+        if len(tri) > CLUSTER_ABOVE_FACES:
+            v, f = cluster(tri.reshape(-1, 3), np.arange(3 * len(tri)).reshape(-1, 3), 0.7 * budget)
+            v, f = decimate(v, f, budget)
+        else:
+            m = trimesh.Trimesh(tri.reshape(-1, 3), np.arange(3 * len(tri)).reshape(-1, 3))  # welds
+            v, f = decimate(m.vertices, m.faces, budget)
         meshes[name] = (v, f)
-        info[name] = {"faces": int(len(m.faces)), "shown": int(len(f))}
+        info[name] = {"faces": int(len(tri)), "shown": int(len(f))}
     return meshes, info
+
+
+#: The band chart's rows: property key in metrics.json ``properties``, label, scale factor, unit, log axis.
+BAND_ROWS = (("pore_size", "pore size (median)", 1000.0, "µm", False),
+             ("smallest_opening", "smallest opening (p5)", 1000.0, "µm", False),
+             ("strut_thickness", "strut thickness (median)", 1000.0, "µm", False),
+             ("smallest_strut", "smallest strut (p5)", 1000.0, "µm", False),
+             ("porosity", "porosity", 100.0, "%", False),
+             ("interconnectivity", "pore space open to the outside", 100.0, "%", False),
+             ("trapped_powder", "pore volume holding powder", 100.0, "%", False),
+             ("stiffness", "stiffness (Gibson-Ashby)", 1.0, "GPa", True),
+             ("permeability", "permeability (Kozeny-Carman)", 1.0, "m²", True))
+
+
+def band_chart_html(properties: Mapping, div_id: str = "case-bands", include_plotlyjs: bool = False) -> str:
+    """One chart of the scaffold's properties against their target bands (metrics.json
+    ``properties``): per row the band shaded (green), the case's value marked, red when out of band."""
+    import plotly.graph_objects as go
+    from plotly.subplots import make_subplots
+
+    rows = [r for r in BAND_ROWS if isinstance(properties.get(r[0]), Mapping)
+            and properties[r[0]].get("value") is not None and properties[r[0]].get("band")]
+    if not rows:
+        return ""
+    fig = make_subplots(rows=len(rows), cols=1, vertical_spacing=0.045,
+                        subplot_titles=[f"{lab} ({unit})" for _, lab, _, unit, _ in rows])
+    for n, (key, label, scale, unit, logx) in enumerate(rows, start=1):
+        p = properties[key]
+        b = p["band"]
+        v = float(p["value"]) * scale
+        lo = float(b["low"]) * scale
+        hi = None if b.get("high") is None else float(b["high"]) * scale
+        ok = b.get("in_band")
+        ends = [x for x in (v, lo, hi) if x is not None and (not logx or x > 0)]
+        if logx:
+            span = [np.log10(min(ends)) - 0.7, np.log10(max(ends)) + 0.7]
+            right = hi if hi is not None else 10 ** span[1]
+        else:
+            width = max(ends) - min(ends) or max(abs(v), 1.0)
+            span = [min(ends) - 0.3 * width, max(ends) + 0.3 * width]
+            right = hi if hi is not None else span[1]
+        fig.add_shape(type="rect", x0=lo, x1=right, y0=0, y1=1, row=n, col=1, fillcolor="rgba(40,160,70,0.25)",
+                      line={"width": 0})
+        fig.add_trace(go.Scatter(x=[v], y=[0.5], mode="markers+text", text=[f"{v:.4g} {unit}"],
+                                 textposition="top center", marker={"size": 13, "symbol": "diamond",
+                                                                    "color": "#c0392b" if ok is False else "#1f4e9e"},
+                                 hovertext=[f"{label}: {v:.4g} {unit}; band {lo:.3g}-{'' if hi is None else f'{hi:.3g}'} "
+                                            f"{unit} ({b.get('source', '')}). {p.get('method', '')}"],
+                                 hoverinfo="text", showlegend=False), row=n, col=1)
+        fig.update_xaxes(type="log" if logx else "linear", range=span, row=n, col=1)
+        fig.update_yaxes(visible=False, range=[0, 1.4], row=n, col=1)
+    fig.update_layout(height=95 * len(rows) + 60, margin={"l": 20, "r": 20, "t": 40, "b": 20},
+                      paper_bgcolor="#ffffff", plot_bgcolor="#ffffff")
+    return fig.to_html(full_html=False, include_plotlyjs=bool(include_plotlyjs), div_id=div_id,
+                       config={"displaylogo": False, "staticPlot": False})
 
 
 def page_html(body: str, title: str = "3-D view") -> str:
@@ -242,12 +300,29 @@ def page_html(body: str, title: str = "3-D view") -> str:
 
 
 def case_view_section(paths: Mapping[str, Optional[str]], div_id: str = "case-3d") -> str:
-    """The report's "3-D view" section: heading, the interactive view, a note of what is shown."""
+    """The report's "3-D view" section (heading, the interactive view, a note of what is shown) and,
+    when ``paths["metrics"]`` holds ``properties``, the chart of the scaffold's properties against
+    their target bands."""
     meshes, info = load_display_meshes(paths)
-    if not meshes:
-        return ""
-    shown = "; ".join(f"{n} {i['shown']:,} of {i['faces']:,} triangles" for n, i in info.items())
-    note = (f"<p class=\"note\">Interactive view (offline; plotly.js is part of this page). Patient millimetres, "
-            f"LPS: x to the patient's left, y posterior, z superior. Decimated for display ({html.escape(shown)}); "
-            f"the print files are full resolution.</p>")
-    return f"<h2 id=\"view3d\">3-D view</h2>{note}{view_html(meshes, div_id)}"
+    out = ""
+    if meshes:
+        shown = "; ".join(f"{n} {i['shown']:,} of {i['faces']:,} triangles" for n, i in info.items())
+        note = (f"<p class=\"note\">Interactive view (offline; plotly.js is part of this page). Patient "
+                f"millimetres, LPS: x to the patient's left, y posterior, z superior. Decimated for display "
+                f"({html.escape(shown)}); the print files are full resolution.</p>")
+        out = f"<h2 id=\"view3d\">3-D view</h2>{note}{view_html(meshes, div_id)}"
+    props = None
+    if paths.get("metrics"):
+        try:
+            props = json.loads(open(paths["metrics"]).read()).get("properties")
+        except (OSError, ValueError) as exc:
+            raise InputError(f"{paths['metrics']}: not readable as JSON for the property chart ({exc})") from exc
+    if isinstance(props, Mapping):
+        chart = band_chart_html(props, include_plotlyjs=not meshes)
+        if chart:
+            out += ("<h2 id=\"bands\">Scaffold properties against their target bands</h2><p class=\"note\">Green: "
+                    "the band (pores 300-600 µm recommended, at least 100 µm; porosity 50-90 %; struts at least "
+                    "the laser beam; trabecular bone 0.01-2 GPa and 1e-11 to 1e-8 m²); the case's value marked, "
+                    "red when outside (then also in the check box). Hover a mark for its method; definitions "
+                    "are in metrics.json (properties).</p>" + chart)
+    return out
