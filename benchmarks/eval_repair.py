@@ -173,7 +173,51 @@ def defects_for(mesh, plane, side_sign):
         out["angle"] = dict(planes=[dict(point=body_c.tolist(), normal=e_ap.tolist()),
                                     dict(point=ramus_c.tolist(), normal=e_si.tolist())],
                             side="left" if side_sign > 0 else "right")
+    # one stump: the whole half behind a vertical body cut 25 mm from the symphysis ...
+    pa, ta = at(s, cs, tan, side_sign * 25.0)
+    out["half"] = dict(planes=[dict(point=pa.tolist(), normal=ta.tolist())],
+                       side="left" if side_sign > 0 else "right")
+    # ... and ramus + condyle above a horizontal ramus cut 22 mm above the gonion
+    if ramus_c is not None:
+        out["ramus"] = dict(planes=[dict(point=ramus_c.tolist(), normal=e_si.tolist())],
+                            side="left" if side_sign > 0 else "right")
     return out
+
+
+ONE_STUMP = ("half", "ramus")
+
+
+def condyle_centre(mesh, plane, side_sign):
+    """Centre of the condylar head on one side: vertices within 6 mm of the most superior-posterior
+    point of that side (the condyle, not the coronoid, which lies in front), LPS mm."""
+    e_lr, e_ap, e_si = frame(plane)
+    v = mesh.vertices
+    d = (v - np.asarray(plane["point"])) @ e_lr
+    side = side_sign * d > 20
+    score = v @ e_si + 0.5 * (v @ e_ap)
+    top = v[np.flatnonzero(side)[np.argmax(score[side])]]
+    return v[side & (np.linalg.norm(v - top, axis=1) < 6.0)].mean(axis=0)
+
+
+def border_step(repair, intact, ds, plane, kind):
+    """Step of the lower border (half) or posterior border (ramus) across the seam: the change of
+    that border's height from 3 mm before to 3 mm after the cut, repair minus intact, mm."""
+    e_lr, e_ap, e_si = frame(plane)
+    rp = ds.planes[0]
+    p, n = np.asarray(rp.point, float), unit(rp.normal)
+    axis = -e_si if kind == "half" else e_ap
+
+    def extreme(mesh, off):
+        loops = section_loops(mesh, p + off * n, n)
+        if not loops:
+            return None
+        lp = min(loops, key=lambda lp: np.linalg.norm(lp.mean(axis=0) - p))
+        return float(np.max(lp @ axis))
+
+    vals = [extreme(m, o) for m in (repair, intact) for o in (-3.0, 3.0)]
+    if any(x is None for x in vals):
+        return float("nan")
+    return abs((vals[1] - vals[0]) - (vals[3] - vals[2]))
 
 
 def surface_metrics(repair, intact, region, n=4000):
@@ -307,6 +351,8 @@ def main(argv=None):
                     help="phantom cases (exact truth) on the default 0.4 mm grid, a 0.8 mm grid, or none")
     ap.add_argument("--masks", action=argparse.BooleanOptionalAction, default=True,
                     help="evaluate the real masks (default) or only the phantom")
+    ap.add_argument("--fit", choices=["warp", "rigid"], default="warp",
+                    help="repair.fit of the mirrored segment (lateral and angle cuts)")
     ap.add_argument("--poisson-cases", type=int, default=4,
                     help="compare the poisson hole filling on the first N masks only (it is slow)")
     args = ap.parse_args(argv)
@@ -315,7 +361,7 @@ def main(argv=None):
         print(f"no masks in {MASKS}: only the phantom is evaluated")
     if args.cases:
         files = files[: args.cases]
-    kinds = args.only.split(",") if args.only else ["lateral", "angle", "midline"]
+    kinds = args.only.split(",") if args.only else ["lateral", "angle", "midline", "half", "ramus"]
     Path(args.png).mkdir(parents=True, exist_ok=True)
     rows = eval_phantom(args.phantom, args.png) if args.phantom != "none" else []
     for ci, f in enumerate(files):
@@ -346,13 +392,30 @@ def main(argv=None):
             for label, hf in variants:
                 t1 = time.time()
                 try:
-                    rs = RepairSettings(hole_fill=HoleFillSettings(method=hf)) if hf else RepairSettings()
+                    rs = RepairSettings(hole_fill=HoleFillSettings(method=hf), fit=args.fit) if hf else \
+                        RepairSettings(fit=args.fit)
                     rep, mir, rpt = repair_model(cut, ds, rs)
                     met = surface_metrics(rep, intact, region)
                     ang = np.degrees(np.arccos(min(1.0, abs(np.dot(rpt["plane"]["normal"], plane0["normal"])))))
                     row = dict(case=name, defect=kind, method=rpt["method"] + ("/" + hf if hf else ""),
                                position=rpt["position"], plane_rms=rpt["plane"].get("rms_mm", float("nan")),
                                plane_dev_deg=float(ang), seconds=time.time() - t1, **met)
+                    stumps = [st for st in rpt.get("warp", {}).get("stumps", []) if "rms_before_mm" in st]
+                    row.update(confidence=rpt["plane"].get("confidence"),
+                               stump_misfit_mm=float(np.mean([st["rms_before_mm"] for st in stumps]))
+                               if stumps else float("nan"),
+                               branch_margin_mm=(rpt.get("branch") or {}).get("margin_mm"))
+                    if kind in ONE_STUMP:
+                        ref = np.asarray(plane0["transform"])
+                        healthy = condyle_centre(intact, plane0, -sign)
+                        plain = ref[:3, :3] @ healthy + ref[:3, 3]
+                        own = np.asarray(rpt["plane"]["transform"])    # the repair's own plain reflection
+                        rebuilt = condyle_centre(rep, plane0, sign)
+                        row.update(condyle_plain_mm=float(np.linalg.norm(
+                                       rebuilt - (own[:3, :3] @ condyle_centre(cut, plane0, -sign) + own[:3, 3]))),
+                                   condyle_err_mm=float(np.linalg.norm(rebuilt - plain)),
+                                   condyle_natural_mm=float(np.linalg.norm(condyle_centre(intact, plane0, sign) - plain)),
+                                   seam_step_mm=border_step(rep, intact, ds, plane0, kind))
                     if ci < 2 or kind == "midline" and ci < 4:
                         render([cut, mir, rep, intact], ["cut + region", "mirror", f"repair ({label})", "intact"],
                                Path(args.png) / f"eval_{name}_{kind}_{label}.png", region=region.mesh)
@@ -389,9 +452,57 @@ def main(argv=None):
         nerr = sum(1 for r in real if r["defect"] == kind and "error" in r)
         if nerr:
             print(f"  {kind:8s} errors: {nerr}")
+    print_kind_table(real, kinds)
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
     return 0
+
+
+TARGETS = {"lateral": (1.0, 2.5), "angle": (1.0, 2.5), "half": (1.0, 2.5), "ramus": (1.0, 2.5),
+           "midline": (1.5, 3.5)}
+EXPECTED_METHOD = {"lateral": "mirror", "angle": "mirror", "half": "mirror", "ramus": "mirror",
+                   "midline": "hole_fill"}
+
+
+def print_kind_table(rows, kinds):
+    """Per kind: median and 90th percentile of mean distance and HD95, share within target, branch
+    choice, correlation of the confidences with the error; one-stump: condyle and seam step."""
+    from scipy.stats import spearmanr
+
+    print("\n| kind | method | n | errors | mean med | mean P90 | HD95 med | HD95 P90 | within target | "
+          "branch right | r(stump misfit, mean) | r(plane confidence, mean) | condyle vs plain med/max | "
+          "condyle vs truth-plane med | seam step med/max |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for kind in kinds:
+        mine = [r for r in rows if r["defect"] == kind]
+        for meth in sorted({r.get("method", "") for r in mine}):
+            sel = [r for r in mine if r.get("method", "") == meth]
+            ok = [r for r in sel if "error" not in r]
+            nerr = len(sel) - len(ok)
+            if not ok:
+                print(f"| {kind} | {meth} | {len(sel)} | {nerr} | | | | | 0 % | | | | | | |")
+                continue
+            mean = np.array([r["mean_mm"] for r in ok])
+            hd = np.array([r["hd95_mm"] for r in ok])
+            tm, th = TARGETS[kind]
+            within = sum(1 for r in ok if r["mean_mm"] <= tm and r["hd95_mm"] <= th) / len(sel)
+            branch = sum(1 for r in ok if r["method"].split("/")[0] == EXPECTED_METHOD[kind]) / len(ok)
+
+            def corr(key):
+                x = np.array([r.get(key) if r.get(key) is not None else np.nan for r in ok], float)
+                good = np.isfinite(x)
+                return f"{spearmanr(x[good], mean[good])[0]:+.2f}" if good.sum() >= 4 else "n/a"
+            cond = one = step = ""
+            if kind in ONE_STUMP:
+                cv = np.array([r.get("condyle_plain_mm", np.nan) for r in ok])
+                ct = np.array([r.get("condyle_err_mm", np.nan) for r in ok])
+                st = np.array([r.get("seam_step_mm", np.nan) for r in ok])
+                cond = f"{np.nanmedian(cv):.2f} / {np.nanmax(cv):.2f}"
+                one = f"{np.nanmedian(ct):.2f}"
+                step = f"{np.nanmedian(st):.2f} / {np.nanmax(st):.2f}"
+            print(f"| {kind} | {meth} | {len(sel)} | {nerr} | {np.median(mean):.2f} | {np.percentile(mean, 90):.2f} | "
+                  f"{np.median(hd):.2f} | {np.percentile(hd, 90):.2f} | {100 * within:.0f} % | {100 * branch:.0f} % | "
+                  f"{corr('stump_misfit_mm')} | {corr('confidence')} | {cond} | {one} | {step} |")
 
 
 if __name__ == "__main__":

@@ -144,3 +144,58 @@ def test_bad_settings():
     with pytest.raises(ConfigError, match=r"defect.planes\[1\].point lies on"):
         defect_region(synthetic_mandible(n_along=40, n_around=12),
                       _planes([20, -38, 0], [1, 0, 0], [20.5, -10, 0], [1, 0, 0]))
+
+
+# --------------------------------------------------------------------------- one stump, branch choice
+
+
+def test_one_stump_region_holds_the_whole_half_and_nothing_else(mandible):
+    d = DefectSettings(planes=[dict(point=[20, -38, 0], normal=[1, 0.5, 0])], side="left")
+    region = defect_region(mandible, d, MID)
+    assert region.kind == "one_stump" and region.position == 1 and region.side == "left"
+    v = mandible.vertices
+    inside = region.contains(v)
+    # everything left of the midline and behind the cut, condyle included; nothing of the right half
+    behind = (v[:, 0] > 0) & ((v - [20, -38, 0]) @ (np.array([1, 0.5, 0]) / np.linalg.norm([1, 0.5, 0])) > 0)
+    assert np.array_equal(inside, behind)
+    assert inside[np.argmax(v[:, 2] * (v[:, 0] > 0))]            # the left condyle's top
+    frac = _bone_in(mandible, region).volume() / to_manifold(mandible, "m").volume()
+    assert 0.3 < frac < 0.5   # above max_volume_fraction's purpose for segments, allowed for one stump
+
+
+def test_one_plane_needs_a_side():
+    with pytest.raises(ValidationError, match="side: left or right"):
+        DefectSettings(planes=[dict(point=[20, -38, 0], normal=[1, 0.5, 0])])
+    with pytest.raises(ValidationError, match="side: left or right"):
+        DefectSettings(planes=[dict(point=[20, -38, 0], normal=[1, 0.5, 0])], side="midline")
+
+
+def test_second_plane_on_missing_bone_names_the_one_stump_form(mandible):
+    # a hemimandibulectomy described with a second plane where the (removed) condyle was
+    d = DefectSettings(planes=[dict(point=[20, -38, 0], normal=[1, 0.5, 0])], side="left")
+    cut = to_manifold(mandible, "m") - defect_region(mandible, d, MID).manifold
+    from mandible_scaffold.defect import to_trimesh
+    cut = to_trimesh(cut)
+    two = _planes([20, -38, 0], [1, 0.5, 0], [46, 15, 50], [0, 0, 1])
+    with pytest.raises(InputError, match="give only the plane at the remaining stump and defect.side"):
+        defect_region(cut, two)
+
+
+def test_plane_that_cuts_nothing_says_so(mandible):
+    d = _planes([20, -38, 0], [1, 0.5, 0], [30, -20, 90], [0, 0, 1])
+    with pytest.raises(InputError, match="cuts no bone at all|outside the mandible's bounds"):
+        defect_region(mandible, d)
+
+
+def test_knife_edge_lateral_defect_is_mirrored(mandible):
+    # starts 5 mm left of the midline: the grown envelope crosses the plane, the cut faces do not
+    from mandible_scaffold.defect import mirror_margin
+
+    d = _planes([5, -46.2, 0], [1, 0.6, 0], [28, -30, 0], [0.8, 0.6, 0], side="left")
+    region = defect_region(mandible, d, MID)
+    assert region.mesh.vertices[:, 0].min() < -3.0       # the old test (region vertices) said "across"
+    position, margin = mirror_margin(region, MID)
+    assert position == 1 and region.position == 1 and 0.3 < margin < 3   # measured 0.99 mm
+    mid = _planes([15, -41.6, 0], [1, 0.35, 0], [-15, -41.6, 0], [-1, 0.35, 0])
+    position, margin = mirror_margin(defect_region(mandible, mid, MID), MID)
+    assert position == 3 and margin < -10

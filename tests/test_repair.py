@@ -8,7 +8,7 @@ import trimesh
 from trimesh.proximity import closest_point
 
 from mandible_scaffold.defect import defect_region, to_manifold, to_trimesh
-from mandible_scaffold.errors import InputError, QAError
+from mandible_scaffold.errors import ConfigError, InputError, QAError
 from mandible_scaffold.repair import repair_model, synthetic_mandible
 from mandible_scaffold.config import DefectSettings, RepairSettings, SymmetrySettings
 
@@ -153,3 +153,68 @@ def test_phantom_lateral_defect_from_labels():
     dist = _distances_in_region(rep, intact, region)
     assert dist.mean() < 0.15 and np.percentile(dist, 95) < 0.5
     assert abs(_region_volume(rep, region) / _region_volume(intact, region) - 1) < 0.02
+
+
+# --------------------------------------------------------------------------- one stump
+
+
+def _condyle(mesh, sign):
+    """Centre of the top 6 mm of the condyle on one side (sign +1 left, -1 right), LPS mm."""
+    v = mesh.vertices[sign * mesh.vertices[:, 0] > 20]
+    top = v[np.argmax(v[:, 2])]
+    return v[np.linalg.norm(v - top, axis=1) < 6].mean(axis=0)
+
+
+def _lower_border_step(rep, ref, p, n):
+    """Change of the lower border's height over 3 mm either side of the cut, repair minus reference."""
+    from mandible_scaffold.defect import section_loops
+
+    def low(mesh, off):
+        loops = section_loops(mesh, np.asarray(p) + off * np.asarray(n), n)
+        lp = min(loops, key=lambda lp: np.linalg.norm(lp.mean(axis=0) - p))
+        return float(lp[:, 2].min())
+    return abs((low(rep, 3) - low(rep, -3)) - (low(ref, 3) - low(ref, -3)))
+
+
+HALF = dict(point=[20, -38, 0], normal=[1, 0.5, 0])
+
+
+@pytest.mark.parametrize("plane", [HALF, dict(point=[48, 18, 30], normal=[0, 0, 1])], ids=["half", "ramus"])
+def test_one_stump_defect_is_mirrored_with_condyle_in_its_joint(mandible, plane):
+    d = DefectSettings(planes=[plane], side="left")
+    cut, region = _cut(mandible, d)
+    assert region.kind == "one_stump" and len(cut.split()) == 1
+    rep, _, report = repair_model(cut, d, FAST)
+    assert report["position"] == 1 and report["method"] == "mirror"
+    assert report["local_registration"] == "not used (one stump)"
+    assert rep.is_volume and len(rep.split(only_watertight=False)) == 1
+    # exact symmetry: the rebuilt condyle is the reflected healthy one, the rebuilt half the truth
+    right = _condyle(mandible, -1) * [-1, 1, 1]
+    assert np.linalg.norm(_condyle(rep, 1) - right) < 1.0
+    dist = _distances_in_region(rep, mandible, region)
+    assert dist.mean() < 0.2 and np.percentile(dist, 95) < 0.6
+
+
+def test_one_stump_warp_closes_the_seam_and_keeps_the_condyle(mandible):
+    # an asymmetric patient: the right half sits 2 mm lower than the left (smoothly from the midline)
+    asym = mandible.copy()
+    x = asym.vertices[:, 0]
+    h = np.clip(-x / 20.0, 0, 1)
+    asym.vertices[:, 2] -= 2.0 * (3 * h ** 2 - 2 * h ** 3)
+    d = DefectSettings(planes=[HALF], side="left")
+    cut, region = _cut(asym, d)
+    rep, _, report = repair_model(cut, d, FAST)
+    sec = region.sections[0]
+    # measured: step 0.42 mm, stump fit 0.58 mm at the cut, condyle 0.16 mm from the plain reflection
+    assert _lower_border_step(rep, asym, sec.point, sec.normal) < 1.0
+    assert report["warp"]["stumps"][0]["shift_at_cut_mm"] > 0.2
+    M = np.asarray(report["plane"]["transform"])     # the plain reflection of the healthy condyle
+    plain = M[:3, :3] @ _condyle(asym, -1) + M[:3, 3]
+    assert np.linalg.norm(_condyle(rep, 1) - plain) < 2.0
+
+
+def test_one_stump_refuses_hole_filling(mandible):
+    d = DefectSettings(planes=[HALF], side="left")
+    cut, _ = _cut(mandible, d)
+    with pytest.raises(ConfigError, match="one-stump defect"):
+        repair_model(cut, d, RepairSettings(method="hole_fill", symmetry=SymmetrySettings(n_samples=3000)))

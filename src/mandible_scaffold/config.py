@@ -282,10 +282,14 @@ class BoxRegion(StrictModel):
 
 
 class DefectSettings(StrictModel):
-    """The segment of mandible to rebuild: two resection planes, or a box."""
+    """The part of the mandible to rebuild: two resection planes (a segment with a stump on each
+    side), one resection plane and the side (one stump: ramus, angle, condyle or the whole half
+    behind a body cut are gone), or a box."""
 
-    planes: Optional[tuple[ResectionPlane, ResectionPlane]] = Field(
-        None, description="The two resection planes bounding the segment to rebuild.")
+    planes: Optional[Union[tuple[ResectionPlane], tuple[ResectionPlane, ResectionPlane]]] = Field(
+        None, description="Two resection planes bounding the segment to rebuild; or one plane (with side: left "
+                          "or right) when only one stump is left: everything on that side of the mid-sagittal "
+                          "plane beyond the cut, away from the symphysis, is rebuilt (up to the condyle).")
     box: Optional[BoxRegion] = Field(None, description="Alternative to planes: an axis-aligned box region.")
     side: Optional[Literal["left", "right", "midline"]] = Field(
         None, description="Expected side of the defect; derived from the region and the symmetry plane, "
@@ -310,7 +314,12 @@ class DefectSettings(StrictModel):
     def _one_kind(self):
         if (self.planes is None) == (self.box is None):
             raise ValueError("give exactly one of 'planes' (two resection planes) or 'box'")
-        if self.planes is not None:
+        if self.planes is not None and len(self.planes) == 1:
+            if self.side not in ("left", "right"):
+                raise ValueError("one resection plane describes a defect with one stump (ramus, angle, condyle or "
+                                 "the whole half behind the cut): give side: left or right (the side of the "
+                                 f"missing part; got {self.side!r}), or a second plane at the other stump")
+        elif self.planes is not None:
             a, b = self.planes
             d = float(np.linalg.norm(np.subtract(a.point, b.point)))
             if d < tol.DEFECT_MIN_LENGTH_MM:
@@ -366,6 +375,20 @@ class RepairSettings(StrictModel):
     seam_width_mm: float = Field(3.0, ge=0, le=15, description="Vertices this close to a seam are smoothed.")
     seam_iterations: int = Field(10, ge=0, le=200, description="Taubin passes at the seams.")
     overlap_mm: float = Field(0.3, gt=0, le=2, description="Overlap of substitute and stump at each seam.")
+    fit: Literal["warp", "rigid", "none"] = Field(
+        "warp", description="How the mirrored segment is fitted to the stumps: warp: a rigid fit on each stump "
+                            "and a smooth thin-plate warp between them (one stump: the fit fades out beyond the "
+                            "cut, the far end stays at the plain reflection); rigid: one rigid re-fit on the bone "
+                            "within local_registration_mm of the defect (two stumps or a box; one stump: none); "
+                            "none: the plain reflection.")
+    warp_fit_mm: float = Field(tol.REPAIR_WARP_FIT_MM, gt=2, le=60,
+                               description="Stump bone within this distance of a cut is fitted by each stump fit, mm.")
+    warp_band_mm: float = Field(tol.REPAIR_WARP_BAND_MM, gt=0, le=20,
+                                description="Control points of the warp: mirror vertices this close to a cut, mm.")
+    warp_blend_mm: float = Field(tol.REPAIR_WARP_BLEND_MM, gt=0, le=100,
+                                 description="One stump: the stump fit fades out over this distance beyond the cut, mm.")
+    warp_smoothing: float = Field(tol.REPAIR_WARP_SMOOTHING, ge=0,
+                                  description="Smoothing of the thin-plate spline (0: exact at every control point).")
 
 
 # --------------------------------------------------------------------------- prosthesis (§3.3)

@@ -150,23 +150,28 @@ class StumpSection:
     radius: float              # RMS distance of the loop from its centroid, mm
 
 
+ONE_STUMP_HINT = ("If the resection leaves only one stump (ramus, angle, condyle or the whole half behind a "
+                  "body cut removed), give only the plane at the remaining stump and defect.side: left or right.")
+
+
 def stump_section(mesh, point, normal_in, index: int, settings, *, offset=tol.DEFECT_SECTION_OFFSET_MM,
-                  tangent_length=12.0, what="defect.planes") -> StumpSection:
+                  tangent_length=12.0, what="defect.planes", one_stump=False) -> StumpSection:
     """Cross-section of the bone cut by a plane near its point, and the arch tangent there."""
     point = np.asarray(point, float)
     n = unit(normal_in)
     name = f"{what}[{index}]"
+    hint = "" if one_stump or what != "defect.planes" else " " + ONE_STUMP_HINT
     loops = section_loops(mesh, point - offset * n, n)
     if not loops:
         raise InputError(f"{name} (point {np.round(point, 1).tolist()}, normal {np.round(n, 3).tolist()}) "
                          "misses the mandible: the plane cuts no bone at all. Put the point on the bone "
-                         "where the resection cuts it.")
+                         "where the resection cuts it." + hint)
     loop = pick_loop(loops, point, n, settings.max_point_distance_mm)
     if loop is None:
         raise InputError(f"{name}: the plane cuts the mandible, but not near its point "
                          f"{np.round(point, 1).tolist()} (no bone section within "
                          f"defect.max_point_distance_mm = {settings.max_point_distance_mm} mm); "
-                         "put the point on the bone where the resection cuts it.")
+                         "put the point on the bone where the resection cuts it." + hint)
     loop = loop + offset * n  # onto the plane itself
     res = resample_loop(loop, 128)
     centroid = res.mean(axis=0)
@@ -368,7 +373,7 @@ class DefectRegion:
     ``manifold`` (manifold3d) and ``mesh`` (trimesh) are the same closed solid.
     """
 
-    kind: str                                   # "planes" or "box"
+    kind: str                                   # "planes", "one_stump" or "box"
     manifold: object
     sections: list = field(default_factory=list)  # [StumpSection, StumpSection] for planes
     core: object = None                         # envelope before the plane cuts (planes only)
@@ -377,6 +382,8 @@ class DefectRegion:
     side: Optional[str] = None
     info: dict = field(default_factory=dict)
     pieces: list = field(default_factory=list)  # convex pieces of ``core``: (m, 4) hull equations
+    side_plane: Optional[tuple] = None          # one_stump: (point, normal into the defect side) of the
+                                                # sagittal plane that keeps the other half out
 
     @property
     def mesh(self) -> trimesh.Trimesh:
@@ -389,7 +396,7 @@ class DefectRegion:
         return float(self.manifold.volume())
 
     def planes(self):
-        """[(point, normal into region)] of the two resection planes (empty for a box)."""
+        """[(point, normal into region)] of the resection planes (two, one for one stump, none for a box)."""
         return [(s.point, s.normal) for s in self.sections]
 
     def grown(self, d: float):
@@ -399,6 +406,9 @@ class DefectRegion:
         if self.kind == "box":
             lo, hi = np.asarray(self.box[0]) - d, np.asarray(self.box[1]) + d
             return m3.Manifold.cube((hi - lo).tolist()).translate(lo.tolist())
+        if self.kind == "one_stump":
+            (p, n), (q, m) = self.planes()[0], self.side_plane
+            return self.core.trim_by_plane(m.tolist(), float(m @ q)).trim_by_plane(n.tolist(), float(n @ p) - d)
         man = self.core
         for p, n in self.planes():
             man = man.trim_by_plane(n.tolist(), float(n @ p) - d)
@@ -413,6 +423,11 @@ class DefectRegion:
         points = np.asarray(points, float)
         if self.kind == "box":
             return np.all((points >= self.box[0] - margin) & (points <= self.box[1] + margin), axis=1)
+        if self.kind == "one_stump":
+            (p, n), (q, m) = self.planes()[0], self.side_plane
+            lo, hi = self.box
+            return (((points - p) @ n >= -margin) & ((points - q) @ m >= -margin)
+                    & np.all((points >= lo - margin) & (points <= hi + margin), axis=1))
         inside = np.ones(len(points), bool)
         for p, n in self.planes():
             inside &= (points - p) @ n >= -margin
@@ -457,13 +472,15 @@ def build_region(mesh: trimesh.Trimesh, defect, plane: Optional[dict] = None, ex
                              f"bounds {np.round(lo, 1).tolist()}..{np.round(hi, 1).tolist()} (LPS mm)")
         man = m3.Manifold.cube((bhi - blo).tolist()).translate(blo.tolist())
         region = DefectRegion("box", check_manifold(man, "defect.box"), box=(blo, bhi))
+    elif len(defect.planes) == 1:
+        region = _one_stump_region(mesh, defect, plane, extra)
     else:
         pa, na, pb, nb = _wedge_normals(defect)
         for k, p in enumerate((pa, pb)):
             if np.any(p < lo - defect.max_point_distance_mm) or np.any(p > hi + defect.max_point_distance_mm):
                 raise InputError(f"defect.planes[{k}].point {np.round(p, 1).tolist()} lies outside the mandible's "
                                  f"bounds {np.round(lo, 1).tolist()}..{np.round(hi, 1).tolist()} (LPS mm): "
-                                 "are the coordinates in the same frame (LPS mm) as the mesh?")
+                                 "are the coordinates in the same frame (LPS mm) as the mesh? " + ONE_STUMP_HINT)
         tl = 12.0 if hole_fill is None else hole_fill.tangent_length_mm
         sa = stump_section(mesh, pa, na, 0, defect, tangent_length=tl)
         sb = stump_section(mesh, pb, nb, 1, defect, tangent_length=tl)
@@ -500,12 +517,16 @@ def build_region(mesh: trimesh.Trimesh, defect, plane: Optional[dict] = None, ex
         inside = m3.Manifold.batch_boolean([om, region.manifold], m3.OpType.Intersect).volume()
         frac = inside / om.volume()
         region.info[f"volume_fraction_{k}"] = float(frac)
-        if frac > defect.max_volume_fraction:
+        # one stump: the region is by definition up to one half of the (repaired or mirrored) mandible
+        limit = defect.max_volume_fraction if region.kind != "one_stump" else max(
+            defect.max_volume_fraction, tol.DEFECT_ONE_STUMP_MAX_VOLUME_FRACTION)
+        # the mirror of a mandible missing one part is mostly that part: only the mesh itself is checked
+        if frac > limit and not (region.kind == "one_stump" and k > 0):
             key = "defect.box" if defect.box is not None else "defect.planes"
             raise ConfigError(f"{key}: the region holds {100 * frac:.0f} % of the "
                               f"{'mandible' if k == 0 else 'mirror model'}'s volume (more than "
-                              f"defect.max_volume_fraction = {defect.max_volume_fraction}); the planes or box "
-                              "cut (almost) everything: check them")
+                              f"{limit:g}, defect.max_volume_fraction = {defect.max_volume_fraction}); the "
+                              "planes or box cut (almost) everything: check them")
     region.info["volume_mm3"] = region.volume
     if plane is not None:
         region.position = classify_position(region, plane)
@@ -516,6 +537,62 @@ def build_region(mesh: trimesh.Trimesh, defect, plane: Optional[dict] = None, ex
                               f" (Position {region.position}) of the mid-sagittal plane; fix defect.side or "
                               "the planes")
     return region
+
+
+def symphysis_point(mesh: trimesh.Trimesh, plane: Optional[dict] = None) -> np.ndarray:
+    """The most anterior point of the mandible (LPS: smallest y; with a mid-sagittal plane, the most
+    anterior point within 10 mm of it), LPS mm: where the arch crosses the midline."""
+    v = np.asarray(mesh.vertices, float)
+    ap = np.array([0.0, 1.0, 0.0])
+    if plane is not None:
+        n = unit(plane["normal"])
+        ap = unit(ap - (ap @ n) * n)
+        near = np.abs((v - np.asarray(plane["point"], float)) @ n) < 10.0
+        if near.sum() >= 10:
+            v = v[near]
+    return v[int(np.argmin(v @ ap))]
+
+
+def _one_stump_region(mesh, defect, plane, extra) -> DefectRegion:
+    """One resection plane and the side: everything beyond the cut (away from the symphysis) on that
+    side of the mid-sagittal plane (before the plane is known: of the sagittal LPS plane through the
+    symphysis), within the bounds of the meshes grown by the largest mandible half-width."""
+    import manifold3d as m3
+
+    (rp,) = defect.planes
+    p = np.asarray(rp.point, float)
+    n = unit(rp.normal)
+    sym = symphysis_point(mesh, plane)
+    if (sym - p) @ n > 0:          # the defect lies away from the symphysis
+        n = -n
+    if abs((sym - p) @ n) < 5.0:
+        raise ConfigError(f"defect.planes[0] (point {np.round(p, 1).tolist()}) passes within 5 mm of the "
+                          f"symphysis {np.round(sym, 1).tolist()}: a one-stump defect is cut behind it; a defect "
+                          "across the midline needs two planes")
+    sign = 1.0 if defect.side == "left" else -1.0
+    if plane is not None:
+        m = unit(plane["normal"])
+        m = m if m[0] >= 0 else -m
+        q = np.asarray(plane["point"], float)
+    else:
+        m, q = np.array([1.0, 0.0, 0.0]), sym
+    m = sign * m
+    if (p - q) @ m < 0:
+        raise ConfigError(f"defect.side = '{defect.side}', but the resection point {np.round(p, 1).tolist()} lies "
+                          f"on the other side of the {'mid-sagittal plane' if plane else 'symphysis'}: fix "
+                          "defect.side or the point")
+    # the missing half is not in the mesh: its mirror image across the side plane bounds it
+    corners = np.array(np.meshgrid(*mesh.bounds.T)).reshape(3, -1).T
+    mirrored = corners - 2 * ((corners - q) @ m)[:, None] * m
+    pts = np.vstack([corners, mirrored, *[e.bounds for e in extra]])
+    lo = pts.min(axis=0) - tol.DEFECT_ONE_STUMP_PAD_MM
+    hi = pts.max(axis=0) + tol.DEFECT_ONE_STUMP_PAD_MM
+    core = m3.Manifold.cube((hi - lo).tolist()).translate(lo.tolist())
+    sec = stump_section(mesh, p, n, 0, defect, what="defect.planes", one_stump=True)
+    man = core.trim_by_plane(m.tolist(), float(m @ q)).trim_by_plane(n.tolist(), float(n @ p))
+    check_manifold(man, "defect region (one stump)")
+    return DefectRegion("one_stump", man, sections=[sec], core=core, box=(lo, hi), side_plane=(q, m),
+                        info={"symphysis_mm": sym.tolist()})
 
 
 def defect_region(mesh: trimesh.Trimesh, defect_settings, plane: Optional[dict] = None) -> DefectRegion:
@@ -538,11 +615,38 @@ def defect_region(mesh: trimesh.Trimesh, defect_settings, plane: Optional[dict] 
     return build_region(mesh, defect_settings, plane)
 
 
+def mirror_margin(region: DefectRegion, plane: dict) -> tuple[int, float]:
+    """Does the mirror image of healthy bone cover the cuts? (position, margin mm).
+
+    Asks it of the stumps' cut faces, not of the region's envelope (which is grown beyond the
+    bone): when both cross-sections lie on one side of the mid-sagittal plane, the bone between
+    them along the arch does too, and its mirror image comes from healthy bone on the other side.
+    ``margin`` is the clearance of the cut face nearest the plane (positive: covered, position 1
+    left or 2 right); negative, how far the cuts reach across it (position 3, hole filling for
+    what the mirror does not cover).
+    """
+    n = unit(plane["normal"])
+    n = n if n[0] >= 0 else -n
+    d = np.concatenate([(s.loop - np.asarray(plane["point"], float)) @ n for s in region.sections])
+    left, right = float(d.min()), float(-d.max())
+    if left > 0:
+        return 1, left
+    if right > 0:
+        return 2, right
+    return 3, max(left, right)
+
+
 def classify_position(region, plane: dict, tolerance: float = tol.MIDLINE_TOLERANCE_MM) -> int:
     """Paper Fig. 3: 1 = left of the mid-sagittal plane, 2 = right, 3 = across it.
 
     ``region`` is a :class:`DefectRegion` or a trimesh; left is +x (LPS) side of the plane.
+    Two resection planes: by :func:`mirror_margin` (the cut faces); a box or a mesh: by its vertices.
     """
+    if isinstance(region, DefectRegion) and region.kind == "planes":
+        return mirror_margin(region, plane)[0]
+    if isinstance(region, DefectRegion) and region.kind == "one_stump":
+        n = unit(plane["normal"])
+        return 1 if region.side_plane[1] @ (n if n[0] >= 0 else -n) > 0 else 2
     verts = region.mesh.vertices if isinstance(region, DefectRegion) else np.asarray(region.vertices)
     n = unit(plane["normal"])
     if n[0] < 0:

@@ -22,7 +22,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from . import tolerances as tol
-from .defect import (DefectRegion, build_region, check_manifold, classify_position, loft_mesh,
+from .defect import (DefectRegion, build_region, check_manifold, classify_position, loft_mesh, mirror_margin,
                      stump_section, sweep_sections, to_manifold, to_trimesh, unit)
 from .errors import ConfigError, InputError, QAError
 from .symmetry import find_symmetry_plane, plane_dict, trimmed_icp
@@ -140,6 +140,100 @@ def local_register(mirror, original, region: DefectRegion, radius: float, settin
                "local_points": int(near_s.sum())}
 
 
+def _stump_fit(mirror, original, section, settings, radius: float):
+    """Rigid trimmed ICP of the mirror onto one stump: the bone within ``radius`` mm of the cut, on
+    the stump's side of it. Returns (T 4x4, info) or (None, info) when too little bone is there."""
+    s = settings.symmetry
+    p, n = section.point, section.normal
+    tp, fi = trimesh.sample.sample_surface(original, 4 * s.n_samples, seed=s.seed + 7)
+    tn = original.face_normals[fi]
+    sp, _ = trimesh.sample.sample_surface(mirror, 2 * s.n_samples, seed=s.seed + 8)
+
+    def near(x):
+        along = (x - p) @ n                    # negative on the stump side
+        return (along < -s.exclude_margin_mm) & (along > -radius) & \
+            (np.linalg.norm(x - section.centroid, axis=1) < radius + 2 * section.radius)
+
+    nt, ns = near(tp), near(sp)
+    if nt.sum() < 150 or ns.sum() < 150:
+        return None, {"points": int(ns.sum()), "fit": "skipped (too little stump bone near the cut)"}
+    tree = cKDTree(tp[nt])
+    trim = tol.REPAIR_LOCAL_TRIM_FRACTION
+    _, r0 = trimmed_icp(sp[ns], tree, tp[nt], tn[nt], trim=trim, iters=0)
+    T, r1 = trimmed_icp(sp[ns], tree, tp[nt], tn[nt], trim=trim, iters=s.max_iterations)
+    k = int(trim * len(r0))
+    rms0, rms1 = (float(np.sqrt(np.mean(np.sort(r)[:k] ** 2))) for r in (r0, r1))
+    if rms1 > rms0:
+        T = np.eye(4)
+    return T, {"points": int(ns.sum()), "rms_before_mm": rms0, "rms_after_mm": min(rms0, rms1),
+               "shift_at_cut_mm": float(np.linalg.norm(T[:3, :3] @ section.centroid + T[:3, 3] - section.centroid))}
+
+
+def warp_to_stumps(mirror, original, region: DefectRegion, settings):
+    """Bend the mirror model so it meets every stump: a smooth displacement field (LPS mm).
+
+    Each stump gets a rigid fit of the mirror onto the bone next to its cut (:func:`_stump_fit`);
+    the field equals that fit's displacement at the cut. Two stumps: a thin-plate spline
+    (``scipy.interpolate.RBFInterpolator``) through the displacements sampled in a band around
+    both cuts, so the mirrored segment is bent, not turned, from one stump to the other. One
+    stump: the displacement fades out (C1 smoothstep) over ``repair.warp_blend_mm`` beyond the
+    cut, so the far end (condyle in its joint) stays where the plain reflection puts it.
+
+    Returns (warped mirror, info); the mirror unchanged when no stump can be fitted or the
+    field would fold the surface.
+    """
+    from scipy.interpolate import RBFInterpolator
+
+    fits, infos = [], []
+    for sec in region.sections:
+        T, info = _stump_fit(mirror, original, sec, settings, settings.warp_fit_mm)
+        fits.append(T)
+        infos.append(info)
+    out = {"stumps": infos}
+    if all(T is None for T in fits):
+        out["warp"] = "not applied (no stump bone to fit)"
+        return mirror, out
+    v = np.asarray(mirror.vertices, float)
+    if len(region.sections) == 1:
+        sec, T = region.sections[0], fits[0]
+        along = (v - sec.point) @ sec.normal
+        h = np.clip(along / settings.warp_blend_mm, 0, 1)
+        w = 1 - (3 * h ** 2 - 2 * h ** 3)
+        disp = w[:, None] * (v @ T[:3, :3].T + T[:3, 3] - v)
+    else:
+        ctrl, vals = [], []
+        rng = np.random.default_rng(settings.symmetry.seed)
+        for sec, T in zip(region.sections, fits):
+            T = np.eye(4) if T is None else T
+            band = (np.abs((v - sec.point) @ sec.normal) < settings.warp_band_mm) & \
+                (np.linalg.norm(v - sec.centroid, axis=1) < 2.5 * sec.radius)
+            idx = np.flatnonzero(band)
+            if len(idx) > 300:
+                idx = rng.choice(idx, 300, replace=False)
+            ctrl.append(v[idx])
+            vals.append(v[idx] @ T[:3, :3].T + T[:3, 3] - v[idx])
+        ctrl, vals = np.vstack(ctrl), np.vstack(vals)
+        if len(ctrl) < 20:
+            out["warp"] = "not applied (no mirror bone at the cuts)"
+            return mirror, out
+        rbf = RBFInterpolator(ctrl, vals, kernel="thin_plate_spline", smoothing=settings.warp_smoothing)
+        near = region.contains(v, margin=settings.warp_fit_mm)
+        disp = np.zeros_like(v)
+        disp[near] = rbf(v[near])
+        out["control_points"] = int(len(ctrl))
+    warped = mirror.copy()
+    warped.vertices = v + disp
+    mag = np.linalg.norm(disp, axis=1)
+    out.update(max_displacement_mm=float(mag.max()), mean_displacement_in_region_mm=float(
+        mag[region.contains(v)].mean()) if region.contains(v).any() else 0.0)
+    if not warped.is_volume or warped.volume <= 0:
+        out["warp"] = "not applied (the field would fold the surface)"
+        return mirror, out
+    out["warp"] = "thin-plate spline between the stumps" if len(region.sections) == 2 else \
+        f"stump fit faded out over {settings.warp_blend_mm:g} mm"
+    return warped, out
+
+
 def _seam(section):
     return (section.point, section.normal, section.centroid, section.radius)
 
@@ -224,17 +318,47 @@ def repair_model(original: trimesh.Trimesh, defect_settings, repair_settings=Non
     if rs.plane is not None:
         plane = plane_dict(rs.plane.point, rs.plane.normal)
     else:
-        plane = find_symmetry_plane(original, exclude=region0, settings=rs.symmetry)
+        try:
+            plane = find_symmetry_plane(original, exclude=region0, settings=rs.symmetry)
+        except QAError as exc:
+            if region0.kind != "one_stump":
+                raise
+            raise QAError(f"{exc} With one stump the plane can only be fitted to the arch in front of the cut "
+                          "(the other half has no partner): give repair.plane (the mid-sagittal plane, e.g. from "
+                          "the skull in the patient's CT) or lower repair.symmetry.min_inlier_fraction after "
+                          "checking plane.json and the repair.") from None
     M = np.asarray(plane["transform"], float)
     mirror = transform_mesh(original, M)
-    if rs.local_registration_mm > 0:
+    one_stump = region0.kind == "one_stump"
+    if rs.fit == "none":
+        report["local_registration"] = "not used (repair.fit = none: the plain reflection)"
+    elif one_stump:
+        # One stump cannot fix a rotation: a rigid re-fit on it swings the far end (the condyle)
+        # out of its joint. The plain reflection places it; the warp only closes the seam.
+        report["local_registration"] = "not used (one stump)"
+    elif rs.fit in ("rigid", "warp") and rs.local_registration_mm > 0:
+        # two stumps: the rigid re-fit on both places the segment; the warp then bends it onto each
         T, info = local_register(mirror, original, region0, rs.local_registration_mm, rs)
         mirror = transform_mesh(mirror, T)
         M = T @ M
         report.update(info)
     region = build_region(original, defect_settings, plane, extra=[mirror], hole_fill=rs.hole_fill)
+    if region.kind in ("planes", "one_stump") and rs.fit == "warp":
+        mirror, winfo = warp_to_stumps(mirror, original, region, rs)
+        report["warp"] = winfo
+        region = build_region(original, defect_settings, plane, extra=[mirror], hole_fill=rs.hole_fill)
     position = region.position
     method = rs.method if rs.method != "auto" else ("mirror" if position in (1, 2) else "hole_fill")
+    if region.kind == "planes":
+        _, margin = mirror_margin(region, plane)
+        report["branch"] = {
+            "method": method, "margin_mm": margin, "chosen_by": "repair.method" if rs.method != "auto" else "auto",
+            "rule": "mirror where the mirror image of healthy bone covers both cut faces (margin: clearance of the "
+                    "cut face nearest the mid-sagittal plane; negative: how far the cuts reach across it, hole "
+                    "filling for what the mirror does not cover)"}
+    else:
+        report["branch"] = {"method": method, "margin_mm": None, "chosen_by": "auto" if rs.method == "auto" else
+                            "repair.method", "rule": "one stump or a box: mirror (the side of the defect)"}
     report.update(plane={k: v for k, v in plane.items()}, position=position, side=region.side, method=method,
                   region_volume_mm3=region.volume, region_info=region.info)
 
@@ -262,7 +386,8 @@ def repair_model(original: trimesh.Trimesh, defect_settings, repair_settings=Non
         report.update(substitute_volume_mm3=float(B.volume()))
     else:
         if region.kind != "planes":
-            raise ConfigError("repair.method = hole_fill needs defect.planes (the loft runs between two stumps)")
+            raise ConfigError("repair.method = hole_fill needs two defect.planes (the loft runs between two "
+                              "stumps); a one-stump defect or a box is repaired by mirroring (repair.method: mirror)")
         # 1. what the mirror covers: mirrored bone whose source is healthy
         gaps = _gap_planes(region, M)
         pieces = [A]

@@ -215,6 +215,8 @@ def plane_info(plane: Mapping | None) -> dict:
     for k in ("rms_all_mm", "inlier_fraction", "glide_deg", "n_points", "method"):
         if k in plane and (number(plane[k]) is not None or isinstance(plane[k], str)):
             out[k] = plane[k]
+    if isinstance(plane.get("branch"), Mapping):   # mirror or hole filling, and by what margin
+        out["branch"] = dict(plane["branch"])
     return out
 
 
@@ -432,6 +434,10 @@ def case_tables(artefacts: Mapping[str, str | os.PathLike], provenance: Mapping 
         labels = {"rms_all_mm": "RMS of all residuals (mm)", "inlier_fraction": "inlier fraction",
                   "glide_deg": "glide (deg)", "n_points": "points used", "method": "method"}
         rows += [[labels[k], _fmt(plane[k], 3)] for k in labels if k in plane]
+        if "branch" in plane:
+            rows += [["repair branch", str(plane["branch"].get("method"))],
+                     ["mirror covers the cuts by (mm; negative: they cross the plane)",
+                      _fmt(plane["branch"].get("margin_mm"), 2)]]
         tables["symmetry"] = {"title": "Symmetry plane", "columns": ["quantity", "value"], "rows": rows,
                               "note": "From plane.json (mid-sagittal plane used for mirroring)."}
 

@@ -24,6 +24,7 @@ import trimesh
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from . import tolerances as tol
 from .errors import InputError, QAError
 
 
@@ -156,31 +157,45 @@ def find_symmetry_plane(mesh: trimesh.Trimesh, exclude=None, settings=None) -> d
     for v in [*vt, *np.eye(3)]:
         if all(abs(v @ u) < np.cos(np.radians(20)) for u in cands):
             cands.append(v / np.linalg.norm(v))
-    def fit(n0, src, T0=None, iters=s.max_iterations):
-        S = reflection_matrix(c, n0) if T0 is None else np.eye(4)
+    def fit(n0, src, T0=None, iters=s.max_iterations, centre=c):
+        S = reflection_matrix(centre, n0) if T0 is None else np.eye(4)
         base = S if T0 is None else T0
         refl = src @ base[:3, :3].T + base[:3, 3]
-        T, res = trimmed_icp(refl, tree, tp, tn, trim=s.trim_fraction, iters=iters)
-        M = T @ base
         keep = None
         if excl is not None:
-            # second pass: drop samples whose mirror image lands in (or next to) the defect
-            keep = ~excl(src @ M[:3, :3].T + M[:3, 3])
-            if keep.sum() > 0.3 * len(src):
+            # samples whose mirror image lands in (or next to) the defect have no partner: drop
+            # them before the first fit (a large defect, e.g. a missing half, would drag it) and
+            # again after each fit, as the mirror moves
+            keep = ~excl(refl)
+            if keep.sum() < max(100, 0.05 * len(src)):
+                keep = None
+        T, res = trimmed_icp(refl, tree, tp, tn, trim=s.trim_fraction, iters=iters, keep=keep)
+        M = T @ base
+        if excl is not None:
+            for _ in range(tol.SYMMETRY_EXCLUSION_ROUNDS):
+                new = ~excl(src @ M[:3, :3].T + M[:3, 3])
+                if new.sum() < max(100, 0.05 * len(src)):
+                    break
+                same = keep is not None and np.array_equal(new, keep)
+                keep = new
                 T, res = trimmed_icp(refl, tree, tp, tn, T0=T, trim=s.trim_fraction, iters=iters, keep=keep)
                 M = T @ base
+                if same:
+                    break
+            if keep is not None:
                 res = res[keep]
-            else:
-                keep = None
         k = int(s.trim_fraction * len(res))
         rms = float(np.sqrt(np.mean(np.sort(res)[:k] ** 2)))
-        return dict(M=M, rms=rms, res=res, keep=keep, n0=n0)
+        return dict(M=M, rms=rms, res=res, keep=keep, n0=n0, centre=centre)
 
-    # coarse: every candidate on a small subsample; fine: the best on all samples
+    # coarse: every candidate on a small subsample; fine: the best on all samples. With a defect
+    # the centroid is off the midline (a missing half moves it by 20 mm): the candidates are also
+    # tried through the most anterior point (the symphysis lies on the midline).
     coarse = src[: max(300, len(src) // 5)]
-    results = [fit(n0, coarse, iters=min(40, s.max_iterations)) for n0 in cands]
+    centres = [c] if excl is None else [c, tp[int(np.argmin(tp[:, 1]))]]
+    results = [fit(n0, coarse, iters=min(40, s.max_iterations), centre=cc) for cc in centres for n0 in cands]
     best0 = min(results, key=lambda r: r["rms"])
-    best = fit(best0["n0"], src, T0=best0["M"])
+    best = fit(best0["n0"], src, T0=best0["M"], centre=best0["centre"])
     best["n0"] = best0["n0"]
     M = best["M"]
     used = src if best["keep"] is None else src[best["keep"]]

@@ -288,3 +288,23 @@ TEETH_MIDLINE_STUMP_REACH_MM = 8.0
 #: ... from repair-surface points more than this (mm) outside the region: the lofted repair over the
 #: defect carries the stumps' crowns, not the crest.
 TEETH_MIDLINE_REGION_MARGIN_MM = 1.0
+
+# --------------------------------------------------------------------------- one-stump defects
+#: A one-stump defect (ramus, angle, condyle or the whole half behind a body cut) may hold up to
+#: this fraction of the repaired or mirrored mandible (one half, plus the part of the arch behind
+#: a cut in front of the canine).
+DEFECT_ONE_STUMP_MAX_VOLUME_FRACTION = 0.65
+#: The one-stump region is bounded by the meshes' bounds grown by this, mm.
+DEFECT_ONE_STUMP_PAD_MM = 20.0
+#: Warp of the mirrored segment onto the stumps (config.RepairSettings.warp_*): stump bone within
+#: this of a cut is fitted (mm) ...
+REPAIR_WARP_FIT_MM = 20.0
+#: ... mirror vertices within this of a cut are the thin-plate control points (mm) ...
+REPAIR_WARP_BAND_MM = 4.0
+#: ... with one stump the fit fades out over this beyond the cut (mm; the condyle is 60-100 mm away) ...
+REPAIR_WARP_BLEND_MM = 25.0
+#: ... and the spline's smoothing (sum of squared misfit against bending energy).
+REPAIR_WARP_SMOOTHING = 1.0
+#: Symmetry fit with a defect: refits after re-selecting the samples whose mirror image lands
+#: outside the defect (the selection moves with the mirror).
+SYMMETRY_EXCLUSION_ROUNDS = 3
