@@ -33,9 +33,11 @@ def _child(scaffold: str, prosthesis: str, r: float, t: float) -> None:
 
     res = scaffold_properties(load_triangles(scaffold), load_triangles(prosthesis), r, t)
     sec = time.perf_counter() - t0
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    peak = ru.ru_maxrss / 2 ** 20
     p = res["properties"]
-    print(json.dumps({"seconds": sec, "peak_gib": peak, "voxel_mm": p["voxel_size"]["value"],
+    print(json.dumps({"seconds": sec, "cpu_s": ru.ru_utime + ru.ru_stime, "peak_gib": peak,
+                      "voxel_mm": p["voxel_size"]["value"],
                       "regions": [(g["name"], g["shape"]) for g in p["regions"]],
                       "values": {k: v["value"] for k, v in p.items() if isinstance(v, dict) and "value" in v
                                  and k != "voxel_size"},
@@ -102,7 +104,8 @@ def main(argv=None) -> int:
             return 1
         res = json.loads(proc.stdout.strip().splitlines()[-1])
         ok = res["seconds"] <= 20 and res["peak_gib"] <= 3
-        print(f"{name}: {res['seconds']:.1f} s, peak {res['peak_gib']:.2f} GiB, voxel {res['voxel_mm']:.4f} mm, "
+        print(f"{name}: {res['seconds']:.1f} s wall ({res['cpu_s']:.1f} s CPU: about the wall time on an idle "
+              f"machine), peak {res['peak_gib']:.2f} GiB, voxel {res['voxel_mm']:.4f} mm, "
               f"regions {res['regions']} -> {'OK' if ok else 'OVER TARGET'} (20 s, 3 GiB); load {os.getloadavg()}")
         print("   ", json.dumps(res["values"]), res["warnings"])
         if a.page:

@@ -364,7 +364,7 @@ def region_properties(scaffold, prosthesis, region: dict, beam_mm: float, powder
     out["thinnest_strut_depth_mm"] = float(np.median(depth[sel]))
     out["connectivity"] = connectivity(pore, outside)
     dmax = max(out["pore"]["p95_mm"], 2 * h)
-    ds = sorted({*np.round(np.linspace(2 * h, dmax, 4), 6).tolist(), float(powder_mm)})
+    ds = sorted({*np.round(np.linspace(2 * h, dmax, 3), 6).tolist(), float(powder_mm)})
     out["intrusion"] = intrusion(pore, outside, h, ds)
     # two bisections of the step where the reach falls below half, for the throat diameter
     for _ in range(2):

@@ -265,7 +265,7 @@ PROPERTY_VOXELS_PER_FEATURE = 6
 #: local thickness per phase on 2 cores; the voxel is coarsened rather than exceeding it.
 PROPERTY_REGION_MAX_VOXELS = 144 ** 3
 #: Side of an analysis region in lattice cells (capped by the part's bounding box).
-PROPERTY_REGION_CELLS = 8.0
+PROPERTY_REGION_CELLS = 7.0
 #: Recommended pore size (mm) for bone ingrowth, and the least (Karageorgiou & Kaplan 2005).
 PORE_RECOMMENDED_MM = (0.300, 0.600)
 PORE_MIN_MM = 0.100
