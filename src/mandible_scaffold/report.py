@@ -509,7 +509,8 @@ text-align:left;vertical-align:top} th{background:#f0f0f0} td.num{text-align:rig
 .failed{background:#fde8e8} .incomplete{background:#fff6db} pre{white-space:pre-wrap;font-size:.8em;margin:0}
 nav a{margin-right:1em} code{font-size:.9em}
 .check{border:2px solid #c62828;background:#fff8f6;padding:.4em 1em .6em 1em;margin:1em 0}
-.check.clear{border-color:#2e7d32;background:#f3faf3} .check h2{margin-top:.3em;border:none}
+.check.clear{border-color:#2e7d32;background:#f3faf3} .check.notes{border-color:#e0a100;background:#fffbf0}
+.check h2{margin-top:.3em;border:none}
 tr.serious td{background:#fde8e8;font-weight:600} tr.accepted td{background:#fff6db}
 """
 
@@ -569,7 +570,10 @@ def check_box_html(warnings: Sequence[Mapping], accept: Iterable[str] = (), qual
     n_serious = sum(status(w, accept) == "serious" for w in rows)
     q_failed = quality is not None and quality.get("passed") is False
     clear = not rows and not q_failed
-    parts = [f"<div class=\"check{' clear' if clear else ''}\" id=\"check\"><h2>Check before printing</h2>"]
+    # red: something serious; amber: notes (and accepted serious ones) to read; green: nothing
+    level = " clear" if clear else (" notes" if n_serious == 0 and not q_failed
+                                    and not any(status(w, accept) == "accepted" for w in rows) else "")
+    parts = [f"<div class=\"check{level}\" id=\"check\"><h2>Check before printing</h2>"]
     if quality is not None:
         score, thr = quality.get("score"), quality.get("threshold")
         verdict = {True: "passed", False: "FAILED", None: "not judged"}[quality.get("passed")]
