@@ -81,3 +81,21 @@ def test_readme_says_how_to_resume_an_interrupted_run():
     section = text[text.index("### When a run is interrupted"):]
     section = section[:section.index("\n### ", 5)]
     assert "--unlock" in section and "--rerun-incomplete" in section
+
+
+def test_two_pieces_without_a_defect_section_get_a_hint(tmp_path):
+    """A CT taken after a resection shows the mandible in two pieces: the error says to add a
+    defect section instead of only '2 shells, at most 1 allowed'."""
+    from mandible_scaffold.config import SurfaceSettings
+    from mandible_scaffold.errors import QAError
+    from mandible_scaffold.pipeline import run_reconstruct
+    from mandible_scaffold.volume import Volume, affine_from, save_volume
+
+    m = np.zeros((40, 24, 24), np.uint8)
+    m[4:16, 6:18, 6:18] = 1
+    m[24:36, 6:18, 6:18] = 1
+    save_volume(tmp_path / "mask.nrrd", Volume(m, affine_from([1.0, 1.0, 1.0], [0, 0, 0])))
+    with pytest.raises(QAError, match=r"2 shells, at most 1 allowed.*add a `defect` section"):
+        run_reconstruct(SurfaceSettings(), tmp_path / "mask.nrrd", tmp_path / "o.stl", tmp_path / "o.json")
+    run_reconstruct(SurfaceSettings(), tmp_path / "mask.nrrd", tmp_path / "o.stl", tmp_path / "o.json", max_shells=2)
+    assert (tmp_path / "o.stl").is_file()
