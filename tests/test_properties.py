@@ -2,7 +2,7 @@
 lattice of round channels (exact porosity and surface), and a lattice block built by lattice.py.
 
 Stated errors (voxel h): local thickness is quantised to whole-voxel radii, so a diameter is within
-2h below to h above the truth; porosity of a voxelised lattice within 3 % (relative; +2.3 % at 8 voxels across the strut, 0.2 % at
+2h below to h above the truth; the throat (median intrusion) diameter within 3h below; porosity of a voxelised lattice within 3 % (relative; +2.3 % at 8 voxels across the strut, 0.2 % at
 32); the voxel
 specific surface (smoothed marching cubes) within 5 %.
 """
@@ -137,7 +137,9 @@ def test_scaffold_properties_on_lattice_block(lattice_block):
     assert p["strut_thickness"]["value"] >= t - 2 * r - 2 * h
     assert p["interconnectivity"]["value"] == 1.0
     assert p["trapped_powder"]["value"] < 0.01                 # 1 mm channels, 0.3 mm grains
-    assert p["throat_diameter"]["value"] >= inscribed - 2 * h
+    # a sphere centre must sit on a voxel centre (up to h / sqrt2 off the axis) and the ladder is
+    # bisected twice: the throat is found within 3h below the channel
+    assert inscribed - 3 * h <= p["throat_diameter"]["value"] <= inscribed + h
     # outer skin and channel walls per solid volume: above the infinite lattice's walls only
     assert p["specific_surface"]["value"] > p["specific_surface"]["infinite_lattice"] * 0.95
     for key in ("pore_size", "strut_thickness", "porosity", "interconnectivity", "stiffness", "permeability",
@@ -148,8 +150,17 @@ def test_scaffold_properties_on_lattice_block(lattice_block):
     assert "pore_size_out_of_band" in codes                    # 1 mm channels against 300-600 µm
     assert all(w["serious"] is False and w["message"] for w in res["warnings"])
     # a beam wider than the struts makes them unprintable
+    # the cube's faces (cell boundaries) run along strut axes: half struts, 0.25 mm, on the skin
+    assert p["smallest_strut"]["value"] < t - 2 * r and p["smallest_strut"]["printable"] is False
+    # known bias: where the channels meet the skin, voxels at the rim of a mouth get small local
+    # thickness (~5 % of the pore volume here), so the 5th percentile reads a third of the channel
+    assert p["smallest_opening"]["value"] >= inscribed / 3 - h
     res2 = P.scaffold_properties(scaffold, cube, r, t, beam_diameter_mm=0.8)
     assert {"thin_struts", "struts_below_beam"} <= {w["code"] for w in res2["warnings"]}
+    thin = res2["properties"]["smallest_strut"]
+    assert thin["printable"] is False and thin["where"]["volume_mm3"] > 0
+    # a 3-cell cube is all boundary cells: its thinnest struts lie within a spacing of the surface
+    assert thin["in_boundary_cells"] is True
 
 
 def test_regions_of_a_large_part():

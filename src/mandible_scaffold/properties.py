@@ -217,11 +217,12 @@ def analysis_regions(prosthesis: np.ndarray, r: float, t: float, max_voxels: int
     side = cells * t
     ext = hi - lo
     if side >= float(np.max(ext)) or float(np.prod(ext)) <= side ** 3:
-        # the part fits in one region: the whole bounding box, one voxel of margin
-        h, reason = voxel_size_mm(r, t, max_voxels, float(np.prod(ext + 2 * min(2 * r, t - 2 * r))))
-        shape = tuple(int(k) for k in np.ceil(ext / h) + 2)
-        return [{"name": "whole part", "grid": Grid(origin=lo - h, h=h, shape=shape), "reason": reason,
-                 "centre_mm": [float(x) for x in 0.5 * (lo + hi)]}]
+        # the part fits in one region: the whole bounding box and a channel's width of outside
+        h, reason = voxel_size_mm(r, t, max_voxels, float(np.prod(ext + 4 * r)))
+        m = int(math.ceil(2 * r / h)) + 1
+        shape = tuple(int(k) for k in np.ceil(ext / h) + 2 * m)
+        return [{"name": "whole part", "grid": Grid(origin=lo - m * h, h=h, shape=shape), "reason": reason,
+                 "centre_mm": [float(x) for x in 0.5 * (lo + hi)], "channel_mm": 2 * r}]
     h, reason = voxel_size_mm(r, t, max_voxels, side ** 3)
     n = int(math.ceil(side / h))
     out = []
@@ -232,7 +233,7 @@ def analysis_regions(prosthesis: np.ndarray, r: float, t: float, max_voxels: int
     for name, c in pairs:
         origin = np.clip(c - 0.5 * n * h, lo - h, np.maximum(hi - n * h + h, lo - h))
         out.append({"name": name, "grid": Grid(origin=origin, h=h, shape=(n, n, n)), "reason": reason,
-                    "centre_mm": [float(x) for x in origin + 0.5 * n * h]})
+                    "centre_mm": [float(x) for x in origin + 0.5 * n * h], "channel_mm": 2 * r})
     return out
 
 
@@ -338,7 +339,10 @@ def region_properties(scaffold, prosthesis, region: dict, beam_mm: float, powder
     border[[0, -1], :, :] = border[:, [0, -1], :] = border[:, :, [0, -1]] = True
     outside = ~envelope | (border & pore)
     lt_s = local_thickness_mm(solid, h)
-    lt_p = local_thickness_mm(pore, h)
+    # channels open to the outside go on into it: a shell of outside (2r deep, as wide as a channel)
+    # joins the pore phase so the mouths are not measured as tapering to nothing at the skin
+    shell = ~envelope & (edt_lib.edt(~envelope, black_border=False, parallel=2) * h <= region["channel_mm"])
+    lt_p = local_thickness_mm(pore | shell, h) * pore
     # distance from the part's surface, for "is the thinnest strut in a boundary cell"
     depth = edt_lib.edt(envelope, black_border=False, parallel=2) * h
     out = {"name": region["name"], "voxel_mm": h, "reason": region["reason"], "shape": list(g.shape),
@@ -355,10 +359,11 @@ def region_properties(scaffold, prosthesis, region: dict, beam_mm: float, powder
         lab, n = ndimage.label(thin)
         sizes = np.bincount(lab.ravel())[1:]
         big = int(np.argmax(sizes)) + 1
-        ijk = np.argwhere(lab == big).mean(axis=0)
+        member = lab == big
+        ijk = np.argwhere(member).mean(axis=0)
         out["thinnest_cluster"] = {"centre_mm": [float(c) for c in g.centre(ijk)],
                                    "volume_mm3": float(sizes[big - 1] * h ** 3),
-                                   "depth_below_surface_mm": float(depth[thin].mean())}
+                                   "depth_below_surface_mm": float(depth[member].mean())}
     p1 = out["solid"]["p1_mm"]
     sel = solid & (lt_s <= p1)
     out["thinnest_strut_depth_mm"] = float(np.median(depth[sel]))
@@ -477,6 +482,7 @@ def scaffold_properties(scaffold_mesh, prosthesis_mesh, r: float, t: float, beam
                                                         f"{tol.PORE_MIN_MM * 1000:.0f} µm)", pore_med),
                       "nominal": 2 * r},
         "smallest_opening": {"value": pore_p5, "unit": "mm",
+                             "printable": None if pore_p5 is None else bool(pore_p5 >= beam_diameter_mm),
                              "method": "5th percentile of the pore local thickness (by volume) over the regions",
                              "band": _band(tol.PORE_MIN_MM, math.inf, "mm", "at least 100 µm", pore_p5)},
         "strut_thickness": {"value": strut_med, "unit": "mm", "p5": strut_p5,
@@ -485,9 +491,15 @@ def scaffold_properties(scaffold_mesh, prosthesis_mesh, r: float, t: float, beam
                                           "at least fabrication.beam_diameter_mm (SLS laser spot)", strut_med),
                             "nominal": t - 2 * r},
         "smallest_strut": {"value": strut_p5, "unit": "mm",
-                           "method": "5th percentile of the solid local thickness (by volume) over the regions",
+                           "method": "5th percentile of the solid local thickness (by volume) over the regions; "
+                                     "where: the largest connected cluster of solid thinner than the beam (centre "
+                                     "LPS mm, mean depth below the part's surface; in boundary cells when less "
+                                     "than one spacing t deep)",
                            "band": _band(beam_diameter_mm, math.inf, "mm", "fabrication.beam_diameter_mm", strut_p5),
-                           "thin_solid_fraction": thin, "where": thin_where},
+                           "thin_solid_fraction": thin, "where": thin_where,
+                           "in_boundary_cells": None if thin_where is None else
+                           bool(thin_where["depth_below_surface_mm"] < t),
+                           "printable": None if strut_p5 is None else bool(strut_p5 >= beam_diameter_mm)},
         "porosity": {"value": phi, "unit": "fraction", "method": "(V_prosthesis - V_scaffold) / V_prosthesis "
                                                                  "from the mesh volumes (whole part)",
                      "band": _band(*tol.POROSITY_RANGE, "fraction", "50-90 % for bone scaffolds", phi)},
