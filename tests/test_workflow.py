@@ -179,3 +179,45 @@ def test_failing_stage_leaves_no_output(project):
     assert not (out / "mandible_mask.nrrd").exists() and not (out / "original.stl").exists()
     log = (project / "logs" / "emptywin" / "segment.log").read_text()
     assert "HU" in log and "20000" in log
+
+
+def test_stage_finds_the_case_accept_list_under_snakemake(monkeypatch, tmp_path):
+    """Under Snakemake the stage scripts pass nothing: outputs and accept_warnings come from the
+    `snakemake` object the script runs with."""
+    import types
+
+    cfg = small_case(case_id="acc", accept_warnings=["segmentation_quality_low"])
+    fake = types.SimpleNamespace(output=[str(tmp_path / "segmentation.json"), str(tmp_path / "m.nrrd")], config=cfg)
+    monkeypatch.setattr(sys.modules["__main__"], "snakemake", fake, raising=False)
+    files, accept = workflow._job_outputs_and_accept("acc", None, None)
+    assert files == fake.output and accept == ("segmentation_quality_low",)
+
+
+def test_missing_slice_refused_then_interpolated_under_snakemake(project, tmp_path):
+    from mandible_scaffold.dicom import write_series
+    from mandible_scaffold.volume import Volume, affine_from
+
+    import numpy as np
+
+    data = np.full((24, 24, 10), -1000.0, np.float32)
+    data[8:16, 8:16, :] = 1200.0
+    files = write_series(Volume(data, affine_from([1.0, 1.0, 1.0], [0.0, 0.0, -30.0])), project / "gapct")
+    files[4].unlink()
+    case = {"case": {"id": "gap"}, "input": {"kind": "dicom", "path": "gapct"}}
+    cfg = write_yaml(project / "gap.yaml", case)
+    def run():  # the target first: --configfile takes every word after it
+        cmd = [sys.executable, "-m", "snakemake", "results/gap/ct.nrrd", "--cores", "1", "--configfile", str(cfg)]
+        return subprocess.run(cmd, cwd=project, capture_output=True, text=True, timeout=600,
+                              env={**os.environ, "PYTHONPATH": str(project / "pkg")})
+
+    proc = run()
+    out = proc.stdout + proc.stderr
+    assert proc.returncode != 0 and "[gap/import_ct] ERROR" in out
+    assert "missing between z = -27.00 and z = -25.00 mm" in out and "input.on_missing_slice: interpolate" in out
+    case["input"]["on_missing_slice"] = "interpolate"
+    write_yaml(cfg, case)
+    proc = run()
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 0, out
+    assert out.count("[gap/import_ct] WARNING (serious, accepted) dicom_slices_interpolated") == 1
+    assert "[accepted by input.on_missing_slice: interpolate]" in out
