@@ -98,6 +98,13 @@ def test_rescale_applied_per_slice(tmp_path):
     assert {(r["slope"], r["intercept"]) for r in out.meta["dicom"]["rescale"]} == {(1.0, -1024.0), (2.0, -4096.0)}
 
 
+
+def texts(entries):
+    """Messages of a reader's warnings (warning dicts or plain notes)."""
+    from mandible_scaffold.checks import normalize
+
+    return [normalize(w)["message"] for w in entries]
+
 # --------------------------------------------------------------------------- spacing
 
 
@@ -160,8 +167,8 @@ def test_uneven_spacing_resampled_linearly(tmp_path):
     np.testing.assert_allclose(np.diff(c_out), 7.5 / 8, atol=1e-4)
     np.testing.assert_allclose(out.data[2, 3, :], np.interp(c_out, z, values), atol=1e-3)
     assert out.index_to_world([[0, 0, 8]])[0] == pytest.approx([-5.0, -4.0, 17.5])
-    assert any("uneven" in w for w in out.meta["warnings"])
-    assert any("above the 1 mm" in w for w in out.meta["warnings"])
+    assert any("uneven" in w for w in texts(out.meta["warnings"]))
+    assert any("above the 1 mm" in w for w in texts(out.meta["warnings"]))
     half = read_dicom_series(tmp_path / "ct", resample_spacing_mm=0.5)
     assert half.shape[2] == 16 and half.spacing[2] == pytest.approx(0.5)
     np.testing.assert_allclose(half.data[2, 3, :], np.interp(np.arange(16) * 0.5, z, values), atol=1e-3)
@@ -171,9 +178,9 @@ def test_spacing_above_1mm_warns(tmp_path):
     write_series(ramp_volume(spacing=(0.8, 0.8, 2.0)), tmp_path / "ct")
     with pytest.warns(CTInputWarning, match="above the 1 mm"):
         out = read_dicom_series(tmp_path / "ct")
-    assert any("above the 1 mm" in w for w in out.meta["warnings"])
+    assert any("above the 1 mm" in w for w in texts(out.meta["warnings"]))
     write_series(ramp_volume(spacing=(0.8, 0.8, 1.0)), tmp_path / "ct1")
-    assert not any("above the 1 mm" in w for w in read_dicom_series(tmp_path / "ct1").meta["warnings"])
+    assert not any("above the 1 mm" in w for w in texts(read_dicom_series(tmp_path / "ct1").meta["warnings"]))
 
 
 # --------------------------------------------------------------------------- gantry tilt
@@ -211,7 +218,7 @@ def test_gantry_tilt_corrected_to_orthogonal_grid(tmp_path):
     # the voxel at the centre is inside the sphere (value near the maximum)
     ijk = np.round(out.world_to_index(centre[None])).astype(int)[0]
     assert out.data[tuple(ijk)] > 900
-    assert any("gantry tilt of 15.00 deg" in w for w in out.meta["warnings"])
+    assert any("gantry tilt of 15.00 deg" in w for w in texts(out.meta["warnings"]))
 
 
 def test_gantry_tilt_refused_names_angle_and_setting(tmp_path):
@@ -294,7 +301,7 @@ def test_non_dicom_file_beside_series_is_ignored(tmp_path):
     write_series(ramp_volume(), tmp_path / "ct")
     (tmp_path / "ct" / "LICENSE").write_text("BSD")
     out = read_dicom_series(tmp_path / "ct")
-    assert out.shape == (12, 10, 8) and any("LICENSE" in w for w in out.meta["warnings"])
+    assert out.shape == (12, 10, 8) and any("LICENSE" in w for w in texts(out.meta["warnings"]))
 
 
 def test_duplicate_positions(tmp_path):
@@ -302,7 +309,7 @@ def test_duplicate_positions(tmp_path):
     copy = tmp_path / "ct" / "copy_of_slice.dcm"
     shutil.copy(paths[2], copy)
     out = read_dicom_series(tmp_path / "ct")
-    assert out.shape == (12, 10, 8) and any("duplicate" in w for w in out.meta["warnings"])
+    assert out.shape == (12, 10, 8) and any("duplicate" in w for w in texts(out.meta["warnings"]))
     ds = pydicom.dcmread(copy)
     ds.PixelData = (ds.pixel_array + 7).astype(np.uint16).tobytes()
     ds.save_as(copy)
@@ -558,7 +565,10 @@ def test_ge_tilt_corrected_and_resampled(ge_tilt):
 
 def test_ge_tilt_warnings(ge_tilt):
     _, vol = ge_tilt
-    text = "\n".join(vol.meta["warnings"])
+    text = "\n".join(texts(vol.meta["warnings"]))
+    codes = {w["code"] for w in vol.meta["warnings"] if isinstance(w, dict)}
+    assert {"dicom_tilt_corrected", "dicom_uneven_spacing", "slice_spacing_above_recommended",
+            "dicom_other_files_ignored"} <= codes
     assert "uneven spacing" in text and "above the 1 mm" in text and "gantry tilt of 18.50 deg" in text
     assert "LICENSE" in text  # the licence file beside the series is ignored, not a crash
 
@@ -574,7 +584,7 @@ def test_cthead_raw_glob_orientation(cthead_dir, cthead_array):
     assert vol.shape == (256, 256, 113) and vol.data.dtype == np.int16
     np.testing.assert_array_equal(vol.data, cthead_array.astype(np.int32) - 1024)
     assert hu_sanity(vol) is None
-    assert any("1 x 1 x 2 mm assumed" in w for w in vol.meta["warnings"])
+    assert any("1 x 1 x 2 mm assumed" in w for w in texts(vol.meta["warnings"]))
     from scipy import ndimage as ndi
 
     # top of the head at +z: the most superior slices hold the least tissue (the vertex)

@@ -1,7 +1,8 @@
 """Read a CT (DICOM series, NIfTI, NRRD, raw) or a ready mask into a :class:`Volume`.
 
 Every reader returns a volume on an **orthogonal** grid in LPS millimetres, shape
-``(columns, rows, slices)``, with ``meta["warnings"]`` (list of str) listing what was
+``(columns, rows, slices)``, with ``meta["warnings"]`` (warning dicts of
+:func:`mandible_scaffold.checks.warning`, a few plain notes) listing what was
 found and done. DICOM series are sorted by position, rescaled to HU slice by slice,
 checked for missing slices, uneven spacing, gantry tilt, mixed series, non-CT modality,
 duplicates and inconsistent slices; awkward geometry is either resampled onto a regular
@@ -293,11 +294,12 @@ def read_dicom_series(path, series_uid: str | None = None, on_tilt: str = "corre
                          f"Check input.path.")
     _bad_files(bad, folder, on_bad_file, found)
     if skipped:
-        _warn(found, f"{len(skipped)} file(s) in {folder} are not DICOM and were ignored: {_fmt_files(skipped)}")
+        _warn(found, f"{len(skipped)} file(s) in {folder} are not DICOM and were ignored: {_fmt_files(skipped)}",
+              code="dicom_other_files_ignored")
     if others:
         kinds = sorted({str(d.get("Modality", "?")) for _, d in others})
         _warn(found, f"{len(others)} DICOM object(s) without image data ({', '.join(kinds)}) ignored: "
-                     f"{_fmt_files(p for p, _ in others)}")
+                     f"{_fmt_files(p for p, _ in others)}", code="dicom_non_image_objects_ignored")
 
     groups: dict[str, list] = {}
     for p, ds in images:
@@ -323,7 +325,8 @@ def read_dicom_series(path, series_uid: str | None = None, on_tilt: str = "corre
 
     localizers = [p for p, d in items if "LOCALIZER" in [str(t).upper() for t in d.get("ImageType", [])]]
     if localizers:
-        _warn(found, f"{len(localizers)} localizer (scout) image(s) ignored: {_fmt_files(localizers)}")
+        _warn(found, f"{len(localizers)} localizer (scout) image(s) ignored: {_fmt_files(localizers)}",
+              code="dicom_localizers_ignored")
         drop = set(localizers)
         items = [(p, d) for p, d in items if p not in drop]
     multiframe = [p for p, d in items if int(d.get("NumberOfFrames", 1) or 1) > 1]
@@ -388,7 +391,7 @@ def read_dicom_series(path, series_uid: str | None = None, on_tilt: str = "corre
             raise InputError(f"{folder}: fewer than two readable slices are left in series {uid}")
     if no_rescale:
         _warn(found, f"{len(no_rescale)} slice(s) have no RescaleSlope/RescaleIntercept; stored values taken as HU: "
-                     f"{_fmt_files(no_rescale)}")
+                     f"{_fmt_files(no_rescale)}", code="dicom_no_rescale")
 
     # ---- duplicated positions
     c = (positions - positions[0]) @ normal
@@ -398,7 +401,7 @@ def read_dicom_series(path, series_uid: str | None = None, on_tilt: str = "corre
             ref = keep[-1]
             if np.array_equal(slices[k], slices[ref]):
                 _warn(found, f"duplicate slice at position {c[k]:.2f} mm along the normal: {items[k][0]} "
-                             f"repeats {items[ref][0]} (same pixels); one copy kept")
+                             f"repeats {items[ref][0]} (same pixels); one copy kept", code="dicom_duplicate_slice")
                 continue
             raise InputError(
                 f"{folder}: two different slices at the same position ({c[k]:.3f} mm along the slice normal, "
@@ -438,11 +441,12 @@ def read_dicom_series(path, series_uid: str | None = None, on_tilt: str = "corre
                             f"slices onto an orthogonal grid (each slice shifted in-plane), or supply a "
                             f"tilt-corrected series.")
         else:
-            notes.append(f"{msg}: corrected by shifting each slice in-plane by up to {max_offset_px:.1f} pixels "
-                         f"onto an orthogonal grid")
+            notes.append(("dicom_tilt_corrected", f"{msg}: corrected by shifting each slice in-plane by up to "
+                                                  f"{max_offset_px:.1f} pixels onto an orthogonal grid"))
     elif max_offset_px > tol.SLICE_INPLANE_OFFSET_TOL_PX:
-        notes.append(f"slice origins wander in-plane by up to {max_offset_px:.2f} pixels (tilt {tilt_deg:.3f} deg, "
-                     f"below {tol.GANTRY_TILT_TOL_DEG} deg); slices shifted onto a common grid")
+        notes.append(("dicom_slices_shifted", f"slice origins wander in-plane by up to {max_offset_px:.2f} pixels "
+                                              f"(tilt {tilt_deg:.3f} deg, below {tol.GANTRY_TILT_TOL_DEG} deg); "
+                                              f"slices shifted onto a common grid"))
     missing_msg = None
     if not regular:
         missing, uneven = [], []
@@ -477,17 +481,17 @@ def read_dicom_series(path, series_uid: str | None = None, on_tilt: str = "corre
                             f"to interpolate linearly onto a regular grid (spacing input.resample_spacing_mm, "
                             f"default the smallest gap).")
         else:
-            notes.append(msg)
+            notes.append(("dicom_uneven_spacing", msg))
     if problems:
         raise InputError(f"{folder}: series {uid} ({n} slices) cannot be used as configured:\n  - "
                          + "\n  - ".join(problems))
-    for note in notes:
+    for code, note in notes:
         if missing_msg is not None and missing_msg in note:
             _warn(found, note + ". The missing slices were interpolated linearly: the bone there is invented, "
                                 "check the model at these heights.", code="dicom_slices_interpolated",
                   serious=True, accepted_by="input.on_missing_slice: interpolate")
         else:
-            _warn(found, note)
+            _warn(found, note, code=code)
     if regular and header_tilt and abs(header_tilt) > tol.GANTRY_TILT_TOL_DEG and not tilted:
         found.append(f"header GantryDetectorTilt {header_tilt:g} deg, but the slice positions show no tilt "
                      f"(already corrected by the scanner)")
@@ -495,7 +499,7 @@ def read_dicom_series(path, series_uid: str | None = None, on_tilt: str = "corre
     if regular and all(v is not None for v in inst):
         inst = sorted(int(v) for v in inst)
         if inst[-1] - inst[0] + 1 > len(inst):
-            _warn(found, f"InstanceNumbers run from {inst[0]} to {inst[-1]} but only {len(inst)} slices were found: "
+            _warn(found, code="dicom_instances_missing_at_ends", message=f"InstanceNumbers run from {inst[0]} to {inst[-1]} but only {len(inst)} slices were found: "
                          f"slices may be missing at the ends of the series")
 
     # ---- in-plane shift onto a common orthogonal grid (exact for integer shifts, linear otherwise)
@@ -552,16 +556,16 @@ def read_dicom_series(path, series_uid: str | None = None, on_tilt: str = "corre
                 data[..., m] = stack[..., k + 1]
             else:
                 data[..., m] = (1.0 - wm) * stack[..., k] + wm * stack[..., k + 1]
-        _warn(found, f"resampled along the slice normal onto {n_out} slices at {spacing:.4f} mm "
+        _warn(found, code="dicom_resampled", message=f"resampled along the slice normal onto {n_out} slices at {spacing:.4f} mm "
                      f"(requested {requested:.4f} mm; linear interpolation between the {n} acquired slices)")
     del stack
 
     if gaps.max() > tol.MAX_RECOMMENDED_SLICE_SPACING_MM + 1e-6:
-        _warn(found, f"slice spacing of the acquired series is {gaps.min():.2f} to {gaps.max():.2f} mm, above the "
+        _warn(found, code="slice_spacing_above_recommended", message=f"slice spacing of the acquired series is {gaps.min():.2f} to {gaps.max():.2f} mm, above the "
                      f"{tol.MAX_RECOMMENDED_SLICE_SPACING_MM:g} mm the method needs for precise bone surfaces "
                      f"(paper 3.1); detail between slices is lost and resampling cannot restore it")
     elif spacing > tol.MAX_RECOMMENDED_SLICE_SPACING_MM + 1e-6:
-        _warn(found, f"output slice spacing {spacing:.2f} mm is above the recommended "
+        _warn(found, code="slice_spacing_above_recommended", message=f"output slice spacing {spacing:.2f} mm is above the recommended "
                      f"{tol.MAX_RECOMMENDED_SLICE_SPACING_MM:g} mm (input.resample_spacing_mm)")
 
     affine = affine_from([dx, dy, spacing], origin, np.column_stack([row_dir, col_dir, normal]))
@@ -769,7 +773,7 @@ def read_raw(settings) -> Volume:
     direction = orientation_matrix(settings.orientation)
     affine = affine_from(settings.spacing_mm, settings.origin_mm, direction)
     if max(settings.spacing_mm[2], 0) > tol.MAX_RECOMMENDED_SLICE_SPACING_MM + 1e-6:
-        _warn(found, f"slice spacing {settings.spacing_mm[2]:g} mm is above the {tol.MAX_RECOMMENDED_SLICE_SPACING_MM:g} mm "
+        _warn(found, code="slice_spacing_above_recommended", message=f"slice spacing {settings.spacing_mm[2]:g} mm is above the {tol.MAX_RECOMMENDED_SLICE_SPACING_MM:g} mm "
                      f"the method needs for precise bone surfaces (paper 3.1)")
     if settings.spacing_note:
         found.append(f"spacing: {settings.spacing_note}")
@@ -866,4 +870,4 @@ def hu_sanity(volume: Volume) -> str | None:
 def _check_hu(volume: Volume, found: list[str]) -> None:
     msg = hu_sanity(volume)
     if msg:
-        _warn(found, f"HU check: {msg}")
+        _warn(found, f"HU check: {msg}", code="hu_check")

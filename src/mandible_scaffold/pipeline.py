@@ -44,7 +44,7 @@ def run_import_ct(inp: InputSettings, out_volume: str | Path, out_meta: str | Pa
     else:
         volume = read_input(inp)
     for w in volume.meta.get("warnings", []):
-        log.warning("%s", w)
+        log.warning("%s", w["message"] if isinstance(w, dict) else w)
     # HU are integers by definition; int16 halves the cache against float32.
     hu = np.clip(np.round(volume.data), -32768, 32767).astype(np.int16)
     save_volume(out_volume, volume.with_data(hu))
