@@ -166,13 +166,11 @@ def test_scaffold_properties_on_lattice_block(lattice_block):
 def test_regions_of_a_large_part():
     box = trimesh.creation.box(extents=(40.0, 12.0, 20.0))
     v, f = trimesh.remesh.subdivide_to_size(box.vertices, box.faces, max_edge=1.0)
-    big = v[f]
-    regs = P.analysis_regions(big, 0.2, 0.6)
-    assert [g["name"] for g in regs] == ["interior", "boundary"]
-    for g in regs:
-        assert np.prod(g["grid"].shape) <= 1.01 * P.tol.PROPERTY_REGION_MAX_VOXELS
-    # the boundary cube holds the surface nearest to the centre (y = -6 or 6), the interior one not
-    for g, touches in zip(regs, (False, True)):
-        lo = g["grid"].origin
-        hi = lo + np.array(g["grid"].shape) * g["grid"].h
-        assert bool(lo[1] <= -6.0 or hi[1] >= 6.0) == touches
+    (reg,) = P.analysis_regions(v[f], 0.2, 0.6)
+    g = reg["grid"]
+    assert np.prod(g.shape) <= 1.01 * P.tol.PROPERTY_REGION_MAX_VOXELS
+    # from the surface nearest to the centre (y = -6 or 6) inward: a cell of outside, then the part
+    lo, hi = g.origin, g.origin + np.array(g.shape) * g.h
+    side = hi[1] - lo[1]
+    outside = (-6.0 - lo[1]) if lo[1] < -6.0 else (hi[1] - 6.0)
+    assert outside == pytest.approx(0.6, abs=g.h) and side - outside > 3.0

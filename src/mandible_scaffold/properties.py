@@ -14,10 +14,11 @@ Voxel size (:func:`voxel_size_mm`): the thinnest designed feature, ``min(2r, t -
 :data:`mandible_scaffold.tolerances.PROPERTY_VOXELS_PER_FEATURE` voxels (6: a local-thickness
 diameter is quantised to about one voxel, i.e. +-17 % of the thinnest feature, 3-8 % of the
 channel at r 1, t 3). It is coarsened, never refined, to hold a region to
-``PROPERTY_REGION_MAX_VOXELS``; a region is a cube (side in cells of t), one at the part's centre of
-mass (interior cells) and one on its surface nearest to it (boundary cells, where the cut lattice
-leaves thin slivers). So a fine lattice (r 0.2, t 0.6) is measured on two ~6 mm cubes, not the whole
-part: distributions are of those regions, said so in ``regions``.
+``PROPERTY_REGION_MAX_VOXELS``. A part larger than a cube of ``PROPERTY_REGION_CELLS`` cells is
+measured on one such cube from its surface (nearest to the centre of mass) inward: a cell of
+outside, the boundary cells (where the cut lattice leaves thin slivers) and interior cells. So a
+fine lattice (r 0.2, t 0.6) is measured on a 4.2 mm cube, not the whole part: the distributions
+are of that region, said so in ``regions``.
 
 Known answers (tests/test_properties.py, errors there): a slab (local thickness = its thickness), a
 straight channel (pore diameter 2r, Kozeny-Carman with K = 2 = Hagen-Poiseuille), the infinite
@@ -201,9 +202,9 @@ def voxel_size_mm(r: float, t: float, max_voxels: int, volume_mm3: float) -> tup
 def analysis_regions(prosthesis: np.ndarray, r: float, t: float, max_voxels: int = None,
                      cells: float = None) -> list[dict]:
     """The boxes to voxelise, for prosthesis triangles ``(m, 3, 3)``: the whole part when it fits in
-    a cube of ``cells`` lattice cells, else ``interior`` at its centre of mass and ``boundary`` on its
-    surface point nearest to that, each such a cube (one cube between them when the surface is within
-    half a cube of the centre), with the voxel size of :func:`voxel_size_mm`.
+    a cube of ``cells`` lattice cells, else such a cube at the surface point nearest to the centre of
+    mass, moved inward so that it holds one cell of outside, the boundary cells and interior cells,
+    with the voxel size of :func:`voxel_size_mm`.
     Returns ``[{name, grid, reason, centre_mm}]``."""
     max_voxels = tol.PROPERTY_REGION_MAX_VOXELS if max_voxels is None else max_voxels
     cells = tol.PROPERTY_REGION_CELLS if cells is None else cells
@@ -225,13 +226,14 @@ def analysis_regions(prosthesis: np.ndarray, r: float, t: float, max_voxels: int
                  "centre_mm": [float(x) for x in 0.5 * (lo + hi)], "channel_mm": 2 * r}]
     h, reason = voxel_size_mm(r, t, max_voxels, side ** 3)
     n = int(math.ceil(side / h))
+    # one cube from the surface inward: a cell of outside, the boundary cells, then interior cells
+    # toward the centre of mass (the interior is the periodic lattice; the boundary is what varies)
+    inward = com - nearest
+    dist = float(np.linalg.norm(inward))
+    c = nearest + (inward / dist * min(0.5 * side - t, dist) if dist > 0 else 0.0)
     out = []
-    pairs = [("interior", com), ("boundary", nearest)]
-    if np.max(np.abs(nearest - com)) < 0.5 * side:
-        # the surface is within half a cube of the centre: one cube holds both kinds of cell
-        pairs = [("interior and boundary", 0.5 * (com + nearest))]
-    for name, c in pairs:
-        origin = np.clip(c - 0.5 * n * h, lo - h, np.maximum(hi - n * h + h, lo - h))
+    for name, c in (("surface to interior", c),):
+        origin = np.clip(c - 0.5 * n * h, lo - t, np.maximum(hi - n * h + t, lo - t))
         out.append({"name": name, "grid": Grid(origin=origin, h=h, shape=(n, n, n)), "reason": reason,
                     "centre_mm": [float(x) for x in origin + 0.5 * n * h], "channel_mm": 2 * r})
     return out
@@ -339,10 +341,10 @@ def region_properties(scaffold, prosthesis, region: dict, beam_mm: float, powder
     border[[0, -1], :, :] = border[:, [0, -1], :] = border[:, :, [0, -1]] = True
     outside = ~envelope | (border & pore)
     lt_s = local_thickness_mm(solid, h)
-    # channels open to the outside go on into it: a shell of outside (2r deep, as wide as a channel)
-    # joins the pore phase so the mouths are not measured as tapering to nothing at the skin
-    shell = ~envelope & (edt_lib.edt(~envelope, black_border=False, parallel=2) * h <= region["channel_mm"])
-    lt_p = local_thickness_mm(pore | shell, h) * pore
+    # the pore phase ends at the skin: spheres may not leave the part (letting them into the outside
+    # inflates the median by the outside's own size), so a channel's mouth rim reads thin (known
+    # bias of the low percentiles, tests/test_properties.py)
+    lt_p = local_thickness_mm(pore, h)
     # distance from the part's surface, for "is the thinnest strut in a boundary cell"
     depth = edt_lib.edt(envelope, black_border=False, parallel=2) * h
     out = {"name": region["name"], "voxel_mm": h, "reason": region["reason"], "shape": list(g.shape),
