@@ -132,12 +132,13 @@ def test_case_report_box_at_the_top(tmp_path):
     assert "SERIOUS" in page  # not accepted here: no provenance given
 
 
-def test_study_summary_lists_warnings_and_keeps_earlier_cases(tmp_path):
+def test_study_summary_lists_warnings_and_keeps_earlier_cases(tmp_path, capsys):
     _case(tmp_path, "first")
     res = tmp_path / "results"
     write_study_summary(["first"], results=res, logs=tmp_path / "logs", expected=())
     _case(tmp_path, "second")
     write_study_summary(["second"], results=res, logs=tmp_path / "logs", expected=())  # a later invocation
+    assert "4 warning(s) in 2 case(s) (second: 2, first: 2)" in capsys.readouterr().out
     rows = list(csv.DictReader(open(res / "_study" / "summary.csv")))
     assert [r["case"] for r in rows] == ["second", "first"]
     assert rows[0]["warnings"] == "2" and rows[0]["accepted_warnings"] == "1" and rows[0]["serious_warnings"] == "0"

@@ -1107,9 +1107,9 @@ def write_study_summary(case_ids: Sequence[str], results: str | os.PathLike = "r
     try:
         if STUDY_DIR in case_ids and out_dir == Path(results) / STUDY_DIR:
             raise ConfigError(f"a case is named '{STUDY_DIR}', the folder of the study summary; rename the case")
-        study_summary([Path(results) / c for c in case_ids], out_dir / "summary.csv", out_dir,
-                      logs_root=logs, expected=expected, snakemake_log=snakemake_log,
-                      out_html=out_dir / "index.html")
+        rows = study_summary([Path(results) / c for c in case_ids], out_dir / "summary.csv", out_dir,
+                             logs_root=logs, expected=expected, snakemake_log=snakemake_log,
+                             out_html=out_dir / "index.html")
     except Exception as exc:  # noqa: BLE001
         if raise_errors:
             raise
@@ -1119,6 +1119,13 @@ def write_study_summary(case_ids: Sequence[str], results: str | os.PathLike = "r
             if (Path(results) / c / "report" / "index.html").is_file()]
     # `snakemake --report` refuses a DAG with missing report outputs; its targets are the cases done
     _write_text(out_dir / "report_targets.txt", "".join(f"{t}\n" for t in done))
+    warned = [r for r in rows if r.get("warnings")]
+    if warned:
+        n = sum(int(r["warnings"]) for r in warned)
+        which = ", ".join("{}: {}".format(r["case"], r["warnings"]) for r in warned[:8])
+        print(f"study summary: {n} warning(s) in {len(warned)} case(s) ({which}"
+              f"{', ...' if len(warned) > 8 else ''}); read them before printing: "
+              f"{out_dir / 'index.html'}#warnings and each case's report")
     if done:
         print(f"study summary of {len(case_ids)} case(s): {out_dir / 'index.html'}; Snakemake report of the "
               f"{len(done)} case(s) with a report: snakemake --report report.zip $(cat {out_dir / 'report_targets.txt'})")
