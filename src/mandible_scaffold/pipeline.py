@@ -260,7 +260,8 @@ def _add_properties(metrics: dict, lattice, fabrication, scaffold_stl, prosthesi
     s, fab = parse_lattice(lattice), parse_fabrication(fabrication or {})
     t0 = time.perf_counter()
     res = scaffold_properties(load_triangles(scaffold_stl), load_triangles(prosthesis_stl), float(s.radius_mm),
-                              float(s.spacing_mm), beam_diameter_mm=float(fab.beam_diameter_mm))
+                              float(s.spacing_mm), beam_diameter_mm=float(fab.beam_diameter_mm),
+                              solid_modulus_gpa=getattr(fab, "solid_modulus_gpa", None))
     # the time goes to the log, not metrics.json: its figures must repeat exactly run to run
     log.info("scaffold properties in %.1f s (voxel %.4g mm, regions %s)", time.perf_counter() - t0,
              res["properties"]["voxel_size"]["value"], [g["name"] for g in res["properties"]["regions"]])
