@@ -154,3 +154,44 @@ def test_float32_collision_is_caught():
     mesh = trimesh.Trimesh(V, F, process=False)
     with pytest.raises(QAError, match="float32"):
         E.stl_bytes(mesh, "c1", "scaffold")
+
+
+def test_export_from_stage_files_copies_records_and_checks_the_digest(parts, tmp_path):
+    from mandible_scaffold.meshqa import snap_to_stl_precision, write_mesh
+
+    stage = {}
+    for name, mesh in parts.items():
+        mesh = snap_to_stl_precision(mesh)
+        stage[name] = (tmp_path / f"{name}.stl", write_mesh(mesh, tmp_path / f"{name}.stl"), mesh)
+    read = {n: E.read_part(p, n, sha256=sha if n == "scaffold" else None,
+                           expect={"n_vertices": len(m.vertices), "n_faces": len(m.faces)})
+            for n, (p, sha, m) in stage.items()}
+    out = E.export_stl_parts("case_07", read, tmp_path / "print")
+    for name, (path, _, mesh) in stage.items():
+        raw = out[name].read_bytes()
+        assert raw[:80] == E.stl_header("case_07", name) and raw[80:] == path.read_bytes()[80:]
+    _, root, *_ = _read_model(out["3mf"])
+    for o, name in zip(root.findall("m:resources/m:object", NS), ["scaffold", "prosthesis"]):
+        V = np.array([[float(v.get(c)) for c in "xyz"] for v in o.iterfind("m:mesh/m:vertices/m:vertex", NS)])
+        F = np.array([[int(t.get(k)) for k in ("v1", "v2", "v3")] for t in o.iterfind("m:mesh/m:triangles/m:triangle", NS)])
+        mesh = stage[name][2]
+        # the 3MF holds exactly the float32 mesh of the STL (9 significant digits read back bit for bit)
+        assert np.array_equal(V.astype(np.float32)[F], np.asarray(mesh.vertices, np.float32)[mesh.faces])
+    again = E.export_stl_parts("case_07", read, tmp_path / "print2")
+    assert _sha(again["3mf"]) == _sha(out["3mf"])
+    path = stage["scaffold"][0]
+    raw = bytearray(path.read_bytes())
+    raw[100] ^= 1
+    path.write_bytes(bytes(raw))
+    with pytest.raises(InputError, match="changed since its stage checked it"):
+        E.read_part(path, "scaffold", sha256=stage["scaffold"][1])
+
+
+def test_float32_text_reads_back_exactly():
+    rng = np.random.default_rng(3)
+    v = np.concatenate([rng.normal(0, 80, 20000), rng.normal(0, 1e-3, 200),
+                        [0.0, -0.0, 1.0, -10.0, 1e-7, 9.9999999, 99.99999, -1e30, 1e-30]]).astype(np.float32)
+    text = E._ascii_records([b"<", b">\n"], [E._float32_field(v)]).decode()
+    back = np.array([float(line[1:-1]) for line in text.splitlines()]).astype(np.float32)
+    assert np.array_equal(back, v)
+    assert text.splitlines()[-9:-6] == ["<0.00000000e+00>", "<0.00000000e+00>", "<1.00000000e+00>"]

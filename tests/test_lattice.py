@@ -194,3 +194,77 @@ def test_merged_walls_same_solid_fewer_triangles(cube):
     plain = L.make_scaffold_plain(cube, dict(s, segments=32))
     assert len(sc.faces) < 1.3 * plain.num_tri()
     assert sc.volume + rep["fragments_volume_mm3"] == pytest.approx(plain.volume(), rel=1e-9)
+
+
+# --------------------------------------------------------------------------- issue 9: lean stage, memory
+
+
+@pytest.fixture(scope="module")
+def small_solid():
+    return L.bone_like_solid(size_mm=(16.0, 10.0, 8.0), subdivisions=4, center=(3.0, -2.0, 1.0))
+
+
+FINE_SMALL = {"radius_mm": 0.3, "spacing_mm": 1.0, "segments": 8}
+
+
+def test_negative_as_cells_is_the_negative_and_reproducible(small_solid, tmp_path):
+    sc, neg, rep = L.make_scaffold(small_solid, FINE_SMALL, with_negative=True)
+    sc2, cells, rep2 = L.make_scaffold(small_solid, FINE_SMALL, with_negative="cells", check_result=False)
+    assert np.array_equal(sc.vertices, sc2.vertices) and np.array_equal(sc.faces, sc2.faces)
+    assert len(cells.cells) == rep["cells"]["surface"] + rep["cells"]["interior"]
+    cells.save(tmp_path / "a.npz")
+    cells.save(tmp_path / "b.npz")
+    assert (tmp_path / "a.npz").read_bytes() == (tmp_path / "b.npz").read_bytes()
+    back = L.NegativeCells.load(tmp_path / "a.npz").mesh()
+    assert np.array_equal(back.vertices, neg.vertices) and np.array_equal(back.faces, neg.faces)
+    assert back.is_volume and back.volume == pytest.approx(cells.volume_mm3, rel=1e-9)
+    assert (tmp_path / "a.npz").stat().st_size < 50 * len(cells.cells) + 2000
+    # the tiled Boolean negative's triangles are known before it is built
+    assert rep["estimate"]["boolean_negative_triangles"] == rep["triangles"]["boolean_negative"]
+    with pytest.raises(InputError, match="not a lattice negative"):
+        (tmp_path / "bad.npz").write_bytes(b"nonsense")
+        L.NegativeCells.load(tmp_path / "bad.npz")
+
+
+def test_memory_estimate_refuses_with_estimate_limit_and_what_to_change(small_solid):
+    _, _, rep = L.make_scaffold(small_solid, FINE_SMALL, with_negative=False)
+    mem = rep["memory_estimate"]
+    assert mem["peak_mb"] >= mem["base_mb"] + max(mem["boolean_mb"], mem["assemble_qa_mb"]) - 1
+    limit = 0.5 * mem["peak_mb"] / 1000
+    with pytest.raises(ConfigError, match=r"about [\d.]+ GB.*above the limit of .* GB \(rule mem\).*larger spacing_mm"):
+        L.make_scaffold(small_solid, FINE_SMALL, memory_limit_gb=limit, memory_limit_source="rule mem")
+    with pytest.raises(ConfigError, match=r"lattice\.max_memory_gb"):
+        L.make_scaffold(small_solid, dict(FINE_SMALL, max_memory_gb=limit))
+    L.make_scaffold(small_solid, dict(FINE_SMALL, max_memory_gb=2 * mem["peak_mb"] / 1000), with_negative=False)
+
+
+def test_scaffold_stage_writes_cells_qa_and_digest(small_solid, tmp_path):
+    import hashlib
+    import json
+
+    from mandible_scaffold.meshqa import write_mesh
+    from mandible_scaffold.pipeline import run_scaffold
+
+    write_mesh(small_solid, tmp_path / "prosthesis.stl")
+    out = tmp_path / "out"
+    (out).mkdir()
+    (out / "negative.stl").write_bytes(b"stale")
+    run_scaffold(LatticeSettings(**FINE_SMALL, negative="cells"), tmp_path / "prosthesis.stl", out / "negative.npz",
+                 out / "scaffold.stl", out / "scaffold.qa.json")
+    qa = json.loads((out / "scaffold.qa.json").read_text())
+    raw = (out / "scaffold.stl").read_bytes()
+    assert qa["stl"]["sha256"] == hashlib.sha256(raw).hexdigest() and len(raw) == qa["stl"]["bytes"]
+    assert qa["watertight"] and qa["is_volume"] and qa["shells"] == 1 and qa["manifold3d_status"] == "NoError"
+    assert not (out / "negative.stl").exists(), "a stale negative mesh must not survive"
+    assert qa["negative"]["cells"] == qa["report"]["cells"]["surface"] + qa["report"]["cells"]["interior"]
+    back = trimesh.load(out / "scaffold.stl")
+    assert back.is_volume and back.volume == pytest.approx(qa["volume_mm3"], rel=1e-9)
+    first = raw
+    run_scaffold(LatticeSettings(**FINE_SMALL, negative="mesh"), tmp_path / "prosthesis.stl", out / "negative.npz",
+                 out / "scaffold.stl", out / "scaffold.qa.json")
+    assert (out / "scaffold.stl").read_bytes() == first, "reruns must give the same bytes"
+    neg = trimesh.load(out / "negative.stl")
+    assert neg.is_volume and neg.volume == pytest.approx(qa["negative"]["volume_mm3"], rel=1e-5)
+    with pytest.raises(ConfigError, match="resources.mem_mb"):
+        run_scaffold(LatticeSettings(**FINE_SMALL), tmp_path / "prosthesis.stl", out / "negative.npz",
+                     out / "scaffold.stl", out / "scaffold.qa.json", mem_mb=1)

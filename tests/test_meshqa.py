@@ -97,3 +97,57 @@ def test_snap_to_stl_precision_welds_float32_duplicates():
     assert len(snapped.vertices) == 8 and len(snapped.faces) == 12
     assert snapped.metadata["snapped_to_float32"] == {"vertices_welded": 1, "faces_dropped": 1}
     assert snapped.is_volume
+
+
+def _trimesh_figures(m):
+    labels = trimesh.graph.connected_component_labels(m.face_adjacency, node_count=len(m.faces))
+    return {"watertight": m.is_watertight, "winding_consistent": m.is_winding_consistent, "is_volume": m.is_volume,
+            "shells": int(labels.max()) + 1, "area_mm2": pytest.approx(m.area, rel=1e-9),
+            "bbox_min_mm": pytest.approx(m.bounds[0].tolist()), "bbox_max_mm": pytest.approx(m.bounds[1].tolist())}
+
+
+def test_array_qa_agrees_with_trimesh_on_good_and_bad_meshes():
+    from mandible_scaffold.meshqa import mesh_qa_arrays
+
+    box = trimesh.creation.box()
+    b2 = box.copy()
+    b2.apply_translation([3, 0, 0])
+    open_box = trimesh.Trimesh(box.vertices, box.faces[1:], process=False)
+    inv = trimesh.Trimesh(box.vertices, box.faces[:, ::-1], process=False)
+    mixed = trimesh.Trimesh(box.vertices, np.vstack([box.faces[:6], box.faces[6:, ::-1]]), process=False)
+    for m in (trimesh.creation.icosphere(3), trimesh.creation.torus(major_radius=5, minor_radius=1),
+              trimesh.util.concatenate([box, b2]), open_box, inv, mixed):
+        qa = mesh_qa_arrays(m.vertices, m.faces)
+        for key, want in _trimesh_figures(m).items():
+            assert qa[key] == want, key
+        if m.is_watertight:
+            assert qa["volume_mm3"] == pytest.approx(m.volume, rel=1e-9)
+
+
+def test_manifold3d_check_is_skipped_above_the_limit_and_says_so():
+    from mandible_scaffold.meshqa import mesh_qa_arrays
+
+    sphere = trimesh.creation.icosphere(2)
+    qa = mesh_qa_arrays(sphere.vertices, sphere.faces, manifold3d_max_faces=10)
+    assert qa["manifold3d_status"] == "skipped" and qa["manifold"] and qa["vertex_manifold"]
+    assert mesh_qa_arrays(sphere.vertices, sphere.faces)["manifold3d_status"] == "NoError"
+
+
+def test_stl_written_once_with_digest_and_read_back_welded(tmp_path):
+    import hashlib
+
+    from mandible_scaffold.meshqa import read_stl_arrays, weld_float32
+
+    mesh = trimesh.creation.torus(major_radius=20, minor_radius=5)
+    sha = write_mesh(mesh, tmp_path / "t.stl", chunk=100)        # several chunks
+    raw = (tmp_path / "t.stl").read_bytes()
+    assert sha == hashlib.sha256(raw).hexdigest() and raw == trimesh.exchange.stl.export_stl(mesh)
+    V, F, raw2 = read_stl_arrays(tmp_path / "t.stl")
+    assert raw2 == raw and len(V) == len(mesh.vertices) and len(F) == len(mesh.faces)
+    assert np.array_equal(V[F], mesh.vertices.astype(np.float32)[mesh.faces])
+    u, inv = weld_float32(np.array([[1.0, 2, 3], [0, 0, -0.0], [1.0, 2, 3], [0, 0, 0], [1, 2, 3 + 1e-12]]))
+    assert u.tolist() == [[1, 2, 3], [0, 0, 0]] and inv.tolist() == [0, 1, 0, 1, 0]
+    (tmp_path / "bad.stl").write_bytes(raw[:-3])
+    from mandible_scaffold.errors import InputError
+    with pytest.raises(InputError, match="not a binary STL"):
+        read_stl_arrays(tmp_path / "bad.stl")

@@ -169,7 +169,7 @@ def test_expected_files_are_complete(name):
     assert record["case"] == name + reg.CI_SUFFIX
     assert record["tolerances"] == [[p, r] for p, r in reg.TOLERANCES]
     values = record["values"]
-    assert values["repair.position"] == (1 if name == "phantom_left" else 3)
+    assert values["repair.position"] == (1 if name.startswith("phantom_left") else 3)
     for key, value in values.items():
         floats = isinstance(value, float) or (isinstance(value, list) and any(isinstance(v, float) for v in value))
         if floats:

@@ -13,7 +13,7 @@ from mandible_scaffold.phantom import make_phantom
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.parametrize("name", ["phantom_left", "phantom_midline"])
+@pytest.mark.parametrize("name", ["phantom_left", "phantom_midline", "phantom_left_clinical"])
 def test_resection_planes_match_phantom_truth(name):
     case = load_case(ROOT / "config" / "cases" / f"{name}.yaml")
     # The planes are analytic: a coarse grid of the same anatomy and pose gives the same truth.

@@ -494,7 +494,6 @@ class LatticeSettings(StrictModel):
         tol.LATTICE_NEGATIVE_MESH_MAX_TRIANGLES, gt=0,
         description="With negative 'auto': largest negative (triangles) also written as negative.stl.")
 
-
     @model_validator(mode="after")
     def _struts_exist(self):
         r, t = self.radius_mm, self.spacing_mm

@@ -1089,11 +1089,15 @@ def make_scaffold(prosthesis: trimesh.Trimesh, settings: SettingsLike, *, with_n
     frag = np.setdiff1d(solid_ids, main)
     frag_vol = float(shell_vol[frag].sum())
     if len(frag):
-        keep = ~np.isin(face_shell, frag)
-        faces = faces[keep]
-        used, inv = np.unique(faces.reshape(-1), return_inverse=True)
+        is_frag = np.zeros(len(shell_vol), bool)
+        is_frag[frag] = True
+        faces = faces[~is_frag[face_shell]]
+        # drop the fragments' vertices, keeping the order (a mask and a running count, no sort)
+        used = np.zeros(len(verts), bool)
+        used[faces.ravel()] = True
+        remap = np.cumsum(used) - 1
         verts = verts[used]
-        faces = inv.reshape(-1, 3)
+        faces = remap[faces]
     if rotated:
         verts = verts @ R.T
     t0 = lap("shells", t0)

@@ -117,13 +117,14 @@ def mesh_qa_arrays(vertices: np.ndarray, faces: np.ndarray, *,
     n_edges = len(starts)
     edge_manifold = bool(np.all(counts == 2))
     watertight = edge_manifold          # trimesh: every edge in exactly two faces
-    up = a[order] > b[order]            # direction bit of each corner's edge, in key order
+    up = (a > b)[order]                 # direction bit of each corner's edge, in key order
     # every edge of two faces runs once each way; with more or fewer faces it cannot
     pair = counts == 2
     s2 = starts[pair]
     winding = bool(np.all(up[s2] != up[s2 + 1]))
     # shells: faces joined through every edge they share (consecutive corners in key order)
     same = us[1:] == us[:-1]
+    del us, ukey, b
     fa, fb = order[:-1][same] // 3, order[1:][same] // 3
     graph = coo_matrix((np.ones(len(fa), np.int8), (fa, fb)), shape=(nf, nf)).tocsr()
     n_shells, labels = connected_components(graph, directed=True, connection="weak")
@@ -158,7 +159,7 @@ def mesh_qa_arrays(vertices: np.ndarray, faces: np.ndarray, *,
     e_count = np.bincount(corner_label[order[starts]], minlength=n_shells)
     euler = [int(c) for c in (v_count - e_count + f_count)]
     genus = [(2 - chi) // 2 if chi % 2 == 0 else None for chi in euler]
-    del order, us, up, ukey, a, b, corner_label
+    del order, up, a, corner_label
 
     status = "skipped"
     if nf <= limit:
@@ -257,24 +258,32 @@ def weld_float32(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     hash of the three float32 bit patterns (-0.0 taken as 0.0) and verified bit for bit, so a hash
     collision can never merge two distinct positions: ~10x faster than a row-wise ``np.unique``.
     """
-    v32 = np.ascontiguousarray(np.asarray(vertices, dtype=np.float32) + np.float32(0.0))
+    v32 = np.array(vertices, dtype=np.float32, order="C", copy=True).reshape(-1, 3)
+    v32 += np.float32(0.0)                       # -0.0 -> 0.0
     n = len(v32)
     if n == 0:
         return v32.reshape(0, 3), np.zeros(0, np.int64)
-    bits = v32.view(np.uint32).astype(np.uint64)
+    bits = v32.view(np.uint32)
+    col = lambda c: bits[:, c].astype(np.uint64)
     with np.errstate(over="ignore"):
-        h = (bits[:, 0] * np.uint64(0x9E3779B97F4A7C15)) ^ (bits[:, 1] << np.uint64(21)) ^ (bits[:, 1] >> np.uint64(11))
+        h = (col(0) * np.uint64(0x9E3779B97F4A7C15)) ^ (col(1) << np.uint64(21)) ^ (col(1) >> np.uint64(11))
         h = (h ^ (h >> np.uint64(31))) * np.uint64(0xBF58476D1CE4E5B9)
-        h ^= bits[:, 2] * np.uint64(0x94D049BB133111EB)
+        h ^= col(2) * np.uint64(0x94D049BB133111EB)
         h = (h ^ (h >> np.uint64(29))) * np.uint64(0xBF58476D1CE4E5B9)
         h ^= h >> np.uint64(32)
     order = np.argsort(h)
     hs = h[order]
+    del h
     new_group = np.concatenate([[True], hs[1:] != hs[:-1]])
-    rows = bits[order]
+    del hs
     # within a hash group, rows must match bit for bit (else a hash collision: the slow exact path)
     inside = ~new_group[1:]
-    if not np.all(rows[1:][inside] == rows[:-1][inside]):
+    collision = False
+    for c in range(3):
+        x = bits[order, c]
+        collision |= bool(np.any(x[1:][inside] != x[:-1][inside]))
+    del x, inside
+    if collision:
         _, first, inverse = np.unique(v32, axis=0, return_index=True, return_inverse=True)
         rank = np.empty(len(first), np.int64)
         rank[np.argsort(first, kind="stable")] = np.arange(len(first))
@@ -294,11 +303,16 @@ def snap_to_stl_precision(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
 
     Distinct float64 vertices closer than float32 resolution become one, and a sliver face
     whose corners then coincide is dropped. Checking this mesh (not the float64 one) means the
-    QA written next to an STL is true of the STL. Returns ``mesh`` itself when nothing changes.
+    QA written next to an STL is true of the STL (its volume to the last bit). Returns ``mesh``
+    itself when nothing changes.
     """
     uniq, inverse = weld_float32(mesh.vertices)
     if len(uniq) == len(mesh.vertices):
-        return mesh
+        V = np.asarray(mesh.vertices)
+        V32 = uniq[inverse].astype(np.float64)
+        if np.array_equal(V32, V):
+            return mesh
+        return trimesh.Trimesh(V32, np.asarray(mesh.faces), process=False)
     faces = inverse[np.asarray(mesh.faces)]
     keep = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
     faces = faces[keep]

@@ -71,7 +71,7 @@ from pathlib import Path
 import yaml
 
 #: The sample cases run in CI, by the stem of their file in ``config/cases/``.
-SAMPLE_CASES: tuple[str, ...] = ("phantom_left", "phantom_midline")
+SAMPLE_CASES: tuple[str, ...] = ("phantom_left", "phantom_midline", "phantom_left_clinical")
 
 #: CT grid of the CI variants (columns, rows, slices; mm). Same field of view as the full-size
 #: phantom (512 x 0.4 mm = 256 x 0.8 mm = 204.8 mm, 124 slices of 1 mm): the anatomy and the

@@ -180,33 +180,37 @@ def decimate_for_display(mesh, max_faces: int = MAX_DISPLAY_FACES):
     if len(faces) <= max_faces:
         return mesh
     verts = np.asarray(mesh.vertices, dtype=float)
-    tri = verts[faces]
-    area = 0.5 * float(np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum())
+    # area-weighted face normals (float32 halves the memory of a fine lattice's 10^7 faces)
+    fn = np.empty((len(faces), 3), np.float32)
+    for s in range(0, len(faces), 1_000_000):
+        f = faces[s:s + 1_000_000]
+        v0 = verts[f[:, 0]]
+        fn[s:s + len(f)] = np.cross(verts[f[:, 1]] - v0, verts[f[:, 2]] - v0)
+    area = 0.5 * float(np.sqrt(np.einsum("ij,ij->i", fn, fn, dtype=np.float64)).sum())
     # faces of edge ~c number about area / (0.433 c^2)
     cell = 1.05 * np.sqrt(area / (0.433 * max_faces))
     lo = verts.min(axis=0)
-    out = mesh
     for _ in range(6):
         q = np.floor((verts - lo) / cell).astype(np.int64)
         dims = q.max(axis=0) + 1
         key = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
         _, inv = np.unique(key, return_inverse=True)
         inv = inv.reshape(-1)
-        counts = np.bincount(inv)
-        centre = np.zeros((len(counts), 3))
-        np.add.at(centre, inv, verts)
-        centre /= counts[:, None]
         f = inv[faces]
         keep = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])
         if keep.sum() <= max_faces:
             break
         cell *= 1.02 * np.sqrt(keep.sum() / max_faces)
+    n_cells = int(inv.max()) + 1
+    counts = np.bincount(inv, minlength=n_cells)
+    centre = np.stack([np.bincount(inv, weights=verts[:, k], minlength=n_cells) for k in range(3)], axis=1)
+    centre /= counts[:, None]
     # orient each new face like the original surface around it: the area-weighted normal
-    # of the original faces that touch its three cells
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # area-weighted normals
-    cell_n = np.zeros((len(centre), 3))
+    # of the original faces that touch its three cells (bincount: ~10x np.add.at)
+    cell_n = np.zeros((n_cells, 3))
     for c in range(3):
-        np.add.at(cell_n, f[:, c], fn)
+        for k in range(3):
+            cell_n[:, k] += np.bincount(f[:, c], weights=fn[:, k], minlength=n_cells)
     f = f[keep]
     t = centre[f]
     new_n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
@@ -425,14 +429,16 @@ def render_section(mesh, path: str | os.PathLike, plane_point, plane_normal, tit
     if not loops2d:
         raise InputError(f"render_section: the plane through {p0.tolist()} with normal {nrm.tolist()} "
                          f"does not cut the mesh (its bounds are {np.asarray(mesh.bounds).tolist()})")
-    # nesting depth of each loop = number of other loops containing it
-    paths = [MPath(xy) for xy in loops2d]
+    # nesting depth of each loop = number of other loops containing it: per loop, one vectorised
+    # test of the probes inside its box (a porous section has thousands of loops)
+    probes = np.array([xy[0] for xy in loops2d])
     depth = np.zeros(len(loops2d), int)
-    for i, xy in enumerate(loops2d):
-        probe = xy[0]
-        for j, pj in enumerate(paths):
-            if i != j and pj.contains_point(probe):
-                depth[i] += 1
+    for j, xy in enumerate(loops2d):
+        lo_j, hi_j = xy.min(axis=0), xy.max(axis=0)
+        cand = np.flatnonzero(np.all((probes >= lo_j) & (probes <= hi_j), axis=1))
+        cand = cand[cand != j]
+        if len(cand):
+            depth[cand] += MPath(xy).contains_points(probes[cand])
     verts, codes, area = [], [], 0.0
     for xy, d in zip(loops2d, depth):
         a = _signed_area(xy)
