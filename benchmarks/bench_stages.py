@@ -24,6 +24,9 @@ refused (memory estimate above the limit) is reported with its message.
 per lattice, on the sample prosthesis and on ``lattice.bone_like_solid``, and compares the peak RSS
 with the estimate (target: within a factor 1.5).
 
+Memory is in MB (10^6 bytes) throughout: the estimate, ``ru_maxrss`` converted, and Snakemake's
+``max_rss`` (psutil; sampled, so it can miss a short peak that ``ru_maxrss`` sees).
+
 Targets (issue 9): fine lattice (r 0.2, t 0.6, n 16): scaffold rule <= 1.5x the library call and
 <= 3 GiB; scaffold + metrics + export + report <= 60 s and <= 4 GiB.
 """
@@ -52,7 +55,7 @@ r, t, n = float(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
 P = trimesh.load(sys.argv[1], force="mesh") if sys.argv[1] != "-" else L.bone_like_solid()
 t0 = time.perf_counter()
 S, _, rep = L.make_scaffold(P, {"radius_mm": r, "spacing_mm": t, "segments": n}, with_negative=False)
-print(json.dumps({"wall_s": time.perf_counter() - t0, "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+print(json.dumps({"wall_s": time.perf_counter() - t0, "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e6,
                   "triangles": len(S.faces), "memory_estimate": rep["memory_estimate"], "timings": rep["timings_s"]}))
 """
 
@@ -77,7 +80,7 @@ try:
     res = {"wall_s": time.perf_counter() - t0, "triangles": qa["n_faces"], "memory_estimate": rep["memory_estimate"]}
 except ConfigError as exc:
     res = {"refused": str(exc)}
-res["peak_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+res["peak_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e6
 for f in os.listdir(out):
     os.unlink(os.path.join(out, f))
 os.rmdir(out)

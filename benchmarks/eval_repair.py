@@ -351,7 +351,7 @@ def main(argv=None):
                     help="phantom cases (exact truth) on the default 0.4 mm grid, a 0.8 mm grid, or none")
     ap.add_argument("--masks", action=argparse.BooleanOptionalAction, default=True,
                     help="evaluate the real masks (default) or only the phantom")
-    ap.add_argument("--fit", choices=["warp", "rigid"], default="warp",
+    ap.add_argument("--fit", choices=["warp", "rigid", "none"], default="rigid",
                     help="repair.fit of the mirrored segment (lateral and angle cuts)")
     ap.add_argument("--poisson-cases", type=int, default=4,
                     help="compare the poisson hole filling on the first N masks only (it is slow)")
@@ -400,10 +400,9 @@ def main(argv=None):
                     row = dict(case=name, defect=kind, method=rpt["method"] + ("/" + hf if hf else ""),
                                position=rpt["position"], plane_rms=rpt["plane"].get("rms_mm", float("nan")),
                                plane_dev_deg=float(ang), seconds=time.time() - t1, **met)
-                    stumps = [st for st in rpt.get("warp", {}).get("stumps", []) if "rms_before_mm" in st]
                     row.update(confidence=rpt["plane"].get("confidence"),
-                               stump_misfit_mm=float(np.mean([st["rms_before_mm"] for st in stumps]))
-                               if stumps else float("nan"),
+                               stump_misfit_mm=rpt.get("stump_misfit_mm") if rpt.get("stump_misfit_mm") is not None
+                               else float("nan"),
                                branch_margin_mm=(rpt.get("branch") or {}).get("margin_mm"))
                     if kind in ONE_STUMP:
                         ref = np.asarray(plane0["transform"])

@@ -376,11 +376,12 @@ class RepairSettings(StrictModel):
     seam_iterations: int = Field(10, ge=0, le=200, description="Taubin passes at the seams.")
     overlap_mm: float = Field(0.3, gt=0, le=2, description="Overlap of substitute and stump at each seam.")
     fit: Literal["warp", "rigid", "none"] = Field(
-        "warp", description="How the mirrored segment is fitted to the stumps: warp: a rigid fit on each stump "
-                            "and a smooth thin-plate warp between them (one stump: the fit fades out beyond the "
-                            "cut, the far end stays at the plain reflection); rigid: one rigid re-fit on the bone "
-                            "within local_registration_mm of the defect (two stumps or a box; one stump: none); "
-                            "none: the plain reflection.")
+        "rigid", description="How the mirrored segment is fitted to the stumps. rigid: one rigid re-fit on the bone "
+                             "within local_registration_mm of the defect (two stumps or a box); warp: that, then a "
+                             "rigid fit on each stump and a smooth thin-plate warp between them (see "
+                             "benchmarks/eval_repair.py for both); none: the plain reflection. One stump (rigid or "
+                             "warp): no re-fit, the stump fit fades out beyond the cut, so the far end (the condyle) "
+                             "stays at the plain reflection.")
     warp_fit_mm: float = Field(tol.REPAIR_WARP_FIT_MM, gt=2, le=60,
                                description="Stump bone within this distance of a cut is fitted by each stump fit, mm.")
     warp_band_mm: float = Field(tol.REPAIR_WARP_BAND_MM, gt=0, le=20,

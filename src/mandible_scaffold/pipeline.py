@@ -159,6 +159,7 @@ def run_repair(defect, repair, original_path: str | Path, out_repair: str | Path
     plane.pop("candidates", None)
     plane.update(frame="LPS", position=report["position"], side=report["side"], method=report["method"])
     plane["branch"] = report.get("branch")   # why mirror or hole filling, and by what margin (mm)
+    plane["stump_misfit_mm"] = report.get("stump_misfit_mm")   # the placed mirror's misfit at the stumps
     log.info("defect position %s (%s), method %s; plane normal %s, RMS asymmetry %.2f mm",
              report["position"], report["side"], report["method"], np.round(plane["normal"], 4).tolist(),
              plane.get("rms_mm", float("nan")))

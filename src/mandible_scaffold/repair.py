@@ -151,8 +151,9 @@ def _stump_fit(mirror, original, section, settings, radius: float):
 
     def near(x):
         along = (x - p) @ n                    # negative on the stump side
-        return (along < -s.exclude_margin_mm) & (along > -radius) & \
-            (np.linalg.norm(x - section.centroid, axis=1) < radius + 2 * section.radius)
+        # within the stump's own cross-section, grown: not the ramus rising behind an angle cut
+        across = np.linalg.norm(_across(x - section.centroid, n), axis=1)
+        return (along < -s.exclude_margin_mm) & (along > -radius) & (across < tol.REPAIR_WARP_ACROSS * section.radius)
 
     nt, ns = near(tp), near(sp)
     if nt.sum() < 150 or ns.sum() < 150:
@@ -165,15 +166,24 @@ def _stump_fit(mirror, original, section, settings, radius: float):
     rms0, rms1 = (float(np.sqrt(np.mean(np.sort(r)[:k] ** 2))) for r in (r0, r1))
     if rms1 > rms0:
         T = np.eye(4)
+    shift = _across((T[:3, :3] @ section.centroid + T[:3, 3] - section.centroid)[None], section.normal)[0]
     return T, {"points": int(ns.sum()), "rms_before_mm": rms0, "rms_after_mm": min(rms0, rms1),
-               "shift_at_cut_mm": float(np.linalg.norm(T[:3, :3] @ section.centroid + T[:3, 3] - section.centroid))}
+               "shift_at_cut_mm": float(np.linalg.norm(shift))}
+
+
+def _across(d, axis):
+    """Displacements ``d`` (n, 3) without their component along ``axis`` (the arch at a cut): a
+    stump is a tube there, so a fit on it cannot tell a slide along the arch from a true offset."""
+    axis = unit(axis)
+    return d - np.outer(d @ axis, axis)
 
 
 def warp_to_stumps(mirror, original, region: DefectRegion, settings):
     """Bend the mirror model so it meets every stump: a smooth displacement field (LPS mm).
 
     Each stump gets a rigid fit of the mirror onto the bone next to its cut (:func:`_stump_fit`);
-    the field equals that fit's displacement at the cut. Two stumps: a thin-plate spline
+    the field equals that fit's displacement at the cut, across the arch (along it a tube-like stump
+    does not fix the fit). Two stumps: a thin-plate spline
     (``scipy.interpolate.RBFInterpolator``) through the displacements sampled in a band around
     both cuts, so the mirrored segment is bent, not turned, from one stump to the other. One
     stump: the displacement fades out (C1 smoothstep) over ``repair.warp_blend_mm`` beyond the
@@ -199,7 +209,7 @@ def warp_to_stumps(mirror, original, region: DefectRegion, settings):
         along = (v - sec.point) @ sec.normal
         h = np.clip(along / settings.warp_blend_mm, 0, 1)
         w = 1 - (3 * h ** 2 - 2 * h ** 3)
-        disp = w[:, None] * (v @ T[:3, :3].T + T[:3, 3] - v)
+        disp = w[:, None] * _across(v @ T[:3, :3].T + T[:3, 3] - v, sec.normal)
     else:
         ctrl, vals = [], []
         rng = np.random.default_rng(settings.symmetry.seed)
@@ -211,7 +221,7 @@ def warp_to_stumps(mirror, original, region: DefectRegion, settings):
             if len(idx) > 300:
                 idx = rng.choice(idx, 300, replace=False)
             ctrl.append(v[idx])
-            vals.append(v[idx] @ T[:3, :3].T + T[:3, 3] - v[idx])
+            vals.append(_across(v[idx] @ T[:3, :3].T + T[:3, 3] - v[idx], sec.normal))
         ctrl, vals = np.vstack(ctrl), np.vstack(vals)
         if len(ctrl) < 20:
             out["warp"] = "not applied (no mirror bone at the cuts)"
@@ -343,10 +353,16 @@ def repair_model(original: trimesh.Trimesh, defect_settings, repair_settings=Non
         M = T @ M
         report.update(info)
     region = build_region(original, defect_settings, plane, extra=[mirror], hole_fill=rs.hole_fill)
-    if region.kind in ("planes", "one_stump") and rs.fit == "warp":
+    if region.kind in ("planes", "one_stump") and (rs.fit == "warp" or (one_stump and rs.fit == "rigid")):
         mirror, winfo = warp_to_stumps(mirror, original, region, rs)
         report["warp"] = winfo
         region = build_region(original, defect_settings, plane, extra=[mirror], hole_fill=rs.hole_fill)
+    elif region.kind in ("planes", "one_stump"):
+        # not applied, but how far the placed mirror misses each stump is the repair's confidence
+        report["warp"] = {"stumps": [_stump_fit(mirror, original, sec, rs, rs.warp_fit_mm)[1]
+                                     for sec in region.sections], "warp": f"not applied (repair.fit = {rs.fit})"}
+    misfit = [st["rms_before_mm"] for st in report.get("warp", {}).get("stumps", []) if "rms_before_mm" in st]
+    report["stump_misfit_mm"] = float(np.mean(misfit)) if misfit else None
     position = region.position
     method = rs.method if rs.method != "auto" else ("mirror" if position in (1, 2) else "hole_fill")
     if region.kind == "planes":

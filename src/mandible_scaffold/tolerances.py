@@ -124,10 +124,12 @@ LATTICE_SURFACE_CELL_INSIDE = 0.5
 #: Peak memory model of the scaffold stage (lattice.estimate_memory): the interpreter with numpy,
 #: scipy, trimesh and manifold3d loaded (MB), bytes per triangle of the surface-cell negative in the
 #: Boolean phase, per scaffold triangle in the assembly and QA phase, and per triangle of a full
-#: mesh negative. Measured with benchmarks/bench_stages.py --memory (several lattices and solids).
-LATTICE_MEM_BASE_MB = 250.0
-LATTICE_MEM_BOOLEAN_BYTES = 500.0
-LATTICE_MEM_SCAFFOLD_BYTES = 300.0
+#: mesh negative. Set from benchmarks/bench_stages.py --memory-only on 8 cases (the sample
+#: prosthesis and lattice.bone_like_solid at r/t/n 1/3/32, 0.25/1.0/16, 0.25/0.8/16, 0.2/0.6/16:
+#: peaks 0.26-2.2 GB); the estimate is 0.75-1.21x the measured peak on all of them.
+LATTICE_MEM_BASE_MB = 200.0
+LATTICE_MEM_BOOLEAN_BYTES = 560.0
+LATTICE_MEM_SCAFFOLD_BYTES = 330.0
 LATTICE_MEM_NEGATIVE_BYTES = 120.0
 #: Mesh QA runs manifold3d's own check (about 2 µs per triangle) on meshes up to this many
 #: triangles; bigger ones (fine-lattice scaffolds) rest on the equivalent edge-pairing and
