@@ -450,7 +450,9 @@ def scaffold_properties(scaffold_mesh, prosthesis_mesh, r: float, t: float, beam
 
     def pooled(key, stat):
         vals = [g[key][stat] for g in measured if key in g and stat in g[key]]
-        return min(vals) if stat in ("p1_mm", "p5_mm") else (float(np.median(vals)) if vals else None)
+        if not vals:
+            return None
+        return min(vals) if stat in ("p1_mm", "p5_mm") else float(np.median(vals))
 
     pore_med, strut_med = pooled("pore", "median_mm"), pooled("solid", "median_mm")
     pore_p5, strut_p5 = pooled("pore", "p5_mm"), pooled("solid", "p5_mm")
