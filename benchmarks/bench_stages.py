@@ -5,7 +5,8 @@ For each lattice, in a project folder where the sample case has run at least to 
 case file (the case's YAML with the lattice replaced and the paper's print masses dropped, same case
 id, so the upstream results are reused), runs
 
-    snakemake --cores 2 --configfile bench_<lattice>.yaml --forcerun scaffold results/<case>/report/index.html
+    snakemake results/<case>/report/index.html results/<case>/scaffold.3mf --cores 2 \
+        --configfile bench_<lattice>.yaml --forcerun scaffold --rerun-triggers mtime
 
 ``--runs`` times (scaffold, metrics, export and report_case rerun, nothing upstream) and reads the
 stages' Snakemake benchmark TSVs (wall seconds ``s``, peak ``max_rss`` MB). Beside it, in a fresh
@@ -131,8 +132,11 @@ def run_chain(project: Path, case: str, cfg: Path) -> dict:
     for st in STAGES:
         (logs / f"{st}.benchmark.tsv").unlink(missing_ok=True)
     load = os.getloadavg()[0]
-    cmd = ["snakemake", "--cores", "2", "--configfile", str(cfg), "--forcerun", "scaffold",
-           f"results/{case}/report/index.html"]
+    # mtime only: the stages before the scaffold are the fixed input here, even when the library
+    # code changed since they ran (a code or params trigger would rerun them)
+    cmd = ["snakemake", f"results/{case}/report/index.html", f"results/{case}/scaffold.3mf", "--cores", "2",
+           "--configfile", str(cfg),
+           "--forcerun", "scaffold", "--rerun-triggers", "mtime"]
     proc = subprocess.run(cmd, cwd=project, capture_output=True, text=True)
     out = {"load_1min": round(load, 2), "returncode": proc.returncode}
     for st in STAGES:

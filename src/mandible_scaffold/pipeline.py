@@ -210,6 +210,11 @@ def run_scaffold(settings, prosthesis_path: str | Path, out_negative: str | Path
         limit = float(mem_mb) / 1000.0
     scaffold, cells, report = make_scaffold(prosthesis, settings, with_negative="cells", check_result=False,
                                             memory_limit_gb=limit, memory_limit_source=source)
+    mem = report["memory_estimate"]
+    log.info("lattice: %d cells, %d scaffold triangles; peak memory estimated %d MB (limit %s)",
+             len(cells.cells), len(scaffold.faces), mem["peak_mb"],
+             f"{settings.max_memory_gb:g} GB, lattice.max_memory_gb" if settings.max_memory_gb is not None
+             else (f"{limit:g} GB, {source}" if limit else "none"))
     scaffold = snap_to_stl_precision(scaffold)
     qa = require_qa(scaffold, stage="scaffold (scaffold.stl)")
     neg_tri = report["estimate"]["negative_triangles"]
