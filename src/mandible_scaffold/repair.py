@@ -321,6 +321,9 @@ def repair_model(original: trimesh.Trimesh, defect_settings, repair_settings=Non
     if not original.is_volume:
         raise InputError("repair: the original mandible mesh is not a closed, consistently oriented volume "
                          f"(watertight={original.is_watertight}); repair the surface stage first")
+    if rs.method == "hole_fill" and (defect_settings.planes is None or len(defect_settings.planes) != 2):
+        raise ConfigError("repair.method = hole_fill needs two defect.planes (the loft runs between two "
+                          "stumps); a one-stump defect or a box is repaired by mirroring (repair.method: mirror)")
     # A segmental defect leaves two shells (main part and the separated stump); every shell is kept
     # and must be reattached by the substitute (else _largest_shell stops with an error).
     report: dict = {"original_shells": int(len(original.split(only_watertight=False)))}
