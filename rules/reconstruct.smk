@@ -10,6 +10,7 @@ rule segment:
     params:
         source=lambda w: STUDY.segment_source(w.case),
         settings=lambda w: STUDY.section(w.case, "segmentation", exclude=("surface",)),
+        defect=lambda w: STUDY.section(w.case, "defect") if STUDY.cases[w.case].defect else None,
         code=code_hash("segment"),
     log:
         "logs/{case}/segment.log",

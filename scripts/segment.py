@@ -10,4 +10,4 @@ with stage_logging(sm.log[0], "segment", sm.wildcards.case):
     source = sm.params.source
     inp = TypeAdapter(InputSettings).validate_python(source) if source["kind"] == "mask" else source
     run_segment(inp, SegmentationSettings.model_validate(sm.params.settings),
-                sm.output.mask, sm.output.report, ct_path=sm.input.get("ct"))
+                sm.output.mask, sm.output.report, ct_path=sm.input.get("ct"), defect=sm.params.defect)

@@ -63,7 +63,8 @@ def test_seeded_isolation_of_a_plausible_bone():
     data[10:110, 20:110, 55:85] = 1000         # big "skull" block above
     data[58:61, 38:41, 40:55] = 1000           # 3 x 3 mm bridge (a joint contact)
     vol = Volume(data, aff)
-    mask, rep = isolate_mandible(vol, SegmentationSettings(seed_mm=(60.0, 40.0, 20.0)))
+    # a box is no mandible: the quality account would refuse it, so it is switched off here
+    mask, rep = isolate_mandible(vol, SegmentationSettings(seed_mm=(60.0, 40.0, 20.0), min_quality=0.0))
     assert rep["erosion_mm"] >= 1.0
     m = mask.data
     assert m[10:110, 20:60, 10:40].all()
@@ -261,7 +262,11 @@ def test_phantom_midline_defect_keeps_both_halves(grid):
         ph = _phantom(seed=2, defect=defect)
     else:
         ph = _phantom(shape=(160, 160, 70), pixel_spacing_mm=1.25, slice_spacing_mm=1.6, seed=3, defect=defect)
-    mask, rep = isolate_mandible(ph.ct, SegmentationSettings())
+    # the defect is known (as the case file's defect section would give it): its sectors of the
+    # inferior border are not held against the mask
+    gap = ndi.binary_dilation(ph.defect_mask.data, iterations=3)
+    mask, rep = isolate_mandible(ph.ct, SegmentationSettings(), exclude=gap)
+    assert rep["quality"]["passed"]
     lab, m = ph.labels.data, mask.data
     truth = np.isin(lab, [1, 2]) & ~ph.defect_mask.data
     dice, upper = _truth_counts(lab, m, truth)

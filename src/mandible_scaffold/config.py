@@ -217,6 +217,13 @@ class SegmentationSettings(StrictModel):
     seed_mm: Optional[Vec3] = Field(None, description="A point inside the mandible (LPS mm); default: found automatically.")
     max_separation_mm: float = Field(4.0, gt=0, le=15,
                                      description="Largest erosion tried when cutting the mandible free of skull, spine and teeth, mm.")
+    method: Literal["auto", "erosion", "shape_prior"] = Field(
+        "auto", description="How the mandible is cut free: erosion (progressive erosion and watershed; fine grids), "
+                            "shape_prior (the mean mandible fitted to the scan; coarse grids), or auto (shape_prior "
+                            "on voxels coarser than 2 mm and wherever the erosion finds no mandible).")
+    min_quality: float = Field(tol.QUALITY_MIN_SCORE, ge=0.0, le=1.0,
+                               description="Refuse a mandible mask whose plausibility score (0..1: volume, shape, "
+                                           "symmetry, condyles, inferior border) is below this.")
     surface: SurfaceSettings = SurfaceSettings()
 
     @model_validator(mode="after")

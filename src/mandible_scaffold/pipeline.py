@@ -52,20 +52,25 @@ def run_import_ct(inp: InputSettings, out_volume: str | Path, out_meta: str | Pa
 
 
 def run_segment(inp: InputSettings | dict, settings: SegmentationSettings, out_mask: str | Path,
-                out_report: str | Path, ct_path: str | Path | None = None) -> None:
-    """Mandible mask from the imported CT, or from a ready mask file (``input.kind: mask``)."""
+                out_report: str | Path, ct_path: str | Path | None = None, defect=None) -> None:
+    """Mandible mask from the imported CT, or from a ready mask file (``input.kind: mask``).
+
+    ``defect``: the case's defect section (dict), kept out of the quality checks that a defect
+    would fail (continuity of the inferior border, a resected condyle)."""
     from .ctio import read_mask
     from .meshqa import write_json
-    from .segmentation import isolate_mandible
+    from .segmentation import isolate_mandible, ready_mask_quality
+    from .segmentation_quality import defect_exclusion
 
     if getattr(inp, "kind", None) == "mask":
         mask = read_mask(inp)
         report = {"method": "ready mask", "source": str(inp.path), "label": inp.label}
+        report.update(ready_mask_quality(mask, defect_exclusion(mask, defect), settings))
     else:
         if ct_path is None:
             raise InputError("segmentation of a CT needs the imported volume (ct.nrrd)")
         hu = load_nrrd(ct_path)
-        mask, report = isolate_mandible(hu, settings)
+        mask, report = isolate_mandible(hu, settings, exclude=defect_exclusion(hu, defect))
     voxels = int(np.count_nonzero(mask.data))
     report.update(voxels=voxels, volume_mm3=voxels * mask.voxel_volume,
                   spacing_mm=mask.spacing.tolist())

@@ -787,11 +787,249 @@ def _occlusal_plane(bone: np.ndarray, dense: np.ndarray, affine: np.ndarray, fra
                        "facing_area_mm2": round(score * face_area, 1)}}
 
 
+# --------------------------------------------------------------------------- shape-prior isolation
+
+
+def voxel_edge_mm(spacing) -> float:
+    """Geometric mean voxel edge (mm): the scale partial volume acts on."""
+    return float(np.prod(np.asarray(spacing, float)) ** (1.0 / 3.0))
+
+
+def is_coarse_grid(spacing) -> bool:
+    """Voxels larger than the cortex (``COARSE_VOXEL_MM``): thin bone is lost to partial volume."""
+    return voxel_edge_mm(spacing) > tol.COARSE_VOXEL_MM
+
+
+def adapted_hu_min(data: np.ndarray, spacing, hu_min: float) -> tuple[float, dict]:
+    """Lower HU bound of bone for a grid: the paper's at fine voxels, lowered at coarse ones.
+
+    A cortex ``CORTEX_MM`` thick fills only ``CORTEX_MM / s`` of a voxel of edge ``s``; its
+    voxels then read that fraction of the way from soft tissue to bone, so the bound is brought
+    the same way toward the scan's soft-tissue level (median HU of the body in
+    ``SOFT_TISSUE_HU_RANGE``). At ``s <= CORTEX_MM`` the bound is ``hu_min`` unchanged.
+    """
+    s = voxel_edge_mm(spacing)
+    lo, hi = tol.SOFT_TISSUE_HU_RANGE
+    sample = data[::2, ::2, ::2]
+    soft_vox = sample[(sample >= lo) & (sample <= hi)]
+    soft = float(np.median(soft_vox)) if soft_vox.size else 40.0
+    frac = min(1.0, tol.CORTEX_MM / s)
+    out = soft + (hu_min - soft) * frac if frac < 1.0 else float(hu_min)
+    info = {"voxel_edge_mm": round(s, 3), "soft_tissue_hu": round(soft, 1), "cortex_fraction": round(frac, 3),
+            "hu_min": round(out, 1), "paper_hu_min": hu_min,
+            "why": (f"voxels of {s:.2f} mm (geometric mean) hold about {frac:.0%} of a {tol.CORTEX_MM:g} mm cortex: "
+                    f"the lower bound of bone is lowered from {hu_min:g} to {out:.0f} HU (soft tissue {soft:.0f} HU)")
+            if frac < 1.0 else "voxels within the paper's 1 mm rule: window unchanged"}
+    return out, info
+
+
+def isolate_by_shape_prior(hu: Volume, s: SegmentationSettings, metal: np.ndarray, frame,
+                           report: dict) -> np.ndarray:
+    """Mandible mask by the fitted mean mandible (coarse grids, or where the erosion finds none).
+
+    1. Fit the mean mandible (:func:`shape_prior.fit_template`) to the soft bone map of the scan,
+       head turn and roll from the mid-sagittal ``frame``; a seed point must fall inside it.
+    2. Bone is HU at or above the adapted bound (:func:`adapted_hu_min`), up to ``hu_max`` or
+       metal, where the fitted prior is at least ``PRIOR_BAND_P``: the prior says where, the
+       scan says the boundary.
+    3. Enclosed marrow filled (slice by slice, then in 3-D); the largest piece kept, with the
+       other large pieces that lie mostly inside the prior (the stumps of a segmental defect),
+       or the piece at the seed.
+    Returns the bool mask on the grid of ``hu``; ``report["shape_prior"]`` tells the fit.
+    """
+    from .shape_prior import fit_template, load_template, prior_on_grid, template_box
+
+    t = load_template()
+    data = hu.data
+    try:
+        fit = fit_template(hu, t, frame, seed_mm=s.seed_mm)
+    except ValueError as e:
+        raise InputError(f"segmentation.seed_mm {list(s.seed_mm)}: {e}; give a point inside the mandible") from e
+    box = template_box(fit, hu, t, threshold=tol.PRIOR_BAND_P)
+    P = prior_on_grid(fit, hu, t, box)[box]
+    hu_min, info = adapted_hu_min(data, hu.spacing, s.hu_min)
+    d = data[box]
+    cand = (d >= hu_min) & ((d <= s.hu_max) | metal[box]) & (P >= tol.PRIOR_BAND_P)
+    zaxis = int(np.argmax(np.abs(hu.direction[2])))
+    in_plane = [a for a in range(3) if a != zaxis]
+    px_area = float(hu.spacing[in_plane[0]] * hu.spacing[in_plane[1]])
+    cand = _fill_small_holes_2d(cand, zaxis, max(1, int(tol.CANCELLOUS_HOLE_MAX_MM2 / px_area)))
+    cand = ndi.binary_fill_holes(cand)
+    lab, n = ndi.label(cand, _CONN26)
+    if n == 0:
+        raise InputError(f"{hu.meta.get('source', 'CT')}: no bone above {hu_min:.0f} HU where the mean mandible "
+                         f"fits (fit score {fit.score:.2f}); check the HU rescale (input.hu_slope/hu_offset) or "
+                         f"give segmentation.seed_mm")
+    sizes = np.bincount(lab.ravel())
+    sizes[0] = 0
+    inside_p = np.bincount(lab.ravel(), weights=(P >= 0.5).ravel(), minlength=n + 1) / np.maximum(sizes, 1)
+    keep = {int(sizes.argmax())}
+    if s.seed_mm is not None:
+        ijk = np.rint(hu.world_to_index(np.array([s.seed_mm], float))[0]).astype(int) - [b.start for b in box]
+        if np.all(ijk >= 0) and np.all(ijk < np.array(lab.shape)) and lab[tuple(ijk)]:
+            keep = {int(lab[tuple(ijk)])}
+    vmin = tol.MANDIBLE_FRAGMENT_MIN_MM3 / hu.voxel_volume
+    for l in np.flatnonzero((sizes >= vmin) & (inside_p >= 0.5)):
+        keep.add(int(l))
+    kept = np.zeros(n + 1, bool)
+    kept[list(keep)] = True
+    out = np.zeros(hu.shape, bool)
+    out[box] = kept[lab]
+    report["hu_window"] = [round(hu_min, 1), s.hu_max]
+    report["hu_window_adapted"] = info
+    report["_fit"] = fit
+    report["shape_prior"] = {"fit_score": round(fit.score, 4), **_public(fit.params),
+                             "band_p": tol.PRIOR_BAND_P, "pieces": len(keep), "pieces_dropped": int(n - len(keep)),
+                             "pieces_dropped_mm3": round(float(sizes[~kept].sum() * hu.voxel_volume), 0)}
+    return out
+
+
 # --------------------------------------------------------------------------- isolation
 
 
-def isolate_mandible(hu: Volume, settings: SegmentationSettings | None = None) -> tuple[Volume, dict]:
-    """Mask of the mandible (with the lower teeth) from an HU volume.
+def isolate_mandible(hu: Volume, settings: SegmentationSettings | None = None,
+                     exclude: np.ndarray | None = None) -> tuple[Volume, dict]:
+    """Mask of the mandible (with the lower teeth) from an HU volume, and its quality account.
+
+    The method (``segmentation.method``): ``erosion`` (:func:`isolate_by_erosion`, the paper's
+    window; fine grids), ``shape_prior`` (:func:`isolate_by_shape_prior`; coarse grids), or
+    ``auto``: the shape prior on grids coarser than ``COARSE_VOXEL_MM``, else the erosion, and
+    the shape prior where the erosion finds no mandible-like bone. The mask is then judged
+    (:func:`segmentation_quality.quality_account`) and refused below ``min_quality``.
+
+    ``exclude``: voxels of a planned or existing defect (not held against the mask's continuity).
+
+    Raises
+    ------
+    InputError
+        No mandible found, a seed outside the bone window, or a mask below ``min_quality``
+        (the message lists the failed checks and what to do).
+    """
+    from .segmentation_quality import failed_reasons, quality_account
+
+    s = settings or SegmentationSettings()
+    src = hu.meta.get("source", "CT")
+    if s.seed_mm is not None:
+        _check_seed(hu, s)
+    coarse = is_coarse_grid(hu.spacing)
+    method = s.method if s.method != "auto" else ("shape_prior" if coarse else "erosion")
+    fallback = None
+    if method == "erosion":
+        try:
+            mask, report = isolate_by_erosion(hu, s)
+        except InputError as e:
+            if s.method != "auto":
+                raise
+            fallback = {"from": "erosion", "why": str(e)[:1500]}
+            method = "shape_prior"
+    if method == "shape_prior":
+        mask, report = _isolate_with_prior(hu, s)
+    report["method_used"] = method
+    report["grid"] = {"voxel_edge_mm": round(voxel_edge_mm(hu.spacing), 3), "coarse": bool(coarse)}
+    if fallback:
+        report["fallback"] = fallback
+    frame = report.pop("_frame", None)
+    q = quality_account(_quality_grid(mask), frame, None if exclude is None else _quality_grid(
+        mask.with_data(np.asarray(exclude, bool))).data, s.min_quality, init=report.pop("_fit", None), hu=hu)
+    report["quality"] = q
+    warns = report.setdefault("warnings", [])
+    if fallback:
+        warns.append({"code": "segmentation_fallback_shape_prior", "serious": False,
+                      "message": "the erosion search found no mandible-like bone; the mandible was found by "
+                                 "fitting the mean mandible instead (check the renders)"})
+    if coarse:
+        info = report.get("hu_window_adapted") or {}
+        warns.append({"code": "segmentation_coarse_grid", "serious": False,
+                      "message": f"coarse voxels ({voxel_edge_mm(hu.spacing):.2f} mm, paper: at most 1 mm slices): "
+                                 + info.get("why", "thin cortex is lost to partial volume")})
+    bad = failed_reasons(q)
+    if not q["passed"]:
+        before = ""
+        if fallback:
+            why = fallback["why"].split(": ", 1)[-1]
+            before = f"{why.split('. Give a point')[0]}; the mean mandible fitted instead gives a mask that "
+        err = InputError(
+            f"{src}: {before or 'the '}mandible mask is implausible (quality score {q['score']:.2f}, below "
+            f"segmentation.min_quality {s.min_quality:g}): {'; '.join(bad) or 'low scores on every check'}. "
+            f"Look at the segmentation; give a point inside the mandible as segmentation.seed_mm (LPS mm), "
+            f"check the HU window (segmentation.hu_min/hu_max, input rescale), use a ready mask "
+            f"(input.kind: mask), or, if the mask is right (e.g. a resected mandible), lower "
+            f"segmentation.min_quality")
+        err.report = report
+        raise err
+    for r in q["reasons"]:
+        if not r["ok"]:
+            warns.append({"code": f"segmentation_check_{r['check']}", "serious": False,
+                          "message": f"segmentation check '{r['check']}' failed: {r['message']} "
+                                     f"(quality score {q['score']:.2f})"})
+    log.info("segmentation quality %.2f (%s)", q["score"], ", ".join(f"{r['check']} {r['score']:.2f}"
+                                                                       for r in q["reasons"]))
+    return mask, report
+
+
+def ready_mask_quality(mask: Volume, exclude: np.ndarray | None, settings: SegmentationSettings) -> dict:
+    """The quality account of a ready mask (``input.kind: mask``): reported and warned, never
+    refused (the user vouches for the mask)."""
+    from .segmentation_quality import quality_account
+
+    m = _quality_grid(mask.with_data(np.asarray(mask.data, bool)))
+    fi = _midsagittal_frame(np.asarray(m.data, bool), m.affine)
+    ex = None if exclude is None else _quality_grid(mask.with_data(np.asarray(exclude, bool))).data
+    q = quality_account(m, None if fi is None else fi[:2], ex, settings.min_quality)
+    warns = [{"code": f"segmentation_check_{r['check']}", "serious": False,
+              "message": f"ready mask check '{r['check']}' failed: {r['message']} (quality score {q['score']:.2f})"}
+             for r in q["reasons"] if not r["ok"]]
+    return {"quality": q, "warnings": warns}
+
+
+def _public(d: dict) -> dict:
+    return {k: v for k, v in d.items() if not k.startswith("_")}
+
+
+def _quality_grid(mask: Volume) -> Volume:
+    """The mask on a grid of about ``QUALITY_GRID_MM`` (nearest sampling) for the quality checks."""
+    f = np.maximum(1, np.floor(tol.QUALITY_GRID_MM / mask.spacing + 1e-6).astype(int))
+    if np.all(f == 1):
+        return mask
+    sub = np.asarray(mask.data)[::f[0], ::f[1], ::f[2]]
+    aff = mask.affine.copy()
+    aff[:3, :3] = aff[:3, :3] * f
+    return Volume(sub, aff, dict(mask.meta))
+
+
+def _check_seed(hu: Volume, s: SegmentationSettings) -> None:
+    """A seed must lie in the volume, at a voxel inside the bone window (or metal)."""
+    ijk = hu.world_to_index(np.array([s.seed_mm], float))[0]
+    rnd = np.round(ijk).astype(int)
+    if np.any(rnd < 0) or np.any(rnd >= np.array(hu.shape)):
+        raise InputError(f"segmentation.seed_mm {list(s.seed_mm)} lies outside the volume (voxel "
+                         f"{np.round(ijk, 1).tolist()} of shape {list(hu.shape)}); give a point inside "
+                         f"the mandible in LPS mm")
+    val = float(hu.data[tuple(rnd)])
+    if val < s.hu_min:
+        raise InputError(f"segmentation.seed_mm {list(s.seed_mm)} is not in bone (HU {val:g} at voxel "
+                         f"{rnd.tolist()}; bone window {s.hu_min:g}..{s.hu_max:g}); move it inside "
+                         f"the mandible")
+
+
+def _isolate_with_prior(hu: Volume, s: SegmentationSettings) -> tuple[Volume, dict]:
+    report: dict = {"method": "shape prior: mean mandible fitted to the soft bone map, adapted HU window, "
+                              "marrow filled", "spacing_mm": [round(float(v), 4) for v in hu.spacing]}
+    bone = bone_mask(hu, s.hu_min, s.hu_max)
+    metal, report["metal"] = _metal_mask(hu.data, s.hu_min, s.hu_max)
+    frame_info = _midsagittal_frame(bone | metal, hu.affine)
+    frame = None if frame_info is None else frame_info[:2]
+    report["midsagittal_plane"] = None if frame_info is None else frame_info[2]
+    out = isolate_by_shape_prior(hu, s, metal, frame, report)
+    voxels = int(np.count_nonzero(out))
+    report["voxels"] = voxels
+    report["volume_mm3"] = float(voxels * hu.voxel_volume)
+    report["_frame"] = frame
+    return hu.with_data(out, segmentation="mandible"), report
+
+
+def isolate_by_erosion(hu: Volume, settings: SegmentationSettings | None = None) -> tuple[Volume, dict]:
+    """Mask of the mandible (with the lower teeth) from an HU volume, by progressive erosion.
 
     Parameters
     ----------
@@ -887,10 +1125,15 @@ def isolate_mandible(hu: Volume, settings: SegmentationSettings | None = None) -
         r_px = np.maximum(np.ceil(1.5 / spacing).astype(int), 1)
         win = tuple(slice(max(c - r, 0), c + r + 1) for c, r in zip(local, r_px)) if inside else None
         if not inside or not B[win].any():
-            val = float(data[tuple(rnd)])
-            raise InputError(f"segmentation.seed_mm {list(s.seed_mm)} is not in bone (HU {val:g} at voxel "
-                             f"{rnd.tolist()}; bone window {s.hu_min:g}..{s.hu_max:g}); move it inside "
-                             f"the mandible")
+            # in the window but removed by the clean-up (streak, joint space, island): the
+            # nearest cleaned bone voxel within 5 mm steers instead
+            near = np.argwhere(B)
+            d = np.linalg.norm((near - local) * spacing, axis=1) if len(near) else np.array([np.inf])
+            if not np.isfinite(d.min()) or d.min() > 5.0:
+                raise InputError(f"segmentation.seed_mm {list(s.seed_mm)}: the bone at the seed (HU "
+                                 f"{float(data[tuple(rnd)]):g}) was removed as artefact or island; move it "
+                                 f"into the body of the mandible")
+            local = near[int(d.argmin())]
         seed_idx = local
 
     _tick("clean-up")
@@ -922,6 +1165,7 @@ def isolate_mandible(hu: Volume, settings: SegmentationSettings | None = None) -
     frame_info = _midsagittal_frame(Bc, c_affine)
     frame = None if frame_info is None else frame_info[:2]
     report["midsagittal_plane"] = None if frame_info is None else frame_info[2]
+    report["_frame"] = frame
 
     def grow(lab, lab_id, sizes):
         """Watershed every eroded component back into the bone, merge regions by contact."""
@@ -1168,6 +1412,8 @@ def isolate_mandible(hu: Volume, settings: SegmentationSettings | None = None) -
         below = cut & (occ["height"] <= 0)
         grown = ndi.binary_dilation(np.isin(lab_f, keep_ids), _CONN6) & below
         lab_f[grown] = target
+    report["joint_space"]["rejoined_mm3"] = round(
+        _rejoin_joint_separated(lab_f, Bf, joint[fine], target, keep_ids, spacing) * vv, 0)
     mand_lab = np.zeros(B.shape, np.int32)
     mand_lab[fine] = np.where(np.isin(lab_f, keep_ids), lab_f, 0)
     del lab_f, occ, cut
@@ -1277,6 +1523,42 @@ class _Timer:
         t = self._now()
         self._out[name] = round(t - self._t, 3)
         self._t = t
+
+
+def _rejoin_joint_separated(labels: np.ndarray, bone: np.ndarray, joint: np.ndarray, target: int,
+                            keep_ids, spacing) -> int:
+    """Give back to the mandible bone that a false joint space cut off it (in place on ``labels``).
+
+    A joint space lies between two bones; a valley between cortical plates inside one bone
+    (cancellous bone under the chin's thick inferior cortex) looks the same to
+    :func:`_joint_space`, and the cut leaves a piece of the mandible without a marker or with
+    its own. Such a piece touches, directly or across joint-space voxels, the mandible and
+    nothing else, and is smaller than ``JOINT_REJOIN_MAX_FRACTION`` of it (the skull, which also
+    meets the mandible only at its joints, is larger). Unlabelled bone components count as
+    pieces. Returns the voxels given back.
+    """
+    keep = set(int(k) for k in keep_ids)
+    lab = labels.copy()
+    free, n_free = ndi.label(bone & (labels == 0), _CONN6)
+    off = int(labels.max()) + 1
+    lab[free > 0] = free[free > 0] + off
+    sizes = np.bincount(lab.ravel())
+    mand = int(sum(sizes[k] for k in keep if k < sizes.size))
+    width = max(2, int(np.ceil(tol.JOINT_VALLEY_MAX_MM / float(np.min(spacing)) - 1e-6))) + 1
+    allowed = joint | bone
+    objs = ndi.find_objects(lab)
+    given = 0
+    for l, sl in enumerate(objs, start=1):
+        if sl is None or l in keep or sizes[l] == 0 or sizes[l] > tol.JOINT_REJOIN_MAX_FRACTION * mand:
+            continue
+        sl = tuple(slice(max(a.start - width, 0), a.stop + width) for a in sl)
+        rr = lab[sl] == l
+        grown = ndi.binary_dilation(rr, _CONN6, iterations=width, mask=allowed[sl])
+        touch = set(np.unique(lab[sl][grown]).tolist()) - {0, l}
+        if touch and touch <= keep:
+            labels[sl][rr] = target
+            given += int(np.count_nonzero(rr))
+    return given
 
 
 def _seed_label(lab: np.ndarray, seed: np.ndarray, r: float, sp: np.ndarray) -> int:

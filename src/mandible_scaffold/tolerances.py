@@ -253,11 +253,20 @@ MESH_CUT_PLANARITY_MM = 0.25
 MESH_SMALL_HOLE_MM = 6.0
 #: Faces within this of a plane (all three corners) are on a cut face (open samples), mm.
 MESH_CUT_FACE_TOL_MM = 1e-3
-#: The scaffold's porosity from mesh volumes (practical) may differ from the design's (exact union
-#: of the n-gonal channels) by this fraction of the design value before it is a serious warning:
-#: boundary cells move it by a few percent (phantom sample: +0.2 %); more means the lattice or
-#: the Boolean went wrong.
-POROSITY_DESIGN_MAX_REL_DIFF = 0.15
+
+# --------------------------------------------------------------------------- shape prior (coarse CT)
+# Soft bone map for fitting the mean mandible: a ramp from the lower to the upper HU (partial
+# volume of a 1-2 mm cortex in 3-5 mm voxels spans soft tissue to a few hundred HU above it).
+PRIOR_BONE_SOFT_HU = (150.0, 700.0)
+# Soft-tissue shell around the mean mandible (mm) and the weight of bone found in it.
+PRIOR_SHELL_MM = 8.0
+PRIOR_SHELL_WEIGHT = 0.5
+# Global search: isotropic grid (mm), head nod range and step (deg), isotropic scales.
+PRIOR_SEARCH_GRID_MM = 5.0
+PRIOR_PITCH_RANGE_DEG = 30.0
+PRIOR_PITCH_STEP_DEG = 10.0
+PRIOR_SCALES = (0.85, 1.0, 1.15)
+PRIOR_REFINE_MAX_EVAL = 800
 
 # --------------------------------------------------------------------------- scaffold properties
 #: Voxels across the thinnest designed feature min(2r, t - 2r) for the property voxelisation: a
@@ -283,13 +292,11 @@ SOLID_MODULUS_GPA = 0.35
 #: Trabecular bone: Young's modulus (GPa) and intrinsic permeability (m^2).
 TRABECULAR_MODULUS_GPA = (0.01, 2.0)
 TRABECULAR_PERMEABILITY_M2 = (1e-11, 1e-8)
-#: Defect across the midline (teeth: hu): the crest is read on the stumps up to this far (mm) beyond
-#: the defect's bounding box along each axis, so at least one tooth beside each cut is in view
-#: (a premolar is 7 mm wide) ...
-TEETH_MIDLINE_STUMP_REACH_MM = 8.0
-#: ... from repair-surface points more than this (mm) outside the region: the lofted repair over the
-#: defect carries the stumps' crowns, not the crest.
-TEETH_MIDLINE_REGION_MARGIN_MM = 1.0
+# Local refinement bounds around the global optimum: angles (deg), scale factor range per axis,
+# shift (mm).
+PRIOR_REFINE_ANGLE_DEG = 12.0
+PRIOR_REFINE_SCALE_RANGE = (0.85, 1.18)
+PRIOR_REFINE_SHIFT_MM = 12.0
 
 # --------------------------------------------------------------------------- one-stump defects
 #: A one-stump defect (ramus, angle, condyle or the whole half behind a body cut) may hold up to
@@ -307,6 +314,91 @@ REPAIR_WARP_BAND_MM = 4.0
 REPAIR_WARP_BLEND_MM = 25.0
 #: ... and the spline's smoothing (sum of squared misfit against bending energy).
 REPAIR_WARP_SMOOTHING = 1.0
+# A seed point must lie where the fitted prior is at least this likely mandible.
+PRIOR_SEED_MIN_P = 0.3
 #: Symmetry fit with a defect: refits after re-selecting the samples whose mirror image lands
 #: outside the defect (the selection moves with the mirror).
 SYMMETRY_EXCLUSION_ROUNDS = 3
+
+# --------------------------------------------------------------------------- segmentation quality
+# Adult mandible volume (cm^3): clinical segmentations hold 32-94 cm^3 (shared masks); the score
+# falls to 0 at half the lower and 1.5x the upper bound.
+QUALITY_VOLUME_CM3 = (25.0, 130.0)
+# Dice of the mask with the mean mandible fitted to it: 0 at the first, 1 at the second value.
+QUALITY_SHAPE_DICE = (0.45, 0.65)
+# Median mirrored share by arch sector: 0 at the first, 1 at the second value.
+QUALITY_SYMMETRY = (0.4, 0.7)
+# A condyle is present when the mask comes within this distance (mm) of the fitted top.
+QUALITY_CONDYLE_MM = 15.0
+# Arch sectors (deg about the arch centre) and the body's half angle; the inferior-border band
+# (mm above the lowest point of the mean mandible in a sector) and the share of it the mask must
+# cover.
+QUALITY_ARCH_SECTOR_DEG = 12.0
+QUALITY_BODY_HALF_ANGLE_DEG = 60.0
+QUALITY_BORDER_BAND_MM = 6.0
+QUALITY_BORDER_MIN_COVER = 0.4
+# Default threshold of the plausibility score (segmentation.min_quality).
+QUALITY_MIN_SCORE = 0.5
+# Coarse grids: voxels (geometric mean edge, mm) larger than this lose the thin cortex to partial
+# volume; the mandible is then found with the shape prior, and the lower HU bound adapted.
+COARSE_VOXEL_MM = 2.0
+# The paper's window assumes voxels of at most this size (mm, its 1 mm slice rule); at a voxel of
+# edge s a cortex this thick fills about CORTEX_MM / s of it, so the lower bound is brought that
+# far toward soft tissue.
+CORTEX_MM = 1.0
+# Soft tissue level (HU) is the median of the body's voxels in this range.
+SOFT_TISSUE_HU_RANGE = (-100.0, 150.0)
+# The shape-prior mask: bone above the adapted bound where the fitted prior is at least this.
+PRIOR_BAND_P = 0.05
+QUALITY_GRID_MM = 1.5  # the quality checks run on a mask resampled to about this grid (mm)
+#: The scaffold's porosity from mesh volumes (practical) may differ from the design's (exact union
+#: of the n-gonal channels) by this fraction of the design value before it is a serious warning:
+#: boundary cells move it by a few percent (phantom sample: +0.2 %); more means the lattice or
+#: the Boolean went wrong.
+POROSITY_DESIGN_MAX_REL_DIFF = 0.15
+#: Defect across the midline (teeth: hu): the crest is read on the stumps up to this far (mm) beyond
+#: the defect's bounding box along each axis, so at least one tooth beside each cut is in view
+#: (a premolar is 7 mm wide) ...
+TEETH_MIDLINE_STUMP_REACH_MM = 8.0
+#: ... from repair-surface points more than this (mm) outside the region: the lofted repair over the
+#: defect carries the stumps' crowns, not the crest.
+TEETH_MIDLINE_REGION_MARGIN_MM = 1.0
+# Template points used by the local refinement (a subset: the optimum moves far less than a voxel).
+PRIOR_REFINE_POINTS = 8000
+# Candidates of the global search refined and compared (separate by at least this, mm); their
+# fit score is lowered by this weight times the bone-ness under the chin (context_below),
+# sampled at these depths (mm) under the anterior body (this half angle about the arch centre).
+PRIOR_CANDIDATES = 4
+PRIOR_CANDIDATE_SEPARATION_MM = 30.0
+PRIOR_BELOW_WEIGHT = 0.5
+PRIOR_BELOW_MM = (10.0, 18.0, 26.0)
+PRIOR_BELOW_HALF_ANGLE_DEG = 45.0
+# Bone-ness under the chin (context_below): 0 score at the first, 1 at the second value.
+QUALITY_BONE_BELOW = (0.35, 0.15)
+# A slice holds the patient when at least this share of it is above this HU (else it is padding
+# outside the scanned field of view, as radiotherapy exports fill it with -1024).
+BODY_MIN_HU = -500.0
+BODY_MIN_SLICE_FRACTION = 0.02
+# Quick refinement of each global-search candidate (evaluations) before the winner's full one.
+PRIOR_CANDIDATE_MAX_EVAL = 250
+# A piece cut off the mandible by a false joint space (a valley inside one bone) is given back
+# when it touches only the mandible and is at most this fraction of it.
+JOINT_REJOIN_MAX_FRACTION = 0.5
+#: A stump fit uses bone within this many RMS radii of the cut section's centre, across the arch.
+REPAIR_WARP_ACROSS = 1.6
+# The defect region is grown by this margin (mm) before it is excluded from the quality checks.
+QUALITY_DEFECT_MARGIN_MM = 5.0
+
+# --------------------------------------------------------------------------- (restored after an editing race)
+#: The scaffold's porosity from mesh volumes (practical) may differ from the design's (exact union
+#: of the n-gonal channels) by this fraction of the design value before it is a serious warning:
+#: boundary cells move it by a few percent (phantom sample: +0.2 %); more means the lattice or
+#: the Boolean went wrong.
+POROSITY_DESIGN_MAX_REL_DIFF = 0.15
+#: Defect across the midline (teeth: hu): the crest is read on the stumps up to this far (mm) beyond
+#: the defect's bounding box along each axis, so at least one tooth beside each cut is in view
+#: (a premolar is 7 mm wide) ...
+TEETH_MIDLINE_STUMP_REACH_MM = 8.0
+#: ... from repair-surface points more than this (mm) outside the region: the lofted repair over the
+#: defect carries the stumps' crowns, not the crest.
+TEETH_MIDLINE_REGION_MARGIN_MM = 1.0
