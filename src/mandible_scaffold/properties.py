@@ -31,6 +31,7 @@ Lengths mm, areas mm^2, volumes mm^3, voxel arrays indexed ``[i, j, k]`` along L
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 from typing import Optional, Sequence
 
@@ -66,21 +67,28 @@ def lattice_specific_surface(r: float, t: float) -> dict:
 # --------------------------------------------------------------------------- mesh sums
 
 
+_STL_RECORD = np.dtype([("normal", "<f4", (3,)), ("v", "<f4", (3, 3)), ("attr", "<u2")])
+
+
 def load_triangles(path) -> np.ndarray:
-    """Triangles ``(m, 3, 3)`` float32 mm of an STL file as stored (no vertex welding: what the
-    properties need, at a tenth of the time and memory of a processed mesh)."""
+    """Triangles ``(m, 3, 3)`` float32 mm of an STL file as stored (no vertex welding: all the
+    properties need). A binary STL is mapped as its 50-byte records, one array and no copies (a
+    fine scaffold's 5.8 M triangles: 0.3 GB, where a loaded mesh takes 2-3 GB); ASCII STL and other
+    formats go through trimesh."""
     import trimesh
 
+    path = str(path)
     try:
+        size = os.path.getsize(path)
         with open(path, "rb") as fh:
-            d = trimesh.exchange.stl.load_stl_binary(fh)
-        tri = np.asarray(d["vertices"], dtype=np.float32)[np.asarray(d["faces"])]
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        try:
-            m = trimesh.load(str(path), force="mesh", process=False)
-            tri = np.asarray(m.triangles, dtype=np.float32)
-        except Exception as exc2:  # noqa: BLE001 - either loader's message names the problem
-            raise InputError(f"{path}: not a readable STL mesh ({exc}; {exc2}); re-run the stage that wrote it")
+            head = fh.read(84)
+        n = int(np.frombuffer(head[80:84], dtype="<u4")[0]) if len(head) == 84 else -1
+        if n > 0 and size == 84 + 50 * n:
+            return np.fromfile(path, dtype=_STL_RECORD, offset=84, count=n)["v"]
+        m = trimesh.load(path, force="mesh", process=False)
+        tri = np.asarray(m.triangles, dtype=np.float32)
+    except Exception as exc:  # noqa: BLE001 - any reader failure is the same bad input to the user
+        raise InputError(f"{path}: not a readable mesh file ({exc}); re-run the stage that wrote it") from exc
     if len(tri) == 0:
         raise InputError(f"{path}: no triangles in the mesh file")
     return tri
