@@ -34,6 +34,9 @@ from mandible_scaffold.volume import Volume  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "openkbp_train"
 BAD_DICE = 0.6
+POOR_DICE = 0.8
+# a mask is flagged when its quality score is below the default refusal threshold
+from mandible_scaffold.tolerances import QUALITY_MIN_SCORE as FLAG_BELOW  # noqa: E402
 
 
 def patients(data: Path) -> list[str]:
@@ -74,7 +77,7 @@ def evaluate_case(data: Path, pid: str, settings: SegmentationSettings | None = 
     row.update(found=True, dice=round(dice(m, truth), 4),
                volume_ratio=round(m.sum() / max(truth.sum(), 1), 3),
                seconds=round(time.perf_counter() - t0, 2),
-               score=q.get("score"), flagged=not q.get("passed", True),
+               score=q.get("score"), flagged=(q.get("score") or 0.0) < FLAG_BELOW,
                failed_checks=";".join(r["check"] for r in q.get("reasons", []) if not r.get("ok", True)),
                hu_window=",".join(f"{v:g}" for v in rep.get("hu_window", [])),
                error="")
@@ -97,6 +100,7 @@ def summarise(rows: list[dict]) -> dict:
     flagged = np.array([r["flagged"] for r in rows], bool)
     score = np.array([r["score"] if r["score"] is not None else 0.0 for r in rows], float)
     bad = d < BAD_DICE
+    poor = d < POOR_DICE
     return {
         "cases": len(rows), "found": int(found.sum()), "found_fraction": round(float(found.mean()), 3),
         "dice_median": round(float(np.median(d)), 3), "dice_p10": round(float(np.percentile(d, 10)), 3),
@@ -104,6 +108,8 @@ def summarise(rows: list[dict]) -> dict:
         "below_0.6_flagged": int((bad & flagged).sum()), "flagged": int(flagged.sum()),
         "flagged_but_good": int((flagged & ~bad).sum()),
         "score_auc_good_vs_bad": round(auc(score, ~bad), 3),
+        "below_0.8": int(poor.sum()), "score_auc_vs_0.8": round(auc(score, ~poor), 3),
+        "score_dice_correlation": round(float(np.corrcoef(score, d)[0, 1]), 3) if np.std(score) > 0 else float("nan"),
         "seconds_median": round(float(np.median([r["seconds"] for r in rows])), 2),
     }
 
@@ -114,6 +120,10 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "out" / "eval_segmentation.csv")
     ap.add_argument("--limit", type=int, default=0)
     ap.add_argument("--only", default="")
+    ap.add_argument("--method", default="auto", choices=["auto", "erosion", "shape_prior"],
+                    help="segmentation.method (erosion alone shows how the quality score flags bad masks)")
+    ap.add_argument("--min-quality", type=float, default=None,
+                    help="segmentation.min_quality (0 keeps every mask, to see the score of bad ones)")
     a = ap.parse_args(argv)
     if not a.data.exists():
         print(f"no data at {a.data} (needs ../shared/data/openkbp_train)")
@@ -126,7 +136,10 @@ def main(argv=None) -> int:
         ids = ids[: a.limit]
     rows = []
     for pid in ids:
-        r = evaluate_case(a.data, pid)
+        kw = {"method": a.method}
+        if a.min_quality is not None:
+            kw["min_quality"] = a.min_quality
+        r = evaluate_case(a.data, pid, SegmentationSettings(**kw))
         rows.append(r)
         print(f"{pid:22s} found={r['found']!s:5s} dice={r['dice']:.3f} vol={r['volume_ratio']:.2f} "
               f"score={r['score']} flagged={r['flagged']} {r['seconds']:.1f}s {r.get('error', '')[:120]}",
@@ -143,6 +156,8 @@ def main(argv=None) -> int:
     print(f"| {s['cases']} | {s['found']} ({100 * s['found_fraction']:.1f} %) | {s['dice_median']} | {s['dice_p10']} | "
           f"{s['dice_min']} | {s['below_0.6']} | {s['below_0.6_flagged']} | {s['flagged']} | {s['flagged_but_good']} | "
           f"{s['score_auc_good_vs_bad']} |")
+    print(f"score AUC for Dice >= {POOR_DICE}: {s['score_auc_vs_0.8']} ({s['below_0.8']} cases below); "
+          f"correlation of score and Dice {s['score_dice_correlation']}")
     print(f"median {s['seconds_median']} s per case; per-case figures: {a.out}")
     return 0
 

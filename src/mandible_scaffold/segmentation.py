@@ -208,6 +208,56 @@ def _remove_streaks(bone: np.ndarray, metal: np.ndarray, spacing: np.ndarray) ->
     return info
 
 
+def _run_length(mask: np.ndarray, axis: int) -> np.ndarray:
+    """Length (voxels) of the run of True along ``axis`` through every voxel (0 outside)."""
+    a = np.moveaxis(mask, axis, 0).astype(np.int32)
+    n = a.shape[0]
+    up = np.zeros_like(a)
+    dn = np.zeros_like(a)
+    up[0] = a[0]
+    for k in range(1, n):
+        up[k] = (up[k - 1] + 1) * a[k]
+    dn[-1] = a[-1]
+    for k in range(n - 2, -1, -1):
+        dn[k] = (dn[k + 1] + 1) * a[k]
+    return np.moveaxis(np.where(a > 0, up + dn - 1, 0), 0, axis)
+
+
+def _remove_sheets(bone: np.ndarray, metal: np.ndarray, spacing: np.ndarray) -> dict:
+    """Remove streak *sheets* near metal (in place): bone thin across the slices.
+
+    Dental metal throws streaks within its slices; where they run bright and broad they make
+    flat sheets one or two slices thick, fanned out from the crowns across the mouth (in-plane
+    they are wide, so the in-plane test of :func:`_remove_streaks` keeps them). Bone next to
+    teeth is tall (alveolar process, crowns on roots: a column of bone across many slices), so
+    in the slices of each metal slab (plus ``STREAK_SHEET_MARGIN_SLICES``), bone whose run
+    across the slices is shorter than ``STREAK_SHEET_MIN_MM`` goes, metal present in two
+    consecutive slices (a filling) excepted.
+    """
+    nk = bone.shape[2]
+    ks = np.flatnonzero(metal.any(axis=(0, 1)))
+    info = {"voxels_removed": 0, "min_run_mm": tol.STREAK_SHEET_MIN_MM}
+    if ks.size == 0 or nk < 3:
+        return info
+    m = tol.STREAK_SHEET_MARGIN_SLICES
+    zone = np.zeros(nk, bool)
+    zone[np.clip(np.concatenate([ks + d for d in range(-m, m + 1)]), 0, nk - 1)] = True
+    min_run = max(2, int(np.ceil(tol.STREAK_SHEET_MIN_MM / spacing[2] - 1e-6)))
+    k0, k1 = int(np.flatnonzero(zone)[0]), int(np.flatnonzero(zone)[-1]) + 1
+    lo, hi = max(k0 - min_run, 0), min(k1 + min_run, nk)
+    run = _run_length(bone[:, :, lo:hi], 2)
+    sheet = (run > 0) & (run < min_run)
+    sheet[:, :, :k0 - lo] = False
+    sheet[:, :, k1 - lo:] = False
+    mt = metal[:, :, lo:hi]
+    persistent = mt & (_run_length(mt, 2) >= 2)
+    sheet &= ~persistent
+    n = int(np.count_nonzero(sheet))
+    bone[:, :, lo:hi] &= ~sheet
+    info.update(voxels_removed=n, slices=[k0, k1 - 1])
+    return info
+
+
 def _ball(radius_mm: float, spacing: np.ndarray) -> np.ndarray:
     """Structuring element: the voxel offsets within ``radius_mm`` (anisotropic spacing)."""
     r = np.floor(radius_mm / np.asarray(spacing, float) + 1e-9).astype(int)
@@ -937,6 +987,12 @@ def isolate_mandible(hu: Volume, settings: SegmentationSettings | None = None,
         warns.append({"code": "segmentation_fallback_shape_prior", "serious": False,
                       "message": "the erosion search found no mandible-like bone; the mandible was found by "
                                  "fitting the mean mandible instead (check the renders)"})
+    streak_mm3 = (report.get("streaks") or {}).get("removed_mm3", 0)
+    if streak_mm3:
+        warns.append({"code": "segmentation_metal_streaks_removed", "serious": False,
+                      "message": f"metal artefacts: {streak_mm3 / 1000:.1f} cm^3 of streaks and streak sheets in the "
+                                 f"bone window removed near metal (slices "
+                                 f"{(report['streaks'].get('sheets') or {}).get('slices')}); check the teeth in the renders"})
     if coarse:
         info = report.get("hu_window_adapted") or {}
         warns.append({"code": "segmentation_coarse_grid", "serious": False,
@@ -949,8 +1005,10 @@ def isolate_mandible(hu: Volume, settings: SegmentationSettings | None = None,
             why = fallback["why"].split(": ", 1)[-1]
             before = f"{why.split('. Give a point')[0]}; the mean mandible fitted instead gives a mask that "
         err = InputError(
-            f"{src}: {before or 'the '}mandible mask is implausible (quality score {q['score']:.2f}, below "
-            f"segmentation.min_quality {s.min_quality:g}): {'; '.join(bad) or 'low scores on every check'}. "
+            f"{src}: {before or 'the '}mandible mask is implausible (quality score {q['score']:.2f}"
+            f"{', below segmentation.min_quality %g' % s.min_quality if q['score'] < s.min_quality else ''}"
+            f"{'; a check failed outright' if q['score'] >= s.min_quality else ''}): "
+            f"{'; '.join(bad) or 'low scores on every check'}. "
             f"Look at the segmentation; give a point inside the mandible as segmentation.seed_mm (LPS mm), "
             f"check the HU window (segmentation.hu_min/hu_max, input rescale), use a ready mask "
             f"(input.kind: mask), or, if the mask is right (e.g. a resected mandible), lower "
@@ -1084,6 +1142,9 @@ def isolate_by_erosion(hu: Volume, settings: SegmentationSettings | None = None)
 
     _tick = _Timer(report)
     report["streaks"] = _remove_streaks(B, M, spacing)
+    report["streaks"]["sheets"] = _remove_sheets(B, M, spacing)
+    report["streaks"]["removed_mm3"] = round(
+        (report["streaks"]["voxels_removed"] + report["streaks"]["sheets"]["voxels_removed"]) * vv, 0)
     B, n_islands = _remove_islands(B, int(np.ceil(s.min_island_mm3 / vv)))
     report["islands_removed"] = n_islands
     if not B.any():

@@ -9,6 +9,9 @@ mask (:mod:`mandible_scaffold.shape_prior`):
 ``shape``
     agreement (Dice) of the mask with the mean mandible fitted to it: a U-shaped arch with two
     rami (a mask fused with the maxilla or holding a piece of skull does not fit);
+``completeness``
+    the mask's volume against that of the mean mandible fitted to it (thin bone lost, or grown
+    into the neighbours);
 ``symmetry``
     the share of the mask whose mirror image across the fitted mid-sagittal plane is mask too,
     the median over arch sectors (a defect removes a few sectors, not the median);
@@ -24,7 +27,8 @@ mask (:mod:`mandible_scaffold.shape_prior`):
 
 Each check has a sub-score in 0..1 (a ramp between a failing and a passing value, stated in
 :mod:`tolerances`); the plausibility score is their geometric mean. Below
-``segmentation.min_quality`` the segmentation is refused with the reasons.
+``segmentation.min_quality``, or with any check below ``QUALITY_CHECK_FLOOR``, the segmentation is
+refused with the reasons.
 """
 
 from __future__ import annotations
@@ -123,6 +127,17 @@ def quality_account(mask: Volume, frame=None, exclude: np.ndarray | None = None,
         f"agreement with the mean mandible fitted to the mask: Dice {dice:.2f} (arch with rami; "
         f"below {good:g} it is {'not ' if s_shape < 0.5 else ''}mandible-like)")
 
+    # completeness: the mask against the mean mandible fitted to it (same size and pose); a
+    # mask of the cortex alone (thin bone lost to partial volume) or one grown into neighbours
+    # is far from 1
+    ratio = np.count_nonzero(m & keep) / max(np.count_nonzero(core & keep), 1)
+    lo_r, hi_r = tol.QUALITY_FILL_RATIO
+    s_fill = min(_ramp(ratio, lo_r[0], lo_r[1]), _ramp(ratio, hi_r[1], hi_r[0]))
+    add("completeness", round(float(ratio), 3), s_fill,
+        f"mask volume {ratio:.2f} x that of the mean mandible fitted to it"
+        + ("" if s_fill >= 0.5 else (" (bone lost: thin cortex at coarse voxels? check the HU window)" if ratio < 1
+                                     else " (grown into neighbouring bone?)")))
+
     lm = template_landmarks(t)
     Ainv = np.linalg.inv(fit.A)
     flip = np.diag([-1.0, 1.0, 1.0])
@@ -169,6 +184,13 @@ def quality_account(mask: Volume, frame=None, exclude: np.ndarray | None = None,
         else:
             d = np.inf
         ok = d <= r
+        if not ok:
+            # the fitted condyle may sit off a condyle of another shape: the ramus of that side
+            # reaching the condyle's height counts as well
+            sgn = 1.0 if side == "left" else -1.0
+            qs = q[(q[:, 0] * sgn > 15.0) & (q[:, 1] > lm["arch_centre"][1] - 10.0)]
+            top = float(qs[:, 2].max()) if len(qs) else -np.inf
+            ok = top >= lm[f"condyle_{side}"][2] - r
         cond_scores.append(1.0 if ok else 0.0)
         cond_msgs.append(f"{side} condyle {'present' if ok else 'missing'}"
                          + (f" ({d:.1f} mm from the expected top)" if np.isfinite(d) else ""))
@@ -216,7 +238,10 @@ def quality_account(mask: Volume, frame=None, exclude: np.ndarray | None = None,
 
     scores = np.array([max(r["score"], 0.01) for r in reasons])
     score = float(np.exp(np.mean(np.log(scores))))
-    return {"score": round(score, 3), "threshold": min_quality, "passed": bool(score >= min_quality),
+    # one check failing outright (a mask in the wrong place, a condyle missing) is enough
+    floor_ok = bool(scores.min() >= tol.QUALITY_CHECK_FLOOR)
+    return {"score": round(score, 3), "threshold": min_quality, "check_floor": tol.QUALITY_CHECK_FLOOR,
+            "passed": bool(score >= min_quality and floor_ok),
             "reasons": reasons, "fit": {**{k: v for k, v in fit.params.items() if not k.startswith("_")},
                                               "fit_score": round(fit.score, 4)}}
 

@@ -302,12 +302,15 @@ def _global_search(bone: np.ndarray, vol: Volume, pts: np.ndarray, w: np.ndarray
             valid = np.where(allowed, valid, -np.inf)
         # the best few separate maxima of this pose (the arch can fit the cranium or the
         # shoulders too: the candidates are told apart after refinement by their context)
-        peaks = valid == ndi.maximum_filter(valid, size=max(3, int(round(tol.PRIOR_CANDIDATE_SEPARATION_MM / g))))
-        flat = np.flatnonzero(peaks & np.isfinite(valid))
-        top = flat[np.argsort(valid.ravel()[flat])[::-1][:tol.PRIOR_CANDIDATES]]
-        for f in top:
-            n = np.array(np.unravel_index(int(f), valid.shape))
-            cands.append((float(valid[tuple(n)]) / wsum, pitch, ls, lo_w + (n - (kshape - 1) - off) * g))
+        rad = max(1, int(round(tol.PRIOR_CANDIDATE_SEPARATION_MM / g)))
+        work = np.array(valid, np.float32)
+        for _ in range(tol.PRIOR_CANDIDATES):
+            f = int(np.argmax(work))
+            n = np.array(np.unravel_index(f, work.shape))
+            if not np.isfinite(work[tuple(n)]):
+                break
+            cands.append((float(work[tuple(n)]) / wsum, pitch, ls, lo_w + (n - (kshape - 1) - off) * g))
+            work[tuple(slice(max(c - rad, 0), c + rad + 1) for c in n)] = -np.inf
     if not cands:
         raise ValueError("no pose of the mean mandible holds the seed point inside the scan")
     cands.sort(key=lambda c: -c[0])
@@ -349,7 +352,8 @@ def fit_template(hu: Volume, template: Template | None = None, frame=None,
     best = None
     quick = len(starts) > 1
     for rank, (score0, p0, base) in enumerate(starts):
-        fit = _refine(bone, hu, t, pts, w, p0, base, seed_mm, tol.PRIOR_CANDIDATE_MAX_EVAL if quick else None)
+        fit = _refine(bone, hu, t, pts, w, p0, base, seed_mm,
+                      tol.PRIOR_CANDIDATE_MAX_EVAL if quick else (tol.PRIOR_RECHECK_MAX_EVAL if init else None))
         below = context_below(bone, hu, fit, t) if init is None else 0.0
         fit.params["global_search"] = {"rank": rank, "score": round(float(score0), 4),
                                        "nod_deg": round(float(p0[1]), 2), "scale": round(float(np.exp(p0[3])), 3)}

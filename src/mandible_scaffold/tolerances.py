@@ -266,7 +266,7 @@ PRIOR_SEARCH_GRID_MM = 5.0
 PRIOR_PITCH_RANGE_DEG = 30.0
 PRIOR_PITCH_STEP_DEG = 10.0
 PRIOR_SCALES = (0.85, 1.0, 1.15)
-PRIOR_REFINE_MAX_EVAL = 800
+PRIOR_REFINE_MAX_EVAL = 500
 
 # --------------------------------------------------------------------------- scaffold properties
 #: Voxels across the thinnest designed feature min(2r, t - 2r) for the property voxelisation: a
@@ -325,7 +325,9 @@ SYMMETRY_EXCLUSION_ROUNDS = 3
 # falls to 0 at half the lower and 1.5x the upper bound.
 QUALITY_VOLUME_CM3 = (25.0, 130.0)
 # Dice of the mask with the mean mandible fitted to it: 0 at the first, 1 at the second value.
-QUALITY_SHAPE_DICE = (0.45, 0.65)
+# The mean is of clinical contours without the teeth; a mask holds the lower teeth (the phantom's
+# tall crowned body scores 0.54-0.59, OpenKBP masks 0.7-0.85).
+QUALITY_SHAPE_DICE = (0.35, 0.55)
 # Median mirrored share by arch sector: 0 at the first, 1 at the second value.
 QUALITY_SYMMETRY = (0.4, 0.7)
 # A condyle is present when the mask comes within this distance (mm) of the fitted top.
@@ -364,7 +366,7 @@ TEETH_MIDLINE_STUMP_REACH_MM = 8.0
 #: defect carries the stumps' crowns, not the crest.
 TEETH_MIDLINE_REGION_MARGIN_MM = 1.0
 # Template points used by the local refinement (a subset: the optimum moves far less than a voxel).
-PRIOR_REFINE_POINTS = 8000
+PRIOR_REFINE_POINTS = 5000
 # Candidates of the global search refined and compared (separate by at least this, mm); their
 # fit score is lowered by this weight times the bone-ness under the chin (context_below),
 # sampled at these depths (mm) under the anterior body (this half angle about the arch centre).
@@ -402,3 +404,15 @@ TEETH_MIDLINE_STUMP_REACH_MM = 8.0
 #: ... from repair-surface points more than this (mm) outside the region: the lofted repair over the
 #: defect carries the stumps' crowns, not the crest.
 TEETH_MIDLINE_REGION_MARGIN_MM = 1.0
+# Refinement of a scan's fit onto the finished mask (quality account), evaluations.
+PRIOR_RECHECK_MAX_EVAL = 300
+# Streak sheets: in the slices of a metal slab (and this many either side), bone whose run across
+# the slices is shorter than this (mm) is streak (the alveolar process and the crowns on their
+# roots run across many slices).
+STREAK_SHEET_MIN_MM = 5.0
+STREAK_SHEET_MARGIN_SLICES = 2
+# Mask volume / fitted mean-mandible volume: score 0 -> 1 between the first pair (too little),
+# 1 -> 0 between the second pair (too much).
+# (the crowns and a taller body than the toothless mean: the phantom's mask is 2.0x)
+QUALITY_FILL_RATIO = ((0.45, 0.7), (2.3, 3.0))
+QUALITY_CHECK_FLOOR = 0.25  # a mask with any check scoring below this is refused, whatever the mean
