@@ -6,6 +6,10 @@ written once to an NRRD; each run is a fresh subprocess (so ``ru_maxrss`` is tha
 that loads it, isolates the mandible and builds the smoothed mesh.
 
     python benchmarks/bench_reconstruction.py [--runs 3] [--keep DIR]
+    python benchmarks/bench_reconstruction.py --ct ../shared/data/openkbp_train/train-pats_pt_1_ct.nii.gz
+
+With ``--ct`` any CT file (NIfTI/NRRD of HU) is timed instead; target for a 128^3 CT: <= 3 s
+(the coarse radiotherapy grids of OpenKBP, 128 x 128 x 128, go through the shape prior).
 """
 
 from __future__ import annotations
@@ -23,10 +27,13 @@ import json, resource, sys, time
 import numpy as np
 t0 = time.perf_counter()
 from mandible_scaffold.volume import load_nrrd
+from mandible_scaffold.ctio import read_volume_file
 from mandible_scaffold.segmentation import isolate_mandible
 from mandible_scaffold.surface import mask_to_mesh
 from mandible_scaffold.config import SegmentationSettings, SurfaceSettings
-hu = load_nrrd(sys.argv[1])
+import warnings
+warnings.simplefilter("ignore")
+hu = load_nrrd(sys.argv[1]) if sys.argv[1].endswith(".nrrd") else read_volume_file(sys.argv[1])
 t1 = time.perf_counter()
 mask, rep = isolate_mandible(hu, SegmentationSettings())
 t2 = time.perf_counter()
@@ -34,7 +41,8 @@ mesh = mask_to_mesh(mask, SurfaceSettings())
 t3 = time.perf_counter()
 print(json.dumps({"load_s": t1 - t0, "isolate_s": t2 - t1, "mesh_s": t3 - t2, "wall_s": t3 - t1,
                   "peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
-                  "erosion_mm": rep["erosion_mm"], "mask_mm3": rep["volume_mm3"],
+                  "method": rep["method_used"], "quality": rep["quality"]["score"],
+                  "erosion_mm": rep.get("erosion_mm", -1.0), "mask_mm3": rep["volume_mm3"],
                   "mesh_mm3": float(mesh.volume), "faces": int(len(mesh.faces)),
                   "shape": list(hu.shape)}))
 """
@@ -44,6 +52,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--keep", type=Path, default=None, help="folder for the phantom CT (default: temporary)")
+    ap.add_argument("--ct", type=Path, default=None, help="time this CT file instead of the phantom")
     args = ap.parse_args()
 
     from mandible_scaffold.config import PhantomSettings
@@ -52,7 +61,7 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         folder = args.keep or Path(tmp)
-        ct = Path(folder) / "bench_ct.nrrd"
+        ct = args.ct or Path(folder) / "bench_ct.nrrd"
         if not ct.exists():
             ph = make_phantom(PhantomSettings())
             save_volume(ct, ph.ct)
@@ -64,8 +73,12 @@ def main() -> None:
             print(f"run {i + 1}: " + ", ".join(f"{k} {v:.2f}" if isinstance(v, float) else f"{k} {v}"
                                                for k, v in runs[-1].items()), flush=True)
     med = {k: statistics.median(r[k] for r in runs) for k in ("wall_s", "isolate_s", "mesh_s", "peak_rss_gib")}
-    ok = med["wall_s"] <= 15 and med["peak_rss_gib"] <= 3
-    print(json.dumps({"median": med, "runs": len(runs), "target": {"wall_s": 15, "peak_rss_gib": 3},
+    import os
+
+    target = 3.0 if runs[0]["shape"] == [128, 128, 128] else 15.0
+    ok = med["wall_s"] <= target and med["peak_rss_gib"] <= 3
+    print(json.dumps({"median": med, "runs": len(runs), "load_avg": os.getloadavg()[0],
+                      "target": {"wall_s": target, "peak_rss_gib": 3},
                       "meets_target": ok}, indent=2))
 
 

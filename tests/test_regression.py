@@ -244,3 +244,28 @@ def test_sample_prosthesis_keeps_no_crowns(runs, name):
     mesh = trimesh.load(case_dir / "prosthesis.stl", force="mesh")
     left = int(np.count_nonzero(mesh.contains(crowns)))
     assert left <= 0.02 * len(crowns), f"{name}: {left * vv:.0f} of {len(crowns) * vv:.0f} mm³ of crowns left"
+
+
+@pytest.mark.workflow
+def test_sample_prosthesis_covers_the_true_defect_bone(runs):
+    """Issue 8: the segmentation must not lose bone that the repair would mirror into the
+    prosthesis (the sample's chin border once went: the prosthesis held about 81 % of the true
+    defect bone, 55 % of its lowest 10 mm). Truth: the phantom's mandible-bone voxels (label 1,
+    intact labels) inside the removed defect region."""
+    import trimesh
+
+    from mandible_scaffold import phantom as P
+    from mandible_scaffold.volume import load_nrrd
+
+    case_dir = finished(runs["first"]["phantom_left"])
+    labels = load_nrrd(case_dir / "phantom" / "truth" / "labels.nrrd")
+    defect = load_nrrd(case_dir / "phantom" / "truth" / "defect.nrrd")
+    pts = labels.index_to_world(np.argwhere((labels.data == P.MANDIBLE) & (defect.data > 0)).astype(float))
+    assert len(pts) * float(np.prod(labels.spacing)) > 5000, "the defect held bone"
+    rng = np.random.default_rng(0)
+    pts = pts[rng.choice(len(pts), min(len(pts), 20000), replace=False)]
+    mesh = trimesh.load(case_dir / "prosthesis.stl", force="mesh")
+    inside = mesh.contains(pts)
+    assert inside.mean() >= 0.97, f"prosthesis covers {inside.mean():.3f} of the true defect bone"
+    low = pts[:, 2] <= pts[:, 2].min() + 10.0
+    assert inside[low].mean() >= 0.9, f"lowest 10 mm covered {inside[low].mean():.3f}"

@@ -61,7 +61,9 @@ def _scanned(hu: Volume, xyz: np.ndarray) -> bool:
     k_axis = int(np.argmax(np.abs(hu.direction[2])))
     ijk = hu.world_to_index(np.asarray(xyz, float)[None])[0]
     k = int(np.clip(np.rint(ijk[k_axis]), 0, hu.shape[k_axis] - 1))
-    sl = np.take(hu.data, k, axis=k_axis)
+    idx = [slice(None, None, 4)] * 3
+    idx[k_axis] = k
+    sl = hu.data[tuple(idx)]
     return bool(np.count_nonzero(sl > tol.BODY_MIN_HU) >= tol.BODY_MIN_SLICE_FRACTION * sl.size)
 
 
@@ -116,7 +118,7 @@ def quality_account(mask: Volume, frame=None, exclude: np.ndarray | None = None,
         return {"score": 0.0, "threshold": min_quality, "passed": False, "reasons": reasons, "fit": None}
 
     if fit is None:
-        fit = fit_template(mask, t, frame, bone=m.astype(np.float32), init=init)
+        fit = fit_template(mask, t, frame, bone=m.astype(np.float32), init=init, candidates=1)
     P = prior_on_grid(fit, mask, t)
     core = P >= 0.5
     keep = np.ones(m.shape, bool) if exclude is None else ~np.asarray(exclude, bool)

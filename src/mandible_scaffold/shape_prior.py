@@ -325,7 +325,7 @@ def _global_search(bone: np.ndarray, vol: Volume, pts: np.ndarray, w: np.ndarray
 
 def fit_template(hu: Volume, template: Template | None = None, frame=None,
                  pitch_range_deg: float = tol.PRIOR_PITCH_RANGE_DEG, bone: np.ndarray | None = None,
-                 seed_mm=None, init: "Fit | None" = None) -> Fit:
+                 seed_mm=None, init: "Fit | None" = None, candidates: int | None = None) -> Fit:
     """Pose (turn, nod, roll, three scales, translation) of the template that best matches the bone.
 
     1. Global search (:func:`_global_search`): head nods (pitch) within ``pitch_range_deg`` and
@@ -338,7 +338,9 @@ def fit_template(hu: Volume, template: Template | None = None, frame=None,
     ``bone``: a bone map (0..1) on the grid of ``hu`` to fit instead of :func:`soft_bone` of its
     HU (e.g. a finished mask, to measure how mandible-like it is). ``seed_mm``: a point (LPS mm)
     the fitted mandible must hold (prior at least ``PRIOR_SEED_MIN_P``). ``init``: start the
-    refinement from this fit and skip the global search.
+    refinement from this fit and skip the global search. ``candidates``: how many separate
+    optima of the global search to refine and compare (default ``PRIOR_CANDIDATES``; a clean
+    mask has one bone, so one is enough).
     """
     t = template or load_template()
     pts, w = template_weights(t)
@@ -347,8 +349,9 @@ def fit_template(hu: Volume, template: Template | None = None, frame=None,
     if init is not None:
         starts = [(init.score, np.array(init.params["_p"], float), np.asarray(init.params["_base_R"], float))]
     else:
+        found = _global_search(bone, hu, pts, w, base_R, pitch_range_deg, seed_mm)
         starts = [(c[0], np.array([0.0, c[1], 0.0, c[2], c[2], c[2], *c[3]]), base_R)
-                  for c in _global_search(bone, hu, pts, w, base_R, pitch_range_deg, seed_mm)]
+                  for c in found[:candidates or tol.PRIOR_CANDIDATES]]
     best = None
     quick = len(starts) > 1
     for rank, (score0, p0, base) in enumerate(starts):
