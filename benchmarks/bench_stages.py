@@ -56,7 +56,8 @@ r, t, n = float(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
 P = trimesh.load(sys.argv[1], force="mesh") if sys.argv[1] != "-" else L.bone_like_solid()
 t0 = time.perf_counter()
 S, _, rep = L.make_scaffold(P, {"radius_mm": r, "spacing_mm": t, "segments": n}, with_negative=False)
-print(json.dumps({"wall_s": time.perf_counter() - t0, "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e6,
+ru = resource.getrusage(resource.RUSAGE_SELF)
+print(json.dumps({"wall_s": time.perf_counter() - t0, "cpu_s": ru.ru_utime + ru.ru_stime, "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e6,
                   "triangles": len(S.faces), "memory_estimate": rep["memory_estimate"], "timings": rep["timings_s"]}))
 """
 
@@ -164,10 +165,13 @@ def summarise(lat, runs: list[dict], library: list[dict]) -> dict:
                     "cpu_s": median([sum(r[st]["cpu_s"] or 0 for st in STAGES) for r in done]),
                     "max_rss_mb": median([max(r[st]["max_rss_mb"] or 0 for st in STAGES) for r in done])}
     ok = [x for x in library if "error" not in x]
-    res["library"] = {"s": median([x["wall_s"] for x in ok]), "peak_mb": median([x["peak_mb"] for x in ok]),
+    res["library"] = {"s": median([x["wall_s"] for x in ok]), "cpu_s": median([x.get("cpu_s") for x in ok]),
+                      "peak_mb": median([x["peak_mb"] for x in ok]),
                       "memory_estimate_mb": ok[0]["memory_estimate"]["peak_mb"] if ok else None}
     if res["scaffold"]["s"] and res["library"]["s"]:
         res["scaffold_over_library"] = round(res["scaffold"]["s"] / res["library"]["s"], 2)
+    if res["scaffold"]["cpu_s"] and res["library"]["cpu_s"]:
+        res["scaffold_over_library_cpu"] = round(res["scaffold"]["cpu_s"] / res["library"]["cpu_s"], 2)
     if res["scaffold"]["max_rss_mb"] and res["library"]["memory_estimate_mb"]:
         res["estimate_over_scaffold_peak"] = round(res["library"]["memory_estimate_mb"] / res["scaffold"]["max_rss_mb"], 2)
     errors = [r["error"] for r in runs if r.get("error")]
