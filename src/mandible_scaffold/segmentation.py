@@ -5,10 +5,13 @@ base (temporomandibular joint), the lower teeth meet the upper teeth in occlusio
 streaks, calcified ligaments or partial volume may bridge it to the spine or hyoid. A plain
 threshold plus connected components therefore returns mandible, skull and spine as one piece.
 
-Method (:func:`isolate_mandible`), chosen to work on CTs it was not tuned to:
+Method (:func:`isolate_mandible`; the erosion path, :func:`isolate_by_erosion`, runs the steps
+named after each item), chosen to work on CTs it was not tuned to:
 
-1. **Bone window** ``hu_min <= HU <= hu_max``; **metal** is ``HU > hu_max`` or, when the scanner
-   clips, the saturated maximum value. Metal is added to the bone (fillings belong to teeth).
+1. **Bone window** (:func:`_clean_bone`, which also crops to the bone and does steps 2-3 and
+   the joint-space cut below): ``hu_min <= HU <= hu_max``; **metal** is ``HU > hu_max`` or, when
+   the scanner clips, the saturated maximum value. Metal is added to the bone (fillings belong
+   to teeth).
 2. **Streaks**: in each slab of slices holding metal (plus one slice either side), bone that is
    thin in-plane (removed by a 2-D opening of radius ``STREAK_HALF_WIDTH_MM``) or fleeting (in
    fewer than 2 of 3 consecutive slices: streak patterns change from slice to slice, anatomy does
@@ -19,10 +22,12 @@ Method (:func:`isolate_mandible`), chosen to work on CTs it was not tuned to:
 3. **Islands** below ``min_island_mm3`` are removed; with ``fill_cavities``, enclosed axial
    holes up to ``CANCELLOUS_HOLE_MAX_MM2`` (cancellous bone inside cortical rings) are filled so
    that the erosion sees the real thickness of the ramus and condylar neck.
-4. **Mid-sagittal frame**: the plane of mirror symmetry of the bone (reflection search over head
-   turn and roll); the anatomical tests below are made in this frame.
-5. **Progressive erosion**: the Euclidean distance to the background (in mm, so anisotropic
-   voxels are handled exactly) is computed once; ``distance > r`` is the bone eroded by ``r``.
+4. **Mid-sagittal frame** (:func:`_head_frame`): the plane of mirror symmetry of the bone
+   (reflection search over head turn and roll); the anatomical tests below are made in this frame.
+5. **Progressive erosion** (:func:`_erosion_search`, on the grid of :func:`_search_grid`; the
+   seed voxel from :func:`_seed_voxel`): the Euclidean distance to the background (in mm, so
+   anisotropic voxels are handled exactly) is computed once; ``distance > r`` is the bone eroded
+   by ``r``.
    ``r`` grows in small steps up to ``max_separation_mm`` until one eroded component looks like
    a mandible: extents (the left-right one symmetric about the mid-sagittal plane) and volume in
    the ranges of ``tolerances.MANDIBLE_*`` and an arch open posteriorly: bone across the midline
@@ -34,7 +39,8 @@ Method (:func:`isolate_mandible`), chosen to work on CTs it was not tuned to:
    front (rejects the maxilla). With ``seed_mm`` the component holding the seed is followed
    instead and only its size is checked. Fine scans are searched on a coarse grid
    (``tolerances.SEPARATION_GRID_MM``).
-6. **Geodesic reconstruction**: a marker-based watershed of the negated distance map, inside
+6. **Geodesic reconstruction** (:meth:`_Grid.grow`, inside :func:`_erosion_search`): a
+   marker-based watershed of the negated distance map, inside
    the original bone mask, grows every eroded component back; fronts meet where the bone is
    narrowest (the joint space). The regions of small components (loose teeth, coronoid tips)
    then join, smallest first, the region they share most faces with; regions below
@@ -45,11 +51,13 @@ Method (:func:`isolate_mandible`), chosen to work on CTs it was not tuned to:
    mirror images of each other across it, together of mandible-like extents and volume, an arch
    open posteriorly with a gap at the front (:func:`_pair_arch`), below and in front of the
    largest other bone (skull with spine); rami are judged on the grown-back pair. Both are kept.
-7. **Segmental defect**: another separate piece of at least ``MANDIBLE_FRAGMENT_MIN_MM3`` whose
+7. **Segmental defect** (:func:`_defect_fragments`): another separate piece of at least
+   ``MANDIBLE_FRAGMENT_MIN_MM3`` whose
    mirror image across the mid-sagittal plane lies on the kept mandible (a ramus stump, or the
    other half) and which reaches the lower half of the mandible's height
    (``MANDIBLE_FRAGMENT_LOW_FRACTION``: crowns and maxilla do not) is mandible too.
-8. **Occlusal split**: crowns in occlusion touch or overlap, and a molar contact can be wider
+8. **Occlusal split** (:func:`_fine_separation`, with the full-resolution watershed and the
+   joint-space steps below): crowns in occlusion touch or overlap, and a molar contact can be wider
    than the tooth's neck, so neither the erosion nor contact areas separate the arches. The
    occlusal plane is found from the enamel (``TEETH_ENAMEL_MIN_HU``, and fillings): lower crowns'
    occlusal enamel faces up just below it, upper crowns' faces down just above it. In the dental
@@ -58,7 +66,8 @@ Method (:func:`isolate_mandible`), chosen to work on CTs it was not tuned to:
    cut mask; the cut layer on the lower side goes back to the mandible. Without facing enamel
    (edentulous, mouth open) nothing is cut. Known limitation: a plane, not the curved occlusal
    surface (curve of Spee), and upper incisors overlapping the lower ones (overbite) below it.
-9. **Closing and cavities**: a closing of the mandible mask by ``MASK_CLOSING_MM`` (tunnels and
+9. **Closing and cavities** (:func:`_close_and_fill`, then :func:`_final_pieces`): a closing
+   of the mandible mask by ``MASK_CLOSING_MM`` (tunnels and
    slits from streak leftovers and a porous alveolar crest make surface handles), then the
    cavities it encloses are filled, and its largest piece (and that of each accepted defect
    piece) is kept.
@@ -81,6 +90,7 @@ z superior), whatever the voxel axes, spacing or direction cosines of the scan.
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage as ndi
@@ -1086,37 +1096,38 @@ def _isolate_with_prior(hu: Volume, s: SegmentationSettings) -> tuple[Volume, di
     return hu.with_data(out, segmentation="mandible"), report
 
 
-def isolate_by_erosion(hu: Volume, settings: SegmentationSettings | None = None) -> tuple[Volume, dict]:
-    """Mask of the mandible (with the lower teeth) from an HU volume, by progressive erosion.
+# --------------------------------------------------------------------------- progressive erosion
 
-    Parameters
-    ----------
-    hu : Volume
-        CT in Hounsfield units, affine to LPS mm.
-    settings : SegmentationSettings
-        HU window, island size, cavity filling, optional seed point (LPS mm) and the largest
-        erosion tried.
 
-    Returns
-    -------
-    mask : Volume
-        Boolean mask on the grid of ``hu``.
-    report : dict
-        JSON-ready account: components found at each erosion, erosion used, chosen component
-        and why, voxels, volume.
+@dataclass
+class _Cleaned:
+    """The cleaned bone window, cropped to the bone (plus a margin); arrays of shape ``(I, J, K)``
+    of the crop box, on the voxel grid of the CT."""
 
-    Raises
-    ------
-    InputError
-        Empty bone window, seed outside the volume or not in bone, no mandible-like
-        component, or an empty mask after isolation.
+    bone: np.ndarray        # bool: window + metal, streaks, sheets and islands removed, cancellous
+    #                         holes filled (with fill_cavities), joint spaces cut out
+    metal: np.ndarray       # bool: metal (HU above the window, or the scanner's saturated value)
+    joint: np.ndarray       # bool: joint-space voxels cut out of the bone
+    ct: np.ndarray          # HU of the crop box (a view of the CT's data)
+    crop: tuple             # (3,) slices of the crop box in the CT's grid
+    lo: list                # (3,) first voxel index of the crop box
+    f: tuple                # (3,) int block factor of the search grid (1, 1, 1: no reduction)
+    affine: np.ndarray      # (4, 4) crop box indices to LPS mm
+    spacing: np.ndarray     # (3,) voxel size, mm
+    vv: float               # voxel volume, mm^3
+    tick: "_Timer"          # stage timer into report["timing_s"], started after the crop
+
+
+def _clean_bone(hu: Volume, s: SegmentationSettings, report: dict) -> _Cleaned:
+    """Steps 1-3 and the joint spaces: bone window with metal, crop to the bone, streaks and
+    streak sheets near metal, islands, cancellous fill, thin joint spaces cut out.
+
+    Writes ``metal``, ``crop_index``, ``timing_s`` (the timer), ``streaks``, ``islands_removed``,
+    ``cancellous_voxels_filled`` and ``joint_space`` into ``report``. Raises InputError when no
+    bone is left after removing islands.
     """
-    s = settings or SegmentationSettings()
     spacing = hu.spacing
     vv = hu.voxel_volume
-    report: dict = {"method": "window + streak removal + progressive erosion + watershed reconstruction",
-                    "hu_window": [s.hu_min, s.hu_max], "spacing_mm": [round(float(v), 4) for v in spacing]}
-
     data = hu.data
     bone = bone_mask(hu, s.hu_min, s.hu_max)
     metal, minfo = _metal_mask(data, s.hu_min, s.hu_max)
@@ -1140,7 +1151,7 @@ def isolate_by_erosion(hu: Volume, settings: SegmentationSettings | None = None)
     crop_affine = hu.affine.copy()
     crop_affine[:3, 3] = hu.index_to_world(np.array([lo], float))[0]
 
-    _tick = _Timer(report)
+    tick = _Timer(report)
     report["streaks"] = _remove_streaks(B, M, spacing)
     report["streaks"]["sheets"] = _remove_sheets(B, M, spacing)
     report["streaks"]["removed_mm3"] = round(
@@ -1171,77 +1182,133 @@ def isolate_by_erosion(hu: Volume, settings: SegmentationSettings | None = None)
     joint, report["joint_space"] = _joint_space(data[crop], raw, B, s.hu_max, spacing)
     del raw
     B &= ~joint
+    return _Cleaned(bone=B, metal=M, joint=joint, ct=data[crop], crop=crop, lo=lo, f=f,
+                    affine=crop_affine, spacing=spacing, vv=vv, tick=tick)
 
-    # Seed point.
-    seed_idx = None
-    if s.seed_mm is not None:
-        ijk = hu.world_to_index(np.array([s.seed_mm], float))[0]
-        rnd = np.round(ijk).astype(int)
-        if np.any(rnd < 0) or np.any(rnd >= np.array(hu.shape)):
-            raise InputError(f"segmentation.seed_mm {list(s.seed_mm)} lies outside the volume (voxel "
-                             f"{np.round(ijk, 1).tolist()} of shape {list(hu.shape)}); give a point inside "
-                             f"the mandible in LPS mm")
-        local = rnd - np.array(lo)
-        inside = np.all(local >= 0) and np.all(local < np.array(B.shape))
-        r_px = np.maximum(np.ceil(1.5 / spacing).astype(int), 1)
-        win = tuple(slice(max(c - r, 0), c + r + 1) for c, r in zip(local, r_px)) if inside else None
-        if not inside or not B[win].any():
-            # in the window but removed by the clean-up (streak, joint space, island): the
-            # nearest cleaned bone voxel within 5 mm steers instead
-            near = np.argwhere(B)
-            d = np.linalg.norm((near - local) * spacing, axis=1) if len(near) else np.array([np.inf])
-            if not np.isfinite(d.min()) or d.min() > 5.0:
-                raise InputError(f"segmentation.seed_mm {list(s.seed_mm)}: the bone at the seed (HU "
-                                 f"{float(data[tuple(rnd)]):g}) was removed as artefact or island; move it "
-                                 f"into the body of the mandible")
-            local = near[int(d.argmin())]
-        seed_idx = local
 
-    _tick("clean-up")
-    # Coarse grid for the erosion search.
-    Bc = _block_reduce(B, f)
-    sp_c = spacing * np.array(f)
-    vv_c = vv * np.prod(f)
+def _seed_voxel(hu: Volume, s: SegmentationSettings, cl: _Cleaned) -> np.ndarray | None:
+    """The seed point ``segmentation.seed_mm`` (LPS mm) as a (3,) int index of the crop box, on
+    the cleaned bone: where the clean-up removed the bone at the seed, the nearest cleaned bone
+    voxel within 5 mm. None without a seed. Raises InputError outside the volume or with no
+    cleaned bone near."""
+    if s.seed_mm is None:
+        return None
+    B, spacing = cl.bone, cl.spacing
+    ijk = hu.world_to_index(np.array([s.seed_mm], float))[0]
+    rnd = np.round(ijk).astype(int)
+    if np.any(rnd < 0) or np.any(rnd >= np.array(hu.shape)):
+        raise InputError(f"segmentation.seed_mm {list(s.seed_mm)} lies outside the volume (voxel "
+                         f"{np.round(ijk, 1).tolist()} of shape {list(hu.shape)}); give a point inside "
+                         f"the mandible in LPS mm")
+    local = rnd - np.array(cl.lo)
+    inside = np.all(local >= 0) and np.all(local < np.array(B.shape))
+    r_px = np.maximum(np.ceil(1.5 / spacing).astype(int), 1)
+    win = tuple(slice(max(c - r, 0), c + r + 1) for c, r in zip(local, r_px)) if inside else None
+    if not inside or not B[win].any():
+        # in the window but removed by the clean-up (streak, joint space, island): the
+        # nearest cleaned bone voxel within 5 mm steers instead
+        near = np.argwhere(B)
+        d = np.linalg.norm((near - local) * spacing, axis=1) if len(near) else np.array([np.inf])
+        if not np.isfinite(d.min()) or d.min() > 5.0:
+            raise InputError(f"segmentation.seed_mm {list(s.seed_mm)}: the bone at the seed (HU "
+                             f"{float(hu.data[tuple(rnd)]):g}) was removed as artefact or island; move it "
+                             f"into the body of the mandible")
+        local = near[int(d.argmin())]
+    return local
+
+
+@dataclass
+class _Grid:
+    """The search grid: the cleaned bone block-reduced by ``f`` (about ``SEPARATION_GRID_MM``),
+    arrays of shape ``(I // f0, J // f1, K // f2)``."""
+
+    bone: np.ndarray        # bool: block-reduced cleaned bone
+    dist: np.ndarray        # float32: Euclidean distance to the background, mm
+    f: tuple                # (3,) int block factor
+    sp: np.ndarray          # (3,) voxel size, mm
+    vv: float               # voxel volume, mm^3
+    affine: np.ndarray      # (4, 4) grid indices to LPS mm
+
+    def world(self, idx: np.ndarray) -> np.ndarray:
+        """(N, 3) grid indices to (N, 3) LPS mm."""
+        return idx @ self.affine[:3, :3].T + self.affine[:3, 3]
+
+    def coarse_index(self, idx: np.ndarray) -> np.ndarray:
+        """(3,) index of the crop box to the (3,) grid index of its block."""
+        return np.minimum(idx // np.array(self.f), np.array(self.bone.shape) - 1)
+
+    def orig_volume(self, comp_mask: np.ndarray, sl: tuple, r: float) -> float:
+        """Bone volume (mm^3) within r (mm) of an eroded component (bool, grid shape; ``sl`` its
+        box): the component grown back."""
+        pad = [int(np.ceil(r / sp)) + 1 for sp in self.sp]
+        big = tuple(slice(max(a.start - p, 0), a.stop + p) for a, p in zip(sl, pad))
+        cm = comp_mask[big]
+        if r <= 0:
+            return float(np.count_nonzero(cm)) * self.vv
+        d = ndi.distance_transform_edt(~cm, sampling=self.sp)
+        return float(np.count_nonzero((d <= r) & self.bone[big])) * self.vv
+
+    def grow(self, lab: np.ndarray, lab_id: int, sizes: np.ndarray):
+        """Watershed every eroded component (``lab``, int, grid shape; ``sizes`` voxels per label)
+        back into the bone, merge regions by contact. Returns (labels, markers used, merged)."""
+        big = sizes * self.vv >= tol.SEPARATION_MARKER_MIN_MM3
+        big[lab_id] = True
+        big[0] = False
+        labels = _watershed(self.dist, lab.astype(np.int32), self.bone)
+        into = _merge_graph(labels, set(np.flatnonzero(big).tolist()), lab_id, tol.SEPARATION_MERGE_FRACTION)
+        return labels, int(np.count_nonzero(big)), into
+
+
+def _search_grid(cl: _Cleaned, report: dict) -> _Grid:
+    """The coarse grid of the erosion search (block-reduced bone, voxel centres at the blocks'
+    centres) and its distance map; writes ``search_grid_mm``."""
+    f, crop_affine = cl.f, cl.affine
+    Bc = _block_reduce(cl.bone, f)
+    sp_c = cl.spacing * np.array(f)
+    vv_c = cl.vv * np.prod(f)
     c_affine = crop_affine.copy()
     c_affine[:3, :3] = crop_affine[:3, :3] * np.array(f)
     c_affine[:3, 3] = crop_affine[:3, 3] + crop_affine[:3, :3] @ ((np.array(f) - 1) / 2.0)
     report["search_grid_mm"] = [round(float(v), 4) for v in sp_c]
     dist = ndi.distance_transform_edt(Bc, sampling=sp_c).astype(np.float32)
-    seed_c = None if seed_idx is None else np.minimum(seed_idx // np.array(f), np.array(Bc.shape) - 1)
+    return _Grid(bone=Bc, dist=dist, f=f, sp=sp_c, vv=vv_c, affine=c_affine)
 
-    def world(idx):
-        return idx @ c_affine[:3, :3].T + c_affine[:3, 3]
 
-    def orig_volume(comp_mask, sl, r):
-        """Bone volume within r of an eroded component: the component grown back."""
-        pad = [int(np.ceil(r / sp)) + 1 for sp in sp_c]
-        big = tuple(slice(max(a.start - p, 0), a.stop + p) for a, p in zip(sl, pad))
-        cm = comp_mask[big]
-        if r <= 0:
-            return float(np.count_nonzero(cm)) * vv_c
-        d = ndi.distance_transform_edt(~cm, sampling=sp_c)
-        return float(np.count_nonzero((d <= r) & Bc[big])) * vv_c
-
-    _tick("coarse grid")
-    frame_info = _midsagittal_frame(Bc, c_affine)
+def _head_frame(grid: _Grid, report: dict):
+    """Step 4: the mid-sagittal frame ``(point (3,), rotation (3, 3))`` of the search grid's
+    bone, or None; writes ``midsagittal_plane`` and ``_frame``."""
+    frame_info = _midsagittal_frame(grid.bone, grid.affine)
     frame = None if frame_info is None else frame_info[:2]
     report["midsagittal_plane"] = None if frame_info is None else frame_info[2]
     report["_frame"] = frame
+    return frame
 
-    def grow(lab, lab_id, sizes):
-        """Watershed every eroded component back into the bone, merge regions by contact."""
-        big = sizes * vv_c >= tol.SEPARATION_MARKER_MIN_MM3
-        big[lab_id] = True
-        big[0] = False
-        labels = _watershed(dist, lab.astype(np.int32), Bc)
-        into = _merge_graph(labels, set(np.flatnonzero(big).tolist()), lab_id, tol.SEPARATION_MERGE_FRACTION)
-        return labels, int(np.count_nonzero(big)), into
 
-    _tick("mid-sagittal plane")
+@dataclass
+class _ErosionResult:
+    """Outcome of :func:`_erosion_search`."""
+
+    history: list           # per erosion radius: components, largest candidates, pairs
+    chosen: dict | None     # the accepted component (or pair: ``other_half``), None when none
+    r: float | None         # the last erosion radius tried (that of ``chosen``), mm
+    labels: np.ndarray | None = None   # int32, grid shape: the grown-back regions
+    n_markers: int = 0      # watershed markers used
+    into: object = ()       # regions merged by contact (:func:`_merge_graph`)
+
+
+def _erosion_search(grid: _Grid, frame, seed_c: np.ndarray | None, s: SegmentationSettings) -> _ErosionResult:
+    """Steps 5-6: erosion radii from 0 in ``SEPARATION_STEP_MM`` steps up to
+    ``max_separation_mm`` until an eroded component (the lowest mandible-like ones, grown back
+    for their rami; with a seed, the seed's) or a mirror pair of components (defect across the
+    symphysis, :func:`_pair_search`) is a mandible. ``seed_c``: (3,) grid index or None.
+    Raises InputError when the seed's bone vanishes."""
+    dist, vv_c, sp_c = grid.dist, grid.vv, grid.sp
+    world, orig_volume, grow = grid.world, grid.orig_volume, grid.grow
     radii = np.arange(0.0, s.max_separation_mm + 1e-6, tol.SEPARATION_STEP_MM)
     history = []
     chosen = None
     grown = None
+    r = None
     for r in radii:
         eroded = dist > r
         lab, n = ndi.label(eroded, _CONN6)
@@ -1352,81 +1419,89 @@ def isolate_by_erosion(hu: Volume, settings: SegmentationSettings | None = None)
                              "arch (U, or J for a segmental defect), rami rising behind once grown back "
                              f"({len(ok)} candidates)")
             break
-    _tick("erosion search")
-    report["erosion_search"] = history
     if chosen is None:
-        last = history[-1]
-        found = "; ".join(
-            f"component {c['label']}: {c['width_mm']:g} x {c['depth_mm']:g} x {c['height_mm']:g} mm, "
-            f"{c['volume_mm3'] / 1000:.1f} cm^3 ({', '.join(c['reasons_not_mandible'])})"
-            for c in last.get("largest", [])) or "no bone"
-        err = InputError(
-            f"{hu.meta.get('source', 'CT')}: no mandible-like bone component found with erosion up to "
-            f"{s.max_separation_mm:g} mm; at {last['erosion_mm']:g} mm: {found}. Give a point inside the "
-            f"mandible as segmentation.seed_mm (LPS mm), check the HU window (segmentation.hu_min/hu_max, "
-            f"input rescale), or raise segmentation.max_separation_mm")
-        err.report = report  # the erosion search, for the stage's log
-        raise err
-    r = chosen["erosion_mm"] = float(r)
-    report["erosion_mm"] = r
-    report["chosen"] = chosen
-    target = chosen["label"]
+        return _ErosionResult(history, None, r)
     labels, n_markers, into = grown
-    del lab
-    report["markers"] = n_markers
-    report["merged_fragments"] = len(into)
+    return _ErosionResult(history, chosen, r, labels, n_markers, into)
 
-    # A segmental defect splits the mandible: the other piece (a ramus stump, or the other half)
-    # is the mirror image of part of the kept mandible across the mid-sagittal plane.
-    keep_ids = [target] + ([chosen["other_half"]] if "other_half" in chosen else [])
-    report["mirror_halves"] = len(keep_ids) == 2
-    report["other_fragments"] = []
-    if frame is not None and seed_c is None:
-        tgt = np.isin(labels, keep_ids)
-        # Height of the kept mandible in the head frame: a piece of it (a ramus stump, part of
-        # the body) reaches the lower half of that height; upper crowns and maxilla do not.
-        zq = (world(np.argwhere(tgt)) - frame[0]) @ frame[1][2]
-        z_low = float(zq.min() + tol.MANDIBLE_FRAGMENT_LOW_FRACTION * (zq.max() - zq.min()))
-        del zq
-        # Distance to the kept mandible, in its box grown by the mirror tolerance.
-        pad = [int(np.ceil(tol.MANDIBLE_FRAGMENT_MIRROR_MM / sp)) + 1 for sp in sp_c]
-        tbox = tuple(slice(max(b.start - p, 0), min(b.stop + p, nn))
-                     for b, p, nn in zip(ndi.find_objects(tgt.astype(np.uint8))[0], pad, tgt.shape))
-        d_tgt = np.full(tgt.shape, np.inf, np.float32)
-        d_tgt[tbox] = ndi.distance_transform_edt(~tgt[tbox], sampling=sp_c)
-        rs = np.bincount(labels.ravel())
-        n_vec = frame[1][0]
-        p0 = frame[0]
-        inv = np.linalg.inv(c_affine)
-        for l in np.flatnonzero(rs * vv_c >= tol.MANDIBLE_FRAGMENT_MIN_MM3):
-            if l == 0 or l in keep_ids or rs[l] > rs[target]:
-                continue
-            pts = world(np.argwhere(labels == l))
-            refl = pts - 2.0 * ((pts - p0) @ n_vec)[:, None] * n_vec
-            ijk = np.rint(refl @ inv[:3, :3].T + inv[:3, 3]).astype(int)
-            inside = np.all((ijk >= 0) & (ijk < np.array(labels.shape)), axis=1)
-            near = np.zeros(len(ijk), bool)
-            near[inside] = d_tgt[tuple(ijk[inside].T)] <= tol.MANDIBLE_FRAGMENT_MIRROR_MM
-            side = float(np.mean((pts - p0) @ n_vec))
-            frac = float(near.mean())
-            z_min = float(((pts - p0) @ frame[1][2]).min())
-            info = {"label": int(l), "volume_mm3": round(float(rs[l] * vv_c), 0),
-                    "mirror_fraction": round(frac, 3), "mean_lateral_mm": round(side, 1),
-                    "lowest_mm": round(z_min, 1), "must_reach_mm": round(z_low, 1)}
-            if frac >= tol.MANDIBLE_FRAGMENT_MIRROR_FRACTION and abs(side) > 15.0 and z_min <= z_low:
-                info["kept"] = True
-                keep_ids.append(int(l))
-                report["other_fragments"].append(info)
-        del d_tgt, tgt
 
-    _tick("other fragments")
+def _no_mandible_error(hu: Volume, s: SegmentationSettings, history: list, report: dict) -> InputError:
+    """The error for an erosion search that found no mandible (``report`` attached)."""
+    last = history[-1]
+    found = "; ".join(
+        f"component {c['label']}: {c['width_mm']:g} x {c['depth_mm']:g} x {c['height_mm']:g} mm, "
+        f"{c['volume_mm3'] / 1000:.1f} cm^3 ({', '.join(c['reasons_not_mandible'])})"
+        for c in last.get("largest", [])) or "no bone"
+    err = InputError(
+        f"{hu.meta.get('source', 'CT')}: no mandible-like bone component found with erosion up to "
+        f"{s.max_separation_mm:g} mm; at {last['erosion_mm']:g} mm: {found}. Give a point inside the "
+        f"mandible as segmentation.seed_mm (LPS mm), check the HU window (segmentation.hu_min/hu_max, "
+        f"input rescale), or raise segmentation.max_separation_mm")
+    err.report = report  # the erosion search, for the stage's log
+    return err
+
+
+def _defect_fragments(labels: np.ndarray, target: int, keep_ids: list, frame, grid: _Grid) -> list[dict]:
+    """Step 7: the other pieces of a segmentally resected mandible (a ramus stump, or the other
+    half): grown-back regions (``labels``, int, grid shape) of at least ``MANDIBLE_FRAGMENT_MIN_MM3``
+    whose mirror image across the mid-sagittal plane lies on the kept mandible (``keep_ids``) and
+    which reach the lower part of its height. Returns the kept pieces' accounts (``label`` etc.)."""
+    sp_c, vv_c, c_affine, world = grid.sp, grid.vv, grid.affine, grid.world
+    kept = []
+    tgt = np.isin(labels, keep_ids)
+    # Height of the kept mandible in the head frame: a piece of it (a ramus stump, part of
+    # the body) reaches the lower half of that height; upper crowns and maxilla do not.
+    zq = (world(np.argwhere(tgt)) - frame[0]) @ frame[1][2]
+    z_low = float(zq.min() + tol.MANDIBLE_FRAGMENT_LOW_FRACTION * (zq.max() - zq.min()))
+    del zq
+    # Distance to the kept mandible, in its box grown by the mirror tolerance.
+    pad = [int(np.ceil(tol.MANDIBLE_FRAGMENT_MIRROR_MM / sp)) + 1 for sp in sp_c]
+    tbox = tuple(slice(max(b.start - p, 0), min(b.stop + p, nn))
+                 for b, p, nn in zip(ndi.find_objects(tgt.astype(np.uint8))[0], pad, tgt.shape))
+    d_tgt = np.full(tgt.shape, np.inf, np.float32)
+    d_tgt[tbox] = ndi.distance_transform_edt(~tgt[tbox], sampling=sp_c)
+    rs = np.bincount(labels.ravel())
+    n_vec = frame[1][0]
+    p0 = frame[0]
+    inv = np.linalg.inv(c_affine)
+    for l in np.flatnonzero(rs * vv_c >= tol.MANDIBLE_FRAGMENT_MIN_MM3):
+        if l == 0 or l in keep_ids or rs[l] > rs[target]:
+            continue
+        pts = world(np.argwhere(labels == l))
+        refl = pts - 2.0 * ((pts - p0) @ n_vec)[:, None] * n_vec
+        ijk = np.rint(refl @ inv[:3, :3].T + inv[:3, 3]).astype(int)
+        inside = np.all((ijk >= 0) & (ijk < np.array(labels.shape)), axis=1)
+        near = np.zeros(len(ijk), bool)
+        near[inside] = d_tgt[tuple(ijk[inside].T)] <= tol.MANDIBLE_FRAGMENT_MIRROR_MM
+        side = float(np.mean((pts - p0) @ n_vec))
+        frac = float(near.mean())
+        z_min = float(((pts - p0) @ frame[1][2]).min())
+        info = {"label": int(l), "volume_mm3": round(float(rs[l] * vv_c), 0),
+                "mirror_fraction": round(frac, 3), "mean_lateral_mm": round(side, 1),
+                "lowest_mm": round(z_min, 1), "must_reach_mm": round(z_low, 1)}
+        if frac >= tol.MANDIBLE_FRAGMENT_MIRROR_FRACTION and abs(side) > 15.0 and z_min <= z_low:
+            info["kept"] = True
+            kept.append(info)
+    return kept
+
+
+def _fine_separation(cl: _Cleaned, grid: _Grid, labels: np.ndarray, keep_ids: list, target: int, r: float,
+                     frame, s: SegmentationSettings, report: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Step 8 and the joint spaces: in the mandible's box (plus 6 mm) of the full-resolution crop,
+    the dentition split at the occlusal plane, the watershed from the eroded cores (``labels`` of
+    the search grid deeper than ``r`` mm plus half a voxel) on the distance map lowered on dark
+    voxels, false joint cuts rejoined, dark contact voxels trimmed, the mandible's side of the joint
+    spaces given back. Returns the mandible (bool, crop shape) and its labels (int32, crop shape:
+    ``keep_ids`` label each piece). Writes ``occlusal_plane`` and into ``joint_space``."""
+    B, M, joint, f, crop_affine = cl.bone, cl.metal, cl.joint, cl.f, cl.affine
+    spacing, vv, sp_c, dist, tick = cl.spacing, cl.vv, grid.sp, grid.dist, cl.tick
     mand_c = np.isin(labels, keep_ids)
     # Full-resolution watershed in the box of the mandible (plus a margin), with the upper and
     # lower dentition split at the occlusal plane.
     box = ndi.find_objects(mand_c.astype(np.uint8))[0]
     del mand_c
     m = [int(np.ceil(6.0 / sp)) for sp in sp_c]
-    box = tuple(slice(max(b.start - mi, 0), min(b.stop + mi, n)) for b, mi, n in zip(box, m, Bc.shape))
+    box = tuple(slice(max(b.start - mi, 0), min(b.stop + mi, n)) for b, mi, n in zip(box, m, grid.bone.shape))
     fine = tuple(slice(b.start * fi, b.stop * fi) for b, fi in zip(box, f))
     Bf = B[fine].copy()
     core = _upsample(np.where(dist[box] > r + 0.5 * sp_c.max(), labels[box], 0), f).astype(np.int32)
@@ -1434,7 +1509,7 @@ def isolate_by_erosion(hu: Volume, settings: SegmentationSettings | None = None)
     f_affine[:3, 3] = crop_affine[:3, :3] @ np.array([b.start for b in fine], float) + crop_affine[:3, 3]
     occ = None
     if frame is not None:
-        dense = (data[crop][fine] >= tol.TEETH_ENAMEL_MIN_HU) | M[fine]
+        dense = (cl.ct[fine] >= tol.TEETH_ENAMEL_MIN_HU) | M[fine]
         # the bone with its joint spaces: cut-out contacts must not look like occlusal surfaces
         Bj = Bf | joint[fine]
         occ = _occlusal_plane(Bj, dense & Bj, f_affine, frame)
@@ -1456,14 +1531,14 @@ def isolate_by_erosion(hu: Volume, settings: SegmentationSettings | None = None)
         report["occlusal_plane"]["cut_voxels"] = int(np.count_nonzero(cut))
         del zone, above, zq
     core[~Bf] = 0
-    _tick("occlusal split")
+    tick("occlusal split")
     dist_f = ndi.distance_transform_edt(Bf, sampling=spacing).astype(np.float32)
     # Intensity-aware landscape: partial-volume voxels bridging two bones (a joint space at the
     # rim of a fossa, where the gap is about a voxel and the valley test above does not see two
     # bright sides) are darker than the cortex on either side, so they are raised into ridges.
     cortex = report["joint_space"].get("cortex_hu")
     if cortex and tol.JOINT_HU_WEIGHT_MM > 0:
-        dark = np.clip(1.0 - np.minimum(data[crop][fine], s.hu_max).astype(np.float32) / cortex, 0.0, 1.0)
+        dark = np.clip(1.0 - np.minimum(cl.ct[fine], s.hu_max).astype(np.float32) / cortex, 0.0, 1.0)
         dist_f -= np.float32(tol.JOINT_HU_WEIGHT_MM) * dark
         del dark
     lab_f = _watershed(dist_f, core, Bf)
@@ -1478,7 +1553,6 @@ def isolate_by_erosion(hu: Volume, settings: SegmentationSettings | None = None)
     mand_lab = np.zeros(B.shape, np.int32)
     mand_lab[fine] = np.where(np.isin(lab_f, keep_ids), lab_f, 0)
     del lab_f, occ, cut
-    del labels, dist
     mand = mand_lab > 0
     cortex = report["joint_space"].get("cortex_hu")
     if cortex and mand.any():
@@ -1488,7 +1562,7 @@ def isolate_by_erosion(hu: Volume, settings: SegmentationSettings | None = None)
         mb = ndi.find_objects(mand.astype(np.uint8))[0]
         mb = tuple(slice(max(b.start - 1, 0), b.stop + 1) for b in mb)
         mm = mand[mb]
-        dark = data[crop][mb] < (1.0 - tol.JOINT_VALLEY_DEPTH_FRACTION) * cortex
+        dark = cl.ct[mb] < (1.0 - tol.JOINT_VALLEY_DEPTH_FRACTION) * cortex
         trim = mm & dark & ndi.binary_dilation(B[mb] & ~mm, _CONN6)
         mm &= ~trim
         report["joint_space"]["contact_voxels_trimmed"] = int(np.count_nonzero(trim))
@@ -1503,9 +1577,13 @@ def isolate_by_erosion(hu: Volume, settings: SegmentationSettings | None = None)
         mm |= back
         report["joint_space"]["returned_to_mandible"] = int(np.count_nonzero(back))
         del mm, back
-    del joint
+    return mand, mand_lab
 
-    _tick("watershed")
+
+def _close_and_fill(mand: np.ndarray, spacing: np.ndarray, fill_cavities: bool, report: dict) -> None:
+    """Step 9, in place on ``mand`` (bool, crop shape): closing by the ball of ``MASK_CLOSING_MM``
+    (``spacing``: (3,) mm), then, with ``fill_cavities``, the enclosed cavities filled. Writes
+    ``closing_voxels_added`` and ``cavity_voxels_filled``."""
     # Tunnels and slits narrower than about twice MASK_CLOSING_MM (streak leftovers, pores of a
     # rough alveolar crest, interdental gaps) make handles in the surface: a morphological
     # closing of the mandible mask alone (Euclidean ball, in mm) fills them.
@@ -1527,12 +1605,20 @@ def isolate_by_erosion(hu: Volume, settings: SegmentationSettings | None = None)
         report["closing_voxels_added"] = int(np.count_nonzero(mand[mb])) - before
         del clo, sub
 
-    # Cavities and fragments.
-    if s.fill_cavities and mand.any():
+    # Cavities.
+    if fill_cavities and mand.any():
         box = ndi.find_objects(mand.astype(np.uint8))[0]
         before = int(np.count_nonzero(mand[box]))
         mand[box] = ndi.binary_fill_holes(mand[box])
         report["cavity_voxels_filled"] = int(np.count_nonzero(mand[box])) - before
+
+
+def _final_pieces(mand: np.ndarray, mand_lab: np.ndarray, keep_ids: list, hu: Volume,
+                  report: dict) -> np.ndarray:
+    """Step 9, last: the largest 26-connected piece of the mandible (bool, crop shape) holding
+    each of ``keep_ids`` in ``mand_lab`` (each half, each defect piece); the rest dropped. Writes
+    ``pieces``, ``pieces_dropped`` and ``pieces_dropped_mm3``. Raises InputError on an empty mask."""
+    vv = hu.voxel_volume
     lab, n = ndi.label(mand, _CONN26)
     if n == 0:
         raise InputError(f"{hu.meta.get('source', 'CT')}: the mandible mask is empty after isolation; "
@@ -1553,14 +1639,79 @@ def isolate_by_erosion(hu: Volume, settings: SegmentationSettings | None = None)
     report["pieces"] = len(keep)
     report["pieces_dropped"] = int(n - len(keep))
     report["pieces_dropped_mm3"] = float(sizes[~kept].sum() * vv)
-    mand = kept[lab]
-    del lab, mand_lab
-    _tick("final pieces")
+    return kept[lab]
+
+
+def isolate_by_erosion(hu: Volume, settings: SegmentationSettings | None = None) -> tuple[Volume, dict]:
+    """Mask of the mandible (with the lower teeth) from an HU volume, by progressive erosion.
+
+    Parameters
+    ----------
+    hu : Volume
+        CT in Hounsfield units, affine to LPS mm.
+    settings : SegmentationSettings
+        HU window, island size, cavity filling, optional seed point (LPS mm) and the largest
+        erosion tried.
+
+    Returns
+    -------
+    mask : Volume
+        Boolean mask on the grid of ``hu``.
+    report : dict
+        JSON-ready account: components found at each erosion, erosion used, chosen component
+        and why, voxels, volume.
+
+    Raises
+    ------
+    InputError
+        Empty bone window, seed outside the volume or not in bone, no mandible-like
+        component, or an empty mask after isolation.
+    """
+    s = settings or SegmentationSettings()
+    report: dict = {"method": "window + streak removal + progressive erosion + watershed reconstruction",
+                    "hu_window": [s.hu_min, s.hu_max], "spacing_mm": [round(float(v), 4) for v in hu.spacing]}
+    cl = _clean_bone(hu, s, report)
+    seed_idx = _seed_voxel(hu, s, cl)
+    cl.tick("clean-up")
+    grid = _search_grid(cl, report)
+    seed_c = None if seed_idx is None else grid.coarse_index(seed_idx)
+    cl.tick("coarse grid")
+    frame = _head_frame(grid, report)
+    cl.tick("mid-sagittal plane")
+    found = _erosion_search(grid, frame, seed_c, s)
+    cl.tick("erosion search")
+    report["erosion_search"] = found.history
+    if found.chosen is None:
+        raise _no_mandible_error(hu, s, found.history, report)
+    chosen = found.chosen
+    r = chosen["erosion_mm"] = float(found.r)
+    report["erosion_mm"] = r
+    report["chosen"] = chosen
+    target = chosen["label"]
+    report["markers"] = found.n_markers
+    report["merged_fragments"] = len(found.into)
+
+    # A segmental defect splits the mandible: the other piece (a ramus stump, or the other half)
+    # is the mirror image of part of the kept mandible across the mid-sagittal plane.
+    keep_ids = [target] + ([chosen["other_half"]] if "other_half" in chosen else [])
+    report["mirror_halves"] = len(keep_ids) == 2
+    report["other_fragments"] = []
+    if frame is not None and seed_c is None:
+        report["other_fragments"] = _defect_fragments(found.labels, target, keep_ids, frame, grid)
+        keep_ids += [info["label"] for info in report["other_fragments"]]
+    cl.tick("other fragments")
+    mand, mand_lab = _fine_separation(cl, grid, found.labels, keep_ids, target, r, frame, s, report)
+    del found, grid
+    cl.tick("watershed")
+    _close_and_fill(mand, hu.spacing, s.fill_cavities, report)
+    mand = _final_pieces(mand, mand_lab, keep_ids, hu, report)
+    del mand_lab
+    cl.tick("final pieces")
     out = np.zeros(hu.shape, bool)
-    out[crop] = mand
+    out[cl.crop] = mand
     voxels = int(np.count_nonzero(out))
     report["voxels"] = voxels
-    report["volume_mm3"] = float(voxels * vv)
+    report["volume_mm3"] = float(voxels * hu.voxel_volume)
     lo_v, hi_v = tol.MANDIBLE_VOLUME_MM3
     if not lo_v <= report["volume_mm3"] <= hi_v:
         report.setdefault("warnings", []).append(
