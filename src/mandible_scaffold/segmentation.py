@@ -1056,7 +1056,7 @@ def _public(d: dict) -> dict:
 
 def _quality_grid(mask: Volume) -> Volume:
     """The mask on a grid of about ``QUALITY_GRID_MM`` (nearest sampling) for the quality checks."""
-    f = np.maximum(1, np.floor(tol.QUALITY_GRID_MM / mask.spacing + 1e-6).astype(int))
+    f = np.maximum(1, np.rint(tol.QUALITY_GRID_MM / mask.spacing).astype(int))
     if np.all(f == 1):
         return mask
     sub = np.asarray(mask.data)[::f[0], ::f[1], ::f[2]]

@@ -229,7 +229,29 @@ def quality_account(mask: Volume, frame=None, exclude: np.ndarray | None = None,
         f"(at {', '.join(f'{a:+d} deg: {c:.0%} covered' for a, c in gaps[:4])}; 0 = chin, + = left)")
 
     if hu is not None:
+        from .segmentation import adapted_hu_min
         from .shape_prior import context_below
+
+        # coverage: the scan's bone (window adapted to its voxels) inside the deep core of the
+        # fitted mean mandible that the mask holds; a mask of the cortex alone (the paper's
+        # window on coarse voxels) or one missing a piece leaves much of it out
+        lo_hu, _ = adapted_hu_min(hu.data, hu.spacing, tol.BONE_HU_MIN)
+        deep = np.argwhere((P >= tol.QUALITY_CORE_P) & keep)
+        if len(deep):
+            xyz_d = mask.index_to_world(deep.astype(float))
+            hu_ijk = np.rint(hu.world_to_index(xyz_d)).astype(int)
+            ok_i = np.all((hu_ijk >= 0) & (hu_ijk < np.array(hu.shape)), axis=1)
+            vals = np.full(len(deep), -1000.0)
+            vals[ok_i] = hu.data[tuple(hu_ijk[ok_i].T)]
+            is_bone = vals >= lo_hu
+            cov = float(m[tuple(deep[is_bone].T)].mean()) if is_bone.any() else 1.0
+        else:
+            cov = 0.0
+        bad, good = tol.QUALITY_BONE_COVERAGE
+        s_cov = _ramp(cov, bad, good)
+        add("bone_coverage", round(cov, 3), s_cov,
+            f"the mask holds {cov:.0%} of the scan's bone (above {lo_hu:.0f} HU) inside the fitted mean mandible"
+            + ("" if s_cov >= 0.5 else " (bone left out: thin cortex only, or a piece missing)"))
 
         below = context_below(hu.data, hu, fit, t, is_hu=True)
         bad, good = tol.QUALITY_BONE_BELOW
@@ -241,7 +263,7 @@ def quality_account(mask: Volume, frame=None, exclude: np.ndarray | None = None,
     scores = np.array([max(r["score"], 0.01) for r in reasons])
     score = float(np.exp(np.mean(np.log(scores))))
     # one check failing outright (a mask in the wrong place, a condyle missing) is enough
-    floor_ok = bool(scores.min() >= tol.QUALITY_CHECK_FLOOR)
+    floor_ok = bool(scores.min() >= tol.QUALITY_CHECK_FLOOR) or min_quality <= 0.0  # 0 accepts all
     return {"score": round(score, 3), "threshold": min_quality, "check_floor": tol.QUALITY_CHECK_FLOOR,
             "passed": bool(score >= min_quality and floor_ok),
             "reasons": reasons, "fit": {**{k: v for k, v in fit.params.items() if not k.startswith("_")},

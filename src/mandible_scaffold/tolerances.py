@@ -352,7 +352,7 @@ CORTEX_MM = 1.0
 SOFT_TISSUE_HU_RANGE = (-100.0, 150.0)
 # The shape-prior mask: bone above the adapted bound where the fitted prior is at least this.
 PRIOR_BAND_P = 0.05
-QUALITY_GRID_MM = 1.5  # the quality checks run on a mask resampled to about this grid (mm)
+QUALITY_GRID_MM = 2.0  # the quality checks run on a mask resampled to about this grid (mm)
 #: The scaffold's porosity from mesh volumes (practical) may differ from the design's (exact union
 #: of the n-gonal channels) by this fraction of the design value before it is a serious warning:
 #: boundary cells move it by a few percent (phantom sample: +0.2 %); more means the lattice or
@@ -416,3 +416,7 @@ STREAK_SHEET_MARGIN_SLICES = 2
 # (the crowns and a taller body than the toothless mean: the phantom's mask is 2.0x)
 QUALITY_FILL_RATIO = ((0.45, 0.7), (2.3, 3.0))
 QUALITY_CHECK_FLOOR = 0.25  # a mask with any check scoring below this is refused, whatever the mean
+# Bone coverage: the deep core of the fitted mean mandible (prior at least this) and the share of
+# the scan's bone there the mask must hold (score 0 at the first, 1 at the second value).
+QUALITY_CORE_P = 0.7
+QUALITY_BONE_COVERAGE = (0.75, 0.9)
