@@ -221,6 +221,9 @@ class SegmentationSettings(StrictModel):
         "auto", description="How the mandible is cut free: erosion (progressive erosion and watershed; fine grids), "
                             "shape_prior (the mean mandible fitted to the scan; coarse grids), or auto (shape_prior "
                             "on voxels coarser than 2 mm and wherever the erosion finds no mandible).")
+    remove_streak_sheets: bool = Field(
+        True, description="Remove streak sheets near metal (bone in the window only one or two slices thick, fanned "
+                          "out from fillings); false keeps them (to compare, or for a scan without such artefacts).")
     min_quality: float = Field(tol.QUALITY_MIN_SCORE, ge=0.0, le=1.0,
                                description="Refuse a mandible mask whose plausibility score (0..1: volume, shape, "
                                            "symmetry, condyles, inferior border) is below this.")

@@ -1153,7 +1153,8 @@ def _clean_bone(hu: Volume, s: SegmentationSettings, report: dict) -> _Cleaned:
 
     tick = _Timer(report)
     report["streaks"] = _remove_streaks(B, M, spacing)
-    report["streaks"]["sheets"] = _remove_sheets(B, M, spacing)
+    report["streaks"]["sheets"] = _remove_sheets(B, M, spacing) if s.remove_streak_sheets \
+        else {"voxels_removed": 0, "skipped": "segmentation.remove_streak_sheets is false"}
     report["streaks"]["removed_mm3"] = round(
         (report["streaks"]["voxels_removed"] + report["streaks"]["sheets"]["voxels_removed"]) * vv, 0)
     B, n_islands = _remove_islands(B, int(np.ceil(s.min_island_mm3 / vv)))
