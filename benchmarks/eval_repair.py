@@ -187,6 +187,24 @@ def defects_for(mesh, plane, side_sign):
 ONE_STUMP = ("half", "ramus")
 
 
+def condyle_head(mesh, plane, side_sign, radius=6.0):
+    """Vertices of the condylar head on one side (within ``radius`` mm of its most superior-posterior
+    point), LPS mm."""
+    e_lr, e_ap, e_si = frame(plane)
+    v = mesh.vertices
+    side = side_sign * ((v - np.asarray(plane["point"])) @ e_lr) > 20
+    score = v @ e_si + 0.5 * (v @ e_ap)
+    top = v[np.flatnonzero(side)[np.argmax(score[side])]]
+    return v[side & (np.linalg.norm(v - top, axis=1) < radius)]
+
+
+def head_distance(head, mesh):
+    """Mean distance (mm) from condylar head points to a mesh's surface: 0 when the mesh holds that head."""
+    from trimesh.proximity import closest_point
+
+    return float(np.mean(closest_point(mesh, head)[1]))
+
+
 def condyle_centre(mesh, plane, side_sign):
     """Centre of the condylar head on one side: vertices within 6 mm of the most superior-posterior
     point of that side (the condyle, not the coronoid, which lies in front), LPS mm."""
@@ -410,8 +428,9 @@ def main(argv=None):
                         plain = ref[:3, :3] @ healthy + ref[:3, 3]
                         own = np.asarray(rpt["plane"]["transform"])    # the repair's own plain reflection
                         rebuilt = condyle_centre(rep, plane0, sign)
-                        row.update(condyle_plain_mm=float(np.linalg.norm(
-                                       rebuilt - (own[:3, :3] @ condyle_centre(cut, plane0, -sign) + own[:3, 3]))),
+                        head = condyle_head(cut, plane0, -sign)
+                        row.update(condyle_plain_mm=head_distance(head @ own[:3, :3].T + own[:3, 3], rep),
+                                   condyle_truth_mm=head_distance(condyle_head(intact, plane0, sign), rep),
                                    condyle_err_mm=float(np.linalg.norm(rebuilt - plain)),
                                    condyle_natural_mm=float(np.linalg.norm(condyle_centre(intact, plane0, sign) - plain)),
                                    seam_step_mm=border_step(rep, intact, ds, plane0, kind))
@@ -470,8 +489,8 @@ def print_kind_table(rows, kinds):
 
     print("\n| kind | method | n | errors | mean med | mean P90 | HD95 med | HD95 P90 | within target | "
           "branch right | r(stump misfit, mean) | r(plane confidence, mean) | condyle vs plain med/max | "
-          "condyle vs truth-plane med | seam step med/max |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "condyle vs truth-plane med | condyle to intact head med | seam step med/max |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for kind in kinds:
         mine = [r for r in rows if r["defect"] == kind]
         for meth in sorted({r.get("method", "") for r in mine}):
@@ -479,7 +498,7 @@ def print_kind_table(rows, kinds):
             ok = [r for r in sel if "error" not in r]
             nerr = len(sel) - len(ok)
             if not ok:
-                print(f"| {kind} | {meth} | {len(sel)} | {nerr} | | | | | 0 % | | | | | | |")
+                print(f"| {kind} | {meth} | {len(sel)} | {nerr} | | | | | 0 % | | | | | | | |")
                 continue
             mean = np.array([r["mean_mm"] for r in ok])
             hd = np.array([r["hd95_mm"] for r in ok])
@@ -491,17 +510,18 @@ def print_kind_table(rows, kinds):
                 x = np.array([r.get(key) if r.get(key) is not None else np.nan for r in ok], float)
                 good = np.isfinite(x)
                 return f"{spearmanr(x[good], mean[good])[0]:+.2f}" if good.sum() >= 4 else "n/a"
-            cond = one = step = ""
+            cond = one = head = step = ""
             if kind in ONE_STUMP:
                 cv = np.array([r.get("condyle_plain_mm", np.nan) for r in ok])
                 ct = np.array([r.get("condyle_err_mm", np.nan) for r in ok])
                 st = np.array([r.get("seam_step_mm", np.nan) for r in ok])
                 cond = f"{np.nanmedian(cv):.2f} / {np.nanmax(cv):.2f}"
                 one = f"{np.nanmedian(ct):.2f}"
+                head = f"{np.nanmedian([r.get('condyle_truth_mm', np.nan) for r in ok]):.2f}"
                 step = f"{np.nanmedian(st):.2f} / {np.nanmax(st):.2f}"
             print(f"| {kind} | {meth} | {len(sel)} | {nerr} | {np.median(mean):.2f} | {np.percentile(mean, 90):.2f} | "
                   f"{np.median(hd):.2f} | {np.percentile(hd, 90):.2f} | {100 * within:.0f} % | {100 * branch:.0f} % | "
-                  f"{corr('stump_misfit_mm')} | {corr('confidence')} | {cond} | {one} | {step} |")
+                  f"{corr('stump_misfit_mm')} | {corr('confidence')} | {cond} | {one} | {head} | {step} |")
 
 
 if __name__ == "__main__":
