@@ -54,6 +54,17 @@ def load_case(data: Path, pid: str) -> tuple[Volume, np.ndarray]:
     return ct, np.asarray(truth.data) > 0
 
 
+def _would_refuse(q: dict) -> bool:
+    """Refused under the default settings: score below ``QUALITY_MIN_SCORE`` or one check below
+    ``QUALITY_CHECK_FLOOR`` (what ``min_quality: 0`` runs keep, to see the masks)."""
+    from mandible_scaffold.tolerances import QUALITY_CHECK_FLOOR
+
+    if not q:
+        return True
+    weakest = min((max(r["score"], 0.01) for r in q.get("reasons", [])), default=1.0)
+    return (q.get("score") or 0.0) < FLAG_BELOW or weakest < QUALITY_CHECK_FLOOR
+
+
 def dice(a: np.ndarray, b: np.ndarray) -> float:
     s = int(a.sum()) + int(b.sum())
     return 2.0 * int(np.count_nonzero(a & b)) / s if s else 1.0
@@ -77,7 +88,8 @@ def evaluate_case(data: Path, pid: str, settings: SegmentationSettings | None = 
     row.update(found=True, dice=round(dice(m, truth), 4),
                volume_ratio=round(m.sum() / max(truth.sum(), 1), 3),
                seconds=round(time.perf_counter() - t0, 2),
-               score=q.get("score"), flagged=(q.get("score") or 0.0) < FLAG_BELOW,
+               score=q.get("score"), flagged=_would_refuse(q),
+               weakest_check=min((r["score"] for r in q.get("reasons", [])), default=None),
                failed_checks=";".join(r["check"] for r in q.get("reasons", []) if not r.get("ok", True)),
                hu_window=",".join(f"{v:g}" for v in rep.get("hu_window", [])),
                error="")
