@@ -223,7 +223,18 @@ def plane_info(plane: Mapping | None) -> dict:
 def _load_mesh(path):
     import trimesh
 
-    mesh = trimesh.load(str(path), force="mesh")
+    if str(path).lower().endswith(".stl"):
+        # the stages' binary STLs read as arrays (welded by bit-identical corners, as written):
+        # trimesh's processing of a fine scaffold's millions of triangles took over a minute
+        from .meshqa import read_stl_arrays
+
+        try:
+            v, f, _ = read_stl_arrays(path)
+            mesh = trimesh.Trimesh(v.astype(np.float64), f, process=False)
+        except InputError:
+            mesh = trimesh.load(str(path), force="mesh")
+    else:
+        mesh = trimesh.load(str(path), force="mesh")
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise InputError(f"{path}: no triangles in the mesh file")
     return mesh
