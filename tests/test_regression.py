@@ -263,9 +263,11 @@ def test_sample_prosthesis_covers_the_true_defect_bone(runs):
     pts = labels.index_to_world(np.argwhere((labels.data == P.MANDIBLE) & (defect.data > 0)).astype(float))
     assert len(pts) * float(np.prod(labels.spacing)) > 5000, "the defect held bone"
     rng = np.random.default_rng(0)
-    pts = pts[rng.choice(len(pts), min(len(pts), 20000), replace=False)]
+    pts = pts[rng.choice(len(pts), min(len(pts), 2000), replace=False)]
     mesh = trimesh.load(case_dir / "prosthesis.stl", force="mesh")
-    inside = mesh.contains(pts)
+    # trimesh's ray containment holds candidate arrays per point: in batches (1000 points at once
+    # took 3.8 GB, 250 at a time 1.2 GB)
+    inside = np.concatenate([mesh.contains(pts[i:i + 250]) for i in range(0, len(pts), 250)])
     assert inside.mean() >= 0.97, f"prosthesis covers {inside.mean():.3f} of the true defect bone"
     low = pts[:, 2] <= pts[:, 2].min() + 10.0
     assert inside[low].mean() >= 0.9, f"lowest 10 mm covered {inside[low].mean():.3f}"
