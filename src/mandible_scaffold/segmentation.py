@@ -1065,8 +1065,9 @@ def _quality_grid(mask: Volume) -> Volume:
     return Volume(sub, aff, dict(mask.meta))
 
 
-def _check_seed(hu: Volume, s: SegmentationSettings) -> None:
-    """A seed must lie in the volume, at a voxel inside the bone window (or metal)."""
+def _check_seed(hu: Volume, s: SegmentationSettings) -> np.ndarray:
+    """A seed must lie in the volume, at a voxel inside the bone window (or metal); returns its
+    (3,) int voxel index."""
     ijk = hu.world_to_index(np.array([s.seed_mm], float))[0]
     rnd = np.round(ijk).astype(int)
     if np.any(rnd < 0) or np.any(rnd >= np.array(hu.shape)):
@@ -1078,6 +1079,7 @@ def _check_seed(hu: Volume, s: SegmentationSettings) -> None:
         raise InputError(f"segmentation.seed_mm {list(s.seed_mm)} is not in bone (HU {val:g} at voxel "
                          f"{rnd.tolist()}; bone window {s.hu_min:g}..{s.hu_max:g}); move it inside "
                          f"the mandible")
+    return rnd
 
 
 def _isolate_with_prior(hu: Volume, s: SegmentationSettings) -> tuple[Volume, dict]:
@@ -1195,12 +1197,7 @@ def _seed_voxel(hu: Volume, s: SegmentationSettings, cl: _Cleaned) -> np.ndarray
     if s.seed_mm is None:
         return None
     B, spacing = cl.bone, cl.spacing
-    ijk = hu.world_to_index(np.array([s.seed_mm], float))[0]
-    rnd = np.round(ijk).astype(int)
-    if np.any(rnd < 0) or np.any(rnd >= np.array(hu.shape)):
-        raise InputError(f"segmentation.seed_mm {list(s.seed_mm)} lies outside the volume (voxel "
-                         f"{np.round(ijk, 1).tolist()} of shape {list(hu.shape)}); give a point inside "
-                         f"the mandible in LPS mm")
+    rnd = _check_seed(hu, s)
     local = rnd - np.array(cl.lo)
     inside = np.all(local >= 0) and np.all(local < np.array(B.shape))
     r_px = np.maximum(np.ceil(1.5 / spacing).astype(int), 1)

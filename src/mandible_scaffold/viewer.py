@@ -17,6 +17,7 @@ from __future__ import annotations
 import html
 import json
 import logging
+from pathlib import Path
 from typing import Mapping, Optional
 
 import numpy as np
@@ -314,7 +315,7 @@ def case_view_section(paths: Mapping[str, Optional[str]], div_id: str = "case-3d
     props = None
     if paths.get("metrics"):
         try:
-            props = json.loads(open(paths["metrics"]).read()).get("properties")
+            props = json.loads(Path(paths["metrics"]).read_text()).get("properties")
         except (OSError, ValueError) as exc:
             raise InputError(f"{paths['metrics']}: not readable as JSON for the property chart ({exc})") from exc
     if isinstance(props, Mapping):
