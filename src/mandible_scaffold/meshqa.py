@@ -8,6 +8,7 @@ in the target folder and rename it, so a crash never leaves a half-written outpu
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import tempfile
@@ -388,6 +389,22 @@ def read_stl_arrays(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, by
     rec = np.frombuffer(raw, STL_RECORD, count, 84)
     uniq, inverse = weld_float32(rec["vertices"].reshape(-1, 3))
     return uniq, inverse.reshape(-1, 3), raw
+
+
+def read_stl_welded(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`read_stl_arrays` without the bytes, remembered per file (path, size, mtime) for the
+    process: the report's figures and its 3-D view read the same stage STLs (welding a fine
+    scaffold's 20 M corners takes seconds)."""
+    st = os.stat(path)
+    return _read_stl_welded(os.path.abspath(path), st.st_size, st.st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=8)
+def _read_stl_welded(path: str, size: int, mtime_ns: int) -> tuple[np.ndarray, np.ndarray]:
+    v, f, _ = read_stl_arrays(path)
+    v.setflags(write=False)
+    f.setflags(write=False)
+    return v, f
 
 
 def _jsonable(obj):

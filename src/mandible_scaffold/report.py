@@ -226,11 +226,11 @@ def _load_mesh(path):
     if str(path).lower().endswith(".stl"):
         # the stages' binary STLs read as arrays (welded by bit-identical corners, as written):
         # trimesh's processing of a fine scaffold's millions of triangles took over a minute
-        from .meshqa import read_stl_arrays
+        from .meshqa import read_stl_welded
 
         try:
-            v, f, _ = read_stl_arrays(path)
-            mesh = trimesh.Trimesh(v.astype(np.float64), f, process=False)
+            v, f = read_stl_welded(path)
+            mesh = trimesh.Trimesh(v.astype(np.float64), np.array(f), process=False)
         except InputError:
             mesh = trimesh.load(str(path), force="mesh")
     else:

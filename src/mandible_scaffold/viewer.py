@@ -219,23 +219,28 @@ def load_display_meshes(paths: Mapping[str, Optional[str]], budgets: Mapping[str
     Returns ``(meshes, info)`` with ``info[name] = {"faces": full, "shown": decimated}``."""
     import trimesh
 
-    from .properties import load_triangles
+    from .errors import InputError as _InputError
+    from .meshqa import read_stl_welded
 
     meshes, info = {}, {}
     for name in STYLE:
         p = paths.get(name)
         if not p:
             continue
-        tri = load_triangles(p)      # the STL as stored: fast, unwelded
         budget = budgets.get(name, 50_000)
-        if len(tri) > CLUSTER_ABOVE_FACES:
-            v, f = cluster(tri.reshape(-1, 3), np.arange(3 * len(tri)).reshape(-1, 3), 0.7 * budget)
-            v, f = decimate(v, f, budget)
-        else:
-            m = trimesh.Trimesh(tri.reshape(-1, 3), np.arange(3 * len(tri)).reshape(-1, 3))  # welds
-            v, f = decimate(m.vertices, m.faces, budget)
+        try:
+            # the stages' STLs are welded meshes: their corners weld back by bit identity, so
+            # the clustering sorts the unique vertices (a fine scaffold: 3.4 M, not 20.6 M corners)
+            v, f = read_stl_welded(p)
+        except _InputError:
+            m = trimesh.load(str(p), force="mesh")
+            v, f = m.vertices, m.faces
+        n_faces = len(f)
+        if n_faces > CLUSTER_ABOVE_FACES:
+            v, f = cluster(v, f, 0.7 * budget)
+        v, f = decimate(v, f, budget)
         meshes[name] = (v, f)
-        info[name] = {"faces": int(len(tri)), "shown": int(len(f))}
+        info[name] = {"faces": int(n_faces), "shown": int(len(f))}
     return meshes, info
 
 
