@@ -179,3 +179,27 @@ def test_template_builder_on_two_masks(tmp_path):
     idx = np.argwhere(core)
     x = idx[:, 0] * t2.spacing + t2.origin[0]
     assert abs(np.median(x)) < 3 * t2.spacing
+
+
+def test_defect_exclusion_is_the_plane_geometry():
+    """The exclusion mask, computed from the affine without an (N, 3) array of voxel centres, is
+    exactly the per-voxel half-space test (two planes, one plane, box) on an oblique grid."""
+    from mandible_scaffold.segmentation_quality import defect_exclusion
+    from mandible_scaffold.volume import affine_from
+
+    rot = np.linalg.qr(np.random.default_rng(1).normal(size=(3, 3)))[0]
+    v = Volume(np.zeros((40, 35, 30), bool), affine_from([0.7, 0.9, 1.3], [-20, -15, -10], rot))
+    v.data[10:30, 10:25, 5:20] = True
+    xyz = v.index_to_world(np.argwhere(np.ones(v.shape, bool)).astype(float))
+    c = xyz.mean(axis=0)
+    p0, p1 = c - [4, 0, 0], c + [5, 1, 0]
+    n0, n1 = np.array([1, .2, 0]) / np.hypot(1, .2), np.array([.8, 0, .3]) / np.hypot(.8, .3)
+    two = defect_exclusion(v, {"planes": [{"point": list(p0), "normal": [1.0, 0.2, 0.0]},
+                                          {"point": list(p1), "normal": [0.8, 0.0, 0.3]}]}, 2.0).ravel()
+    ref = (((xyz - p0) @ n0) * np.sign((p1 - p0) @ n0) >= -2) & (((xyz - p1) @ n1) * np.sign((p0 - p1) @ n1) >= -2)
+    assert np.array_equal(two, ref) and 0 < two.sum() < two.size
+    box = defect_exclusion(v, {"box": {"min_mm": list(c - 5), "max_mm": list(c + [5, 6, 7])}}, 1.0).ravel()
+    assert np.array_equal(box, np.all((xyz >= c - 6) & (xyz <= c + [6, 7, 8]), axis=1)) and box.any()
+    one = defect_exclusion(v, {"planes": [{"point": list(p1), "normal": [1.0, 0.0, 0.0]}]}, 2.0).ravel()
+    cen = v.index_to_world(np.argwhere(v.data).mean(axis=0)[None])[0]
+    assert np.array_equal(one, ((xyz - p1) @ [1, 0, 0]) * -np.sign((cen - p1) @ [1, 0, 0]) >= -2) and one.any()

@@ -52,6 +52,7 @@ from scipy.spatial.transform import Rotation
 
 from . import tolerances as tol
 from .errors import ConfigError, InputError, QAError
+from .meshqa import signed_volume
 from .config import LatticeSettings, parse_lattice
 
 SettingsLike = Union[LatticeSettings, dict]
@@ -69,17 +70,6 @@ def _from_manifold(man: m3d.Manifold) -> tuple[np.ndarray, np.ndarray]:
     verts = np.asarray(mesh.vert_properties, dtype=np.float64)[:, :3]
     faces = np.asarray(mesh.tri_verts).astype(np.int64)
     return np.array(verts, dtype=np.float64, order="C"), faces.reshape(-1, 3)
-
-
-def signed_volume(vertices: np.ndarray, faces: np.ndarray, chunk: int = 2_000_000) -> float:
-    """Signed volume of a closed triangle mesh (divergence theorem), relative to its vertex centroid."""
-    c = vertices.mean(axis=0) if len(vertices) else np.zeros(3)
-    total = 0.0
-    for s in range(0, len(faces), chunk):
-        f = faces[s:s + chunk]
-        a, b, d = (vertices[f[:, i]] - c for i in range(3))
-        total += float(np.einsum("ij,ij->", a, np.cross(b, d))) / 6.0
-    return total
 
 
 def edges_paired(faces: np.ndarray, n_vertices: int) -> bool:

@@ -67,8 +67,10 @@ def _face_areas_normals(vertices: np.ndarray, faces: np.ndarray, chunk: int = 1_
     return area, normal
 
 
-def _signed_volume(vertices: np.ndarray, faces: np.ndarray, chunk: int = 1_000_000) -> float:
-    c = vertices.mean(axis=0)
+def signed_volume(vertices: np.ndarray, faces: np.ndarray, chunk: int = 2_000_000) -> float:
+    """Signed volume (mm^3) of a closed triangle mesh (divergence theorem), relative to its vertex
+    centroid; ``faces`` in chunks so a scaffold of millions of triangles needs no full copy."""
+    c = vertices.mean(axis=0) if len(vertices) else np.zeros(3)
     total = 0.0
     for s in range(0, len(faces), chunk):
         f = faces[s:s + chunk]
@@ -174,7 +176,7 @@ def mesh_qa_arrays(vertices: np.ndarray, faces: np.ndarray, *,
     area, _ = _face_areas_normals(V, F)
     used_v = V[vertex_used[:len(V)]]
     lo, hi = used_v.min(axis=0), used_v.max(axis=0)
-    volume = _signed_volume(V, F) if watertight else None
+    volume = signed_volume(V, F) if watertight else None
     finite = bool(np.isfinite(V).all())
     is_volume = bool(watertight and winding and finite and volume is not None and volume > 0)
     return {

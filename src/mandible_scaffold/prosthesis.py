@@ -123,6 +123,15 @@ def _grid_points(shape, aff) -> np.ndarray:
     return ijk @ aff[:3, :3].T.astype(np.float32) + aff[:3, 3].astype(np.float32)
 
 
+def _teeth_mask(hu: np.ndarray, seeds: np.ndarray, sp: np.ndarray, th) -> np.ndarray:
+    """Teeth on a CT sub-grid: dentine-or-enamel components holding enamel (``seeds``), within
+    ``th.reach_mm`` of the enamel (so the alveolar bone the dentine threshold also takes stays)."""
+    cand = (hu >= th.dentine_min_hu) | seeds
+    lab, _ = ndi.label(cand, structure=np.ones((3, 3, 3), bool))
+    keep = np.unique(lab[seeds])
+    return np.isin(lab, keep[keep > 0]) & (ndi.distance_transform_edt(~seeds, sampling=sp) <= th.reach_mm)
+
+
 def _basis(n):
     n = unit(n)
     a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
@@ -167,11 +176,7 @@ def find_crowns(repair: trimesh.Trimesh, part_mesh: trimesh.Trimesh, region_box,
     out["enamel_mm3"] = float(seeds.sum() * vv)
     if not seeds.any():
         return out
-    cand = (hu >= th.dentine_min_hu) | seeds
-    lab, _ = ndi.label(cand, structure=np.ones((3, 3, 3), bool))
-    keep = np.unique(lab[seeds])
-    teeth = np.isin(lab, keep[keep > 0])
-    teeth &= ndi.distance_transform_edt(~seeds, sampling=sp) <= th.reach_mm
+    teeth = _teeth_mask(hu, seeds, sp, th)
     out["teeth_mask_mm3"] = float(teeth.sum() * vv)
 
     # occlusal direction: given, or from the bone of the part to the enamel, across the arch
@@ -302,10 +307,7 @@ def find_crest_cut(repair: trimesh.Trimesh, region: DefectRegion, region_box, ct
     out["enamel_mm3"] = float(seeds.sum() * vv)
     if not seeds.any():
         return out
-    cand = (hu >= th.dentine_min_hu) | seeds
-    lab, _ = ndi.label(cand, structure=np.ones((3, 3, 3), bool))
-    keep = np.unique(lab[seeds])
-    teeth = np.isin(lab, keep[keep > 0]) & (ndi.distance_transform_edt(~seeds, sampling=sp) <= th.reach_mm)
+    teeth = _teeth_mask(hu, seeds, sp, th)
     out["teeth_mask_mm3"] = float(teeth.sum() * vv)
 
     if settings.occlusal_plane is not None:

@@ -284,25 +284,36 @@ def defect_exclusion(vol: Volume, defect, margin_mm: float = tol.QUALITY_DEFECT_
     if defect is None:
         return None
     d = defect if isinstance(defect, dict) else defect.model_dump()
-    ijk = np.indices(vol.shape).reshape(3, -1).T
-    xyz = vol.index_to_world(ijk.astype(np.float32))
+    idx = [np.arange(n, dtype=np.float32).reshape([-1 if a == b else 1 for b in range(3)])
+           for a, n in enumerate(vol.shape)]
+
+    def along(direction, point) -> np.ndarray:
+        """(x - point) . direction for every voxel centre x, by the affine (no (N, 3) array)."""
+        g = np.asarray(direction, float) @ vol.affine[:3, :3]
+        off = float(np.asarray(direction, float) @ (vol.affine[:3, 3] - np.asarray(point, float)))
+        return (idx[0] * np.float32(g[0]) + idx[1] * np.float32(g[1]) + idx[2] * np.float32(g[2])
+                + np.float32(off))
+
     if d.get("box"):
         lo = np.asarray(d["box"]["min_mm"], float) - margin_mm
         hi = np.asarray(d["box"]["max_mm"], float) + margin_mm
-        out = np.all((xyz >= lo) & (xyz <= hi), axis=1)
-        return out.reshape(vol.shape)
+        out = np.ones(vol.shape, bool)
+        for a in range(3):
+            e = np.eye(3)[a]
+            out &= (along(e, lo) >= 0) & (along(e, hi) <= 0)
+        return out
     planes = d.get("planes") or []
     if not planes:
         return None
     pts = [np.asarray(p["point"], float) for p in planes]
     nrm = [np.asarray(p["normal"], float) / np.linalg.norm(p["normal"]) for p in planes]
     if len(planes) == 2:
-        inside = np.ones(len(xyz), bool)
+        inside = np.ones(vol.shape, bool)
         for i, j in ((0, 1), (1, 0)):
             sgn = np.sign((pts[j] - pts[i]) @ nrm[i]) or 1.0
-            inside &= ((xyz - pts[i]) @ nrm[i]) * sgn >= -margin_mm
-        return inside.reshape(vol.shape)
+            inside &= along(nrm[i] * sgn, pts[i]) >= -margin_mm
+        return inside
     m = np.asarray(vol.data, bool)
     centroid = vol.index_to_world(np.argwhere(m).mean(axis=0)[None])[0] if m.any() else pts[0]
     sgn = -(np.sign((centroid - pts[0]) @ nrm[0]) or 1.0)
-    return (((xyz - pts[0]) @ nrm[0]) * sgn >= -margin_mm).reshape(vol.shape)
+    return along(nrm[0] * sgn, pts[0]) >= -margin_mm
