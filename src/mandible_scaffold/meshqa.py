@@ -70,17 +70,38 @@ def _face_areas_normals(vertices: np.ndarray, faces: np.ndarray, chunk: int = 1_
 def signed_volume(vertices: np.ndarray, faces: np.ndarray, chunk: int = 2_000_000) -> float:
     """Signed volume (mm^3) of a closed triangle mesh (divergence theorem), relative to its vertex
     centroid; ``faces`` in chunks so a scaffold of millions of triangles needs no full copy."""
+    return _volume_areas_normals(vertices, faces, chunk)
+
+
+def _volume_areas_normals(vertices: np.ndarray, faces: np.ndarray, chunk: int = 2_000_000,
+                          areas: np.ndarray | None = None, normals: np.ndarray | None = None) -> float:
+    """:func:`signed_volume`, filling ``areas`` (F,) with the face areas (mm^2) and ``normals``
+    (F, 3) with the unit face normals (0 for degenerate faces) from the same corner gathers, when
+    given: the mesh QA needs the areas and the STL writer the normals (:func:`write_mesh`), and
+    gathering a fine scaffold's 20 M corners costs seconds each time. Areas and normals are those
+    of :func:`_face_areas_normals` to the bit."""
     c = vertices.mean(axis=0) if len(vertices) else np.zeros(3)
     total = 0.0
     for s in range(0, len(faces), chunk):
         f = faces[s:s + chunk]
-        a, b, d = (vertices[f[:, i]] - c for i in range(3))
+        v0, v1, v2 = (vertices[f[:, i]] for i in range(3))
+        a, b, d = v0 - c, v1 - c, v2 - c
         total += float(np.einsum("ij,ij->", a, np.cross(b, d))) / 6.0
+        if areas is None and normals is None:
+            continue
+        del a, b, d
+        n = np.cross(v1 - v0, v2 - v0)
+        n2 = np.sqrt(np.einsum("ij,ij->i", n, n))
+        if areas is not None:
+            areas[s:s + len(f)] = 0.5 * n2
+        if normals is not None:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                normals[s:s + len(f)] = np.where(n2[:, None] > 0, n / n2[:, None], 0.0)
     return total
 
 
 def mesh_qa_arrays(vertices: np.ndarray, faces: np.ndarray, *,
-                   manifold3d_max_faces: int | None = None) -> dict:
+                   manifold3d_max_faces: int | None = None, face_normals_out: np.ndarray | None = None) -> dict:
     """:func:`mesh_qa` of a mesh given as arrays: ``vertices`` (V, 3) mm, ``faces`` (F, 3) int.
 
     Everything is computed from one sort of the F*3 undirected edge keys, so no trimesh caches
@@ -94,6 +115,9 @@ def mesh_qa_arrays(vertices: np.ndarray, faces: np.ndarray, *,
     up to ``manifold3d_max_faces`` triangles (default ``tolerances.QA_MANIFOLD3D_MAX_FACES``);
     above it ``manifold3d_status`` is ``"skipped"`` and ``manifold`` rests on the equivalent edge
     pairing and vertex-fan checks (what manifold3d's NotManifold test checks).
+
+    ``face_normals_out``: an (F, 3) array to fill with the unit face normals on the way (for
+    :func:`write_mesh`, which would otherwise compute them again).
     """
     import manifold3d
 
@@ -113,10 +137,17 @@ def mesh_qa_arrays(vertices: np.ndarray, faces: np.ndarray, *,
     a = F.ravel()
     b = F[:, [1, 2, 0]].ravel()
     ukey = np.minimum(a, b) * nv_all + np.maximum(a, b)
-    order = np.argsort(ukey, kind="stable")
+    # any order within an edge's corners will do: every use below is symmetric in the pair
+    order = np.argsort(ukey)
     us = ukey[order]
-    starts = np.flatnonzero(np.concatenate([[True], us[1:] != us[:-1]]))
-    counts = np.diff(np.append(starts, len(us)))
+    # a closed edge-manifold mesh (the usual case) is keys in equal pairs, each pair distinct
+    # from the next: checked without building the run starts and lengths of 3F corners
+    if len(us) % 2 == 0 and np.array_equal(us[0::2], us[1::2]) and bool(np.all(us[2::2] != us[1:-1:2])):
+        starts = np.arange(0, len(us), 2)
+        counts = np.full(len(starts), 2, np.int64)
+    else:
+        starts = np.flatnonzero(np.concatenate([[True], us[1:] != us[:-1]]))
+        counts = np.diff(np.append(starts, len(us)))
     n_edges = len(starts)
     edge_manifold = bool(np.all(counts == 2))
     watertight = edge_manifold          # trimesh: every edge in exactly two faces
@@ -144,7 +175,9 @@ def mesh_qa_arrays(vertices: np.ndarray, faces: np.ndarray, *,
         nxt = twin[np.arange(3 * nf).reshape(-1, 3)[:, [2, 0, 1]].ravel()]
         del twin
         cyc = csr_matrix((np.ones(3 * nf, np.int8), nxt, np.arange(3 * nf + 1)), shape=(3 * nf, 3 * nf))
-        n_cycles, _ = connected_components(cyc, directed=True, connection="weak")
+        # on a permutation graph the strong components are its cycles, and scipy finds them
+        # without the transpose its weak components build (4x faster on 20 M corners)
+        n_cycles, _ = connected_components(cyc, directed=True, connection="strong")
         vertex_manifold = n_cycles == int(vertex_used.sum())
         del nxt, cyc
     else:
@@ -173,10 +206,12 @@ def mesh_qa_arrays(vertices: np.ndarray, faces: np.ndarray, *,
             del man
         except Exception as exc:  # manifold3d refuses some inputs outright
             status = f"error: {exc}"
-    area, _ = _face_areas_normals(V, F)
+    area = np.empty(nf)
+    volume = _volume_areas_normals(V, F, areas=area, normals=face_normals_out)
+    if not watertight:
+        volume = None
     used_v = V[vertex_used[:len(V)]]
     lo, hi = used_v.min(axis=0), used_v.max(axis=0)
-    volume = signed_volume(V, F) if watertight else None
     finite = bool(np.isfinite(V).all())
     is_volume = bool(watertight and winding and finite and volume is not None and volume > 0)
     return {
@@ -215,10 +250,12 @@ def mesh_qa(mesh: trimesh.Trimesh) -> dict:
     return mesh_qa_arrays(mesh.vertices, mesh.faces)
 
 
-def require_qa(mesh: trimesh.Trimesh, stage: str, max_shells: int | None = 1) -> dict:
+def require_qa(mesh: trimesh.Trimesh, stage: str, max_shells: int | None = 1,
+               face_normals_out: np.ndarray | None = None) -> dict:
     """:func:`mesh_qa`, raising :class:`QAError` naming ``stage`` when the mesh is not a closed,
-    consistently oriented, manifold solid with positive volume and at most ``max_shells`` shells."""
-    qa = mesh_qa(mesh)
+    consistently oriented, manifold solid with positive volume and at most ``max_shells`` shells.
+    ``face_normals_out``: see :func:`mesh_qa_arrays`."""
+    qa = mesh_qa_arrays(mesh.vertices, mesh.faces, face_normals_out=face_normals_out)
     failed = []
     if qa["n_faces"] == 0:
         failed.append("the mesh has no faces")
@@ -332,24 +369,33 @@ def snap_to_stl_precision(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
 STL_RECORD = np.dtype([("normal", "<f4", (3,)), ("vertices", "<f4", (3, 3)), ("attr", "<u2")])
 
 
-def stl_records(vertices: np.ndarray, faces: np.ndarray, start: int = 0, stop: int | None = None) -> np.ndarray:
-    """Binary STL records of ``faces[start:stop]``: unit normals (from float64) and float32 corners."""
+def stl_records(vertices: np.ndarray, faces: np.ndarray, start: int = 0, stop: int | None = None,
+                normals: np.ndarray | None = None) -> np.ndarray:
+    """Binary STL records of ``faces[start:stop]``: unit normals (from float64, or ``normals``, the
+    whole mesh's, as :func:`_face_areas_normals` gives them) and float32 corners."""
     V = np.asarray(vertices)
     f = np.asarray(faces)[start:stop]
     rec = np.zeros(len(f), STL_RECORD)
-    _, normal = _face_areas_normals(np.asarray(V, np.float64), f)
+    if normals is None:
+        _, normal = _face_areas_normals(np.asarray(V, np.float64), f)
+    else:
+        normal = normals[start:start + len(f)]
     rec["normal"] = normal
     rec["vertices"] = V[f]
     return rec
 
 
 def write_mesh(mesh: trimesh.Trimesh, path: str | os.PathLike, header: bytes = b"",
-               chunk: int = 1_000_000) -> str:
+               chunk: int = 1_000_000, face_normals: np.ndarray | None = None) -> str:
     """Write ``mesh`` as binary STL (millimetres, LPS), atomically; returns the file's SHA-256.
 
     Streamed in chunks of ``chunk`` triangles straight from the arrays (no whole-file bytes
     object). ``header``: up to 80 bytes (zero padded; must not start with ``solid``).
+    ``face_normals``: the unit normals of this mesh's faces as the QA computed them
+    (``face_normals_out`` of :func:`require_qa`; the same values), else computed here.
     """
+    if face_normals is not None and len(face_normals) != len(mesh.faces):
+        raise ValueError(f"write_mesh: {len(face_normals)} normals for {len(mesh.faces)} faces")
     import hashlib
 
     if len(header) > 80 or header[:5].lower() == b"solid":
@@ -363,7 +409,7 @@ def write_mesh(mesh: trimesh.Trimesh, path: str | os.PathLike, header: bytes = b
             fh.write(head)
             digest.update(head)
             for s in range(0, len(F), chunk):
-                data = stl_records(V, F, s, s + chunk).tobytes()
+                data = stl_records(V, F, s, s + chunk, normals=face_normals).tobytes()
                 fh.write(data)
                 digest.update(data)
         os.replace(tmp, path)
@@ -393,11 +439,22 @@ def read_stl_arrays(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, by
     return uniq, inverse.reshape(-1, 3), raw
 
 
-def read_stl_welded(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+def read_stl_welded(path: str | os.PathLike, arrays: str | os.PathLike | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`read_stl_arrays` without the bytes, remembered per file (path, size, mtime) for the
     process: the report's figures and its 3-D view read the same stage STLs (welding a fine
-    scaffold's 20 M corners takes seconds)."""
+    scaffold's 20 M corners takes seconds).
+
+    ``arrays``: the stage's indexed copy of the same mesh (:func:`write_mesh_arrays`); read instead
+    of welding when it describes this STL (same byte size and triangle count), else the STL is
+    welded as usual.
+    """
     st = os.stat(path)
+    if arrays is not None and os.path.isfile(arrays):
+        sa = os.stat(arrays)
+        got = _read_arrays_for(os.path.abspath(arrays), sa.st_size, sa.st_mtime_ns, st.st_size)
+        if got is not None:
+            return got
     return _read_stl_welded(os.path.abspath(path), st.st_size, st.st_mtime_ns)
 
 
@@ -407,6 +464,107 @@ def _read_stl_welded(path: str, size: int, mtime_ns: int) -> tuple[np.ndarray, n
     v.setflags(write=False)
     f.setflags(write=False)
     return v, f
+
+
+@functools.lru_cache(maxsize=8)
+def _read_arrays_for(path: str, size: int, mtime_ns: int, stl_bytes: int):
+    from .errors import InputError
+
+    try:
+        v, f, info = read_mesh_arrays(path)
+    except InputError as exc:
+        import logging
+
+        logging.getLogger(__name__).warning("%s; welding the STL instead", exc)
+        return None
+    if info["stl_bytes"] != stl_bytes or 84 + 50 * len(f) != stl_bytes:
+        return None
+    v.setflags(write=False)
+    f.setflags(write=False)
+    return v, f
+
+
+#: Fixed zip entry time of the ``.npz`` files written here: the same arrays give the same bytes.
+NPZ_TIME = (1980, 1, 1, 0, 0, 0)
+
+
+def write_npz(path: str | os.PathLike, arrays, compress: bool = True) -> None:
+    """Write ``{name: array}`` as ``.npz`` (``np.load`` reads it), atomically and byte-reproducibly
+    (fixed entry times and attributes; ``np.savez`` stamps the current time). ``compress``: deflate
+    the entries (small files) or store them (large arrays that are read back often)."""
+    import io
+    import zipfile
+
+    kind = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
+    path, tmp = _atomic_target(path)
+    try:
+        with zipfile.ZipFile(tmp, "w", kind) as z:
+            for key, arr in arrays.items():
+                zi = zipfile.ZipInfo(f"{key}.npy", date_time=NPZ_TIME)
+                zi.compress_type, zi.create_system, zi.external_attr = kind, 3, 0o100644 << 16
+                arr = np.ascontiguousarray(arr)
+                if compress:
+                    buf = io.BytesIO()
+                    np.lib.format.write_array(buf, arr, allow_pickle=False)
+                    z.writestr(zi, buf.getvalue())
+                else:   # streamed: no second in-memory copy of a few hundred MB
+                    with z.open(zi, "w", force_zip64=arr.nbytes > 2 ** 31 - 2 ** 26) as fh:
+                        np.lib.format.write_array(fh, arr, allow_pickle=False)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def stl_read_order(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """The mesh with its vertices renumbered in the order of first use by the faces: the order in
+    which :func:`read_stl_arrays` welds the STL :func:`write_mesh` writes of it (the triangle
+    records, and so the STL bytes, do not change). The mesh itself when already in that order."""
+    F = np.asarray(mesh.faces, np.int64)
+    nv = len(mesh.vertices)
+    first = np.full(nv, F.size, np.int64)
+    np.minimum.at(first, F.ravel(), np.arange(F.size, dtype=np.int64))
+    perm = np.argsort(first, kind="stable")
+    if np.array_equal(perm, np.arange(nv)):
+        return mesh
+    rank = np.empty(nv, np.int64)
+    rank[perm] = np.arange(nv)
+    out = trimesh.Trimesh(np.asarray(mesh.vertices)[perm], rank[F], process=False)
+    out.metadata.update(mesh.metadata)
+    return out
+
+
+def write_mesh_arrays(mesh: trimesh.Trimesh, path: str | os.PathLike, stl_sha256: str) -> None:
+    """The indexed mesh of a stage STL (``vertices`` float32 (V, 3) mm LPS, ``faces`` uint32 (F, 3)),
+    written beside it so the stages that read it need not weld its corners again (a fine
+    scaffold: 3-4 s per reader). ``mesh``: as written to the STL (float32-exact, in
+    :func:`stl_read_order`); the STL's SHA-256 and byte size are recorded with it."""
+    V = np.asarray(mesh.vertices)
+    V32 = V.astype(np.float32)
+    if not np.array_equal(V32.astype(V.dtype), V):
+        raise ValueError("write_mesh_arrays: vertices are not float32-exact (snap_to_stl_precision first)")
+    F = np.asarray(mesh.faces)
+    write_npz(path, {"vertices": V32, "faces": F.astype(np.uint32),
+                     "stl_sha256": np.frombuffer(stl_sha256.encode(), np.uint8),
+                     "stl_bytes": np.array([84 + 50 * len(F)], np.int64)}, compress=False)
+
+
+def read_mesh_arrays(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, dict]:
+    """``(vertices (V, 3) float32, faces (F, 3) int64, {"stl_sha256", "stl_bytes"})`` of a file
+    written by :func:`write_mesh_arrays`."""
+    from .errors import InputError
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            v, f = z["vertices"], z["faces"].astype(np.int64)
+            info = {"stl_sha256": bytes(z["stl_sha256"]).decode(), "stl_bytes": int(z["stl_bytes"].reshape(-1)[0])}
+    except (OSError, KeyError, ValueError) as exc:
+        raise InputError(f"{path}: not a mesh arrays file written by a stage ({exc}); re-run the stage "
+                         f"that made it") from None
+    if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3 or (len(f) and f.max() >= len(v)):
+        raise InputError(f"{path}: vertices {v.shape} / faces {f.shape} are not a triangle mesh; re-run the "
+                         f"stage that made it")
+    return v, f, info
 
 
 def _jsonable(obj):
