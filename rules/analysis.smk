@@ -27,6 +27,7 @@ rule metrics:
 rule export:
     input:
         scaffold="results/{case}/scaffold.stl",
+        scaffold_arrays="results/{case}/scaffold.mesh.npz",
         scaffold_qa="results/{case}/scaffold.qa.json",
         prosthesis="results/{case}/prosthesis.stl",
     output:

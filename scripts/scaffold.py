@@ -6,4 +6,5 @@ from mandible_scaffold.workflow import stage_logging
 sm = snakemake  # noqa: F821 (injected by Snakemake)
 with stage_logging(sm.log[0], "scaffold", sm.wildcards.case):
     run_scaffold(LatticeSettings.model_validate(sm.params.settings), sm.input.prosthesis,
-                 sm.output.negative, sm.output.scaffold, sm.output.qa, mem_mb=sm.resources.get("mem_mb"))
+                 sm.output.negative, sm.output.scaffold, sm.output.qa, mem_mb=sm.resources.get("mem_mb"),
+                 out_arrays=sm.output.arrays)

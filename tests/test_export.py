@@ -179,6 +179,17 @@ def test_export_from_stage_files_copies_records_and_checks_the_digest(parts, tmp
         assert np.array_equal(V.astype(np.float32)[F], np.asarray(mesh.vertices, np.float32)[mesh.faces])
     again = E.export_stl_parts("case_07", read, tmp_path / "print2")
     assert _sha(again["3mf"]) == _sha(out["3mf"])
+    # the scaffold stage's indexed copy instead of welding: the same print files, byte for byte
+    from mandible_scaffold.meshqa import stl_read_order, write_mesh_arrays
+
+    path, sha, mesh = stage["scaffold"]
+    write_mesh_arrays(stl_read_order(mesh), tmp_path / "scaffold.mesh.npz", sha)
+    via = dict(read, scaffold=E.read_part(path, "scaffold", sha256=sha, arrays=tmp_path / "scaffold.mesh.npz"))
+    third = E.export_stl_parts("case_07", via, tmp_path / "print3")
+    assert all(_sha(third[k]) == _sha(out[k]) for k in ("3mf", "scaffold", "prosthesis"))
+    write_mesh_arrays(stl_read_order(mesh), tmp_path / "stale.mesh.npz", "f" * 64)
+    with pytest.raises(InputError, match="belongs to another scaffold.stl"):
+        E.read_part(path, "scaffold", sha256=sha, arrays=tmp_path / "stale.mesh.npz")
     path = stage["scaffold"][0]
     raw = bytearray(path.read_bytes())
     raw[100] ^= 1

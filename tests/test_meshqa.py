@@ -151,3 +151,45 @@ def test_stl_written_once_with_digest_and_read_back_welded(tmp_path):
     from mandible_scaffold.errors import InputError
     with pytest.raises(InputError, match="not a binary STL"):
         read_stl_arrays(tmp_path / "bad.stl")
+
+
+def test_mesh_arrays_are_the_stl_welded_and_byte_stable(tmp_path):
+    """The scaffold stage's indexed copy (scaffold.mesh.npz) equals what welding its STL gives,
+    vertex order included (so the 3MF is the same either way), and is written byte-reproducibly."""
+    from mandible_scaffold.meshqa import (read_mesh_arrays, read_stl_arrays, read_stl_welded, snap_to_stl_precision,
+                                          stl_read_order, write_mesh_arrays)
+
+    mesh = trimesh.creation.torus(major_radius=20, minor_radius=5)
+    rng = np.random.default_rng(3)
+    perm = rng.permutation(len(mesh.vertices))          # vertex order unlike the faces' first use
+    inv = np.empty_like(perm)
+    inv[perm] = np.arange(len(perm))
+    shuffled = trimesh.Trimesh(mesh.vertices[perm], inv[mesh.faces], process=False)
+    m = stl_read_order(snap_to_stl_precision(shuffled))
+    assert m is not shuffled and stl_read_order(m) is m
+    normals = np.empty((len(m.faces), 3), np.float32)
+    qa = require_qa(m, "t", face_normals_out=normals)
+    sha = write_mesh(m, tmp_path / "t.stl", face_normals=normals)
+    assert sha == write_mesh(m, tmp_path / "u.stl")       # the QA's normals are the writer's own
+    assert qa == mesh_qa(m)
+    write_mesh_arrays(m, tmp_path / "t.mesh.npz", sha)
+    V, F, info = read_mesh_arrays(tmp_path / "t.mesh.npz")
+    Vs, Fs, raw = read_stl_arrays(tmp_path / "t.stl")
+    assert np.array_equal(V, Vs) and np.array_equal(F, Fs)
+    assert info == {"stl_sha256": sha, "stl_bytes": len(raw)}
+    first = (tmp_path / "t.mesh.npz").read_bytes()
+    write_mesh_arrays(m, tmp_path / "t.mesh.npz", sha)
+    assert (tmp_path / "t.mesh.npz").read_bytes() == first
+    v2, f2 = read_stl_welded(tmp_path / "t.stl", arrays=tmp_path / "t.mesh.npz")
+    assert np.array_equal(v2, Vs) and np.array_equal(f2, Fs)
+    # arrays of another mesh are not taken for this STL
+    other = snap_to_stl_precision(trimesh.creation.icosphere(2))
+    write_mesh_arrays(other, tmp_path / "o.mesh.npz", "0" * 64)
+    v3, f3 = read_stl_welded(tmp_path / "t.stl", arrays=tmp_path / "o.mesh.npz")
+    assert np.array_equal(f3, Fs)
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    from mandible_scaffold.errors import InputError
+    with pytest.raises(InputError, match="not a mesh arrays file"):
+        read_mesh_arrays(tmp_path / "bad.npz")
+    with pytest.raises(ValueError, match="float32-exact"):
+        write_mesh_arrays(trimesh.Trimesh(mesh.vertices + 1e-9, mesh.faces, process=False), tmp_path / "x.npz", sha)

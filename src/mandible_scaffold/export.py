@@ -388,19 +388,32 @@ class StlPart:
 
 
 def read_part(path: str | os.PathLike, part: str, sha256: Optional[str] = None,
-              expect: Optional[Mapping[str, int]] = None) -> StlPart:
+              expect: Optional[Mapping[str, int]] = None, arrays: str | os.PathLike | None = None) -> StlPart:
     """Read one part's STL for printing; check it once.
 
     With ``sha256`` (the digest its stage wrote into its QA after checking the mesh) the file must
     have exactly those bytes, and, with ``expect`` (``n_vertices``, ``n_faces`` of that QA), weld to
     exactly that mesh; it is not checked again. Without, it gets the full :func:`check_printable`.
+    ``arrays`` (with ``sha256``): the stage's indexed copy of the mesh
+    (:func:`~mandible_scaffold.meshqa.write_mesh_arrays`), recorded with the same digest, used
+    instead of welding the STL's corners.
     """
     import hashlib
 
-    from .meshqa import read_stl_arrays
+    from .meshqa import read_mesh_arrays, read_stl_arrays
 
     path = Path(path)
-    V, F, raw = read_stl_arrays(path)
+    if sha256 is not None and arrays is not None:
+        raw = path.read_bytes()
+        V, F, info = read_mesh_arrays(arrays)
+        if info["stl_sha256"] != sha256:
+            raise InputError(f"part '{part}': {arrays} belongs to another {path.name} (SHA-256 "
+                             f"{info['stl_sha256'][:12]}…, the QA recorded {sha256[:12]}…); re-run the stage that made it")
+        if len(raw) != 84 + 50 * len(F):
+            raise InputError(f"part '{part}': {path} has {len(raw)} bytes, {arrays} holds {len(F)} triangles "
+                             f"({84 + 50 * len(F)} bytes as STL); re-run the stage that made it")
+    else:
+        V, F, raw = read_stl_arrays(path)
     if sha256 is not None:
         digest = hashlib.sha256(raw).hexdigest()
         if digest != sha256:

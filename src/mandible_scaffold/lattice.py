@@ -518,9 +518,6 @@ def tile_cells(cell: UnitCell, cells: np.ndarray, origin: np.ndarray, *, caps: b
 # --------------------------------------------------------------------------- the negative, compactly
 
 
-_NPZ_TIME = (1980, 1, 1, 0, 0, 0)        # fixed zip entry times: same cells, same bytes
-
-
 @dataclass
 class NegativeCells:
     """The lattice negative as the cells it covers: exact, and a few bytes per cell.
@@ -552,33 +549,14 @@ class NegativeCells:
 
     def save(self, path) -> None:
         """Write as ``.npz`` (numpy arrays; settings as JSON), atomically and byte-reproducibly."""
-        import io
         import json
-        import os
-        import tempfile
-        import zipfile
-        from pathlib import Path
 
-        arrays = {"cells": np.asarray(self.cells, np.int32), "origin_mm": np.asarray(self.origin, np.float64),
-                  "frame_axes": np.asarray(self.frame_axes, np.float64),
-                  "settings_json": np.frombuffer(json.dumps(self.settings.model_dump(mode="json"),
-                                                            sort_keys=True).encode(), np.uint8)}
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
-        os.close(fd)
-        try:
-            with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as z:
-                for key, arr in arrays.items():
-                    buf = io.BytesIO()
-                    np.lib.format.write_array(buf, np.ascontiguousarray(arr), allow_pickle=False)
-                    zi = zipfile.ZipInfo(f"{key}.npy", date_time=_NPZ_TIME)
-                    zi.compress_type, zi.create_system, zi.external_attr = zipfile.ZIP_DEFLATED, 3, 0o100644 << 16
-                    z.writestr(zi, buf.getvalue())
-                os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        from .meshqa import write_npz
+
+        write_npz(path, {"cells": np.asarray(self.cells, np.int32), "origin_mm": np.asarray(self.origin, np.float64),
+                         "frame_axes": np.asarray(self.frame_axes, np.float64),
+                         "settings_json": np.frombuffer(json.dumps(self.settings.model_dump(mode="json"),
+                                                                   sort_keys=True).encode(), np.uint8)})
 
     @classmethod
     def load(cls, path) -> "NegativeCells":

@@ -194,7 +194,7 @@ def run_prosthesis(defect, settings, repair_path: str | Path, plane_path: str | 
 
 
 def run_scaffold(settings, prosthesis_path: str | Path, out_negative: str | Path, out_scaffold: str | Path,
-                 out_qa: str | Path, mem_mb: float | None = None) -> dict:
+                 out_qa: str | Path, mem_mb: float | None = None, out_arrays: str | Path | None = None) -> dict:
     """Scaffold (paper §4.1): prosthesis − Cartesian lattice negative → ``scaffold.stl``.
 
     The negative is written as its cells (``negative.npz``, :class:`~mandible_scaffold.lattice.NegativeCells`)
@@ -202,12 +202,14 @@ def run_scaffold(settings, prosthesis_path: str | Path, out_negative: str | Path
     QA runs on the arrays of the mesh as the STL holds it; the STL is written once, and its SHA-256 goes
     into ``scaffold.qa.json`` (the export stage checks it instead of re-checking the mesh). ``mem_mb``:
     the rule's memory (resources.mem_mb), the limit of the memory estimate unless
-    ``lattice.max_memory_gb`` is set.
+    ``lattice.max_memory_gb`` is set. ``out_arrays``: the scaffold's indexed mesh beside the STL
+    (:func:`~mandible_scaffold.meshqa.write_mesh_arrays`), which export and report read instead of
+    welding the STL's corners again.
     """
     import os
 
     from .lattice import make_scaffold
-    from .meshqa import require_qa, snap_to_stl_precision, write_json, write_mesh
+    from .meshqa import require_qa, snap_to_stl_precision, stl_read_order, write_json, write_mesh, write_mesh_arrays
 
     prosthesis = _load_mesh(prosthesis_path, "scaffold")
     limit, source = None, "resources.mem_mb of the scaffold rule"
@@ -220,8 +222,9 @@ def run_scaffold(settings, prosthesis_path: str | Path, out_negative: str | Path
              len(cells.cells), len(scaffold.faces), mem["peak_mb"],
              f"{settings.max_memory_gb:g} GB, lattice.max_memory_gb" if settings.max_memory_gb is not None
              else (f"{limit:g} GB, {source}" if limit else "none"))
-    scaffold = snap_to_stl_precision(scaffold)
-    qa = require_qa(scaffold, stage="scaffold (scaffold.stl)")
+    scaffold = stl_read_order(snap_to_stl_precision(scaffold))
+    normals = np.empty((len(scaffold.faces), 3), np.float32)    # the STL's, from the QA's corner gathers
+    qa = require_qa(scaffold, stage="scaffold (scaffold.stl)", face_normals_out=normals)
     neg_tri = report["estimate"]["negative_triangles"]
     want_mesh = settings.negative == "mesh" or (settings.negative == "auto"
                                                 and neg_tri <= settings.negative_mesh_max_triangles)
@@ -236,26 +239,34 @@ def run_scaffold(settings, prosthesis_path: str | Path, out_negative: str | Path
         del mesh
     elif negative_stl.exists():     # a stale mesh of an earlier, coarser lattice
         os.unlink(negative_stl)
-    sha = write_mesh(scaffold, out_scaffold)
+    sha = write_mesh(scaffold, out_scaffold, face_normals=normals)
+    del normals
     qa["stl"] = {"sha256": sha, "bytes": 84 + 50 * qa["n_faces"]}
+    if out_arrays is not None:
+        write_mesh_arrays(scaffold, out_arrays, sha)
+        qa["stl"]["arrays"] = Path(out_arrays).name
     write_json({**qa, "negative": negative, "report": report}, out_qa)
     return qa
 
 
 def run_export(case_id: str, scaffold_path: str | Path, prosthesis_path: str | Path, out_dir: str | Path,
-               out_3mf: str | Path, scaffold_qa_path: str | Path | None = None) -> dict:
+               out_3mf: str | Path, scaffold_qa_path: str | Path | None = None,
+               scaffold_arrays_path: str | Path | None = None) -> dict:
     """SLS print files (paper §4.3): binary STL of scaffold and prosthesis named by case, one 3MF (mm).
 
     Each STL is read once. The scaffold, checked by its own stage, is verified by the SHA-256 and
     counts its ``scaffold.qa.json`` recorded instead of being checked again; the prosthesis (small)
-    is checked in full. The print STLs are the stage files with the case header.
+    is checked in full. The print STLs are the stage files with the case header. With
+    ``scaffold_arrays_path`` (the stage's indexed copy, which must carry the same SHA-256) the
+    scaffold's 3MF mesh is read from it instead of welding the STL.
     """
     from .export import export_stl_parts, read_part
 
     qa = json.loads(Path(scaffold_qa_path).read_text()) if scaffold_qa_path else {}
     sha = (qa.get("stl") or {}).get("sha256")
     parts = {"scaffold": read_part(scaffold_path, "scaffold", sha256=sha,
-                                   expect={k: qa[k] for k in ("n_vertices", "n_faces") if k in qa} if sha else None),
+                                   expect={k: qa[k] for k in ("n_vertices", "n_faces") if k in qa} if sha else None,
+                                   arrays=scaffold_arrays_path if sha else None),
              "prosthesis": read_part(prosthesis_path, "prosthesis")}
     return export_stl_parts(case_id, parts, out_dir, three_mf_path=out_3mf)
 

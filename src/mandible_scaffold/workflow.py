@@ -347,7 +347,7 @@ class Study:
             names.append("ct")
         if self.has_defect(case_id):
             names += ["mirror", "repair", "repair_qa", "plane", "prosthesis", "prosthesis_qa",
-                      "scaffold", "scaffold_qa", "metrics"]
+                      "scaffold", "scaffold_qa", "scaffold_arrays", "metrics"]
         return names
 
     def input_files(self, case_id: str) -> list[str]:
