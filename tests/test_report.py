@@ -223,3 +223,22 @@ def test_write_study_summary_never_raises(tmp_path, monkeypatch):
     with open("results/_study/summary.csv") as fh:
         assert [r["status"] for r in csv.DictReader(fh)] == ["incomplete", "incomplete"]
     assert Path("results/_study/report_targets.txt").read_text() == ""
+
+
+def test_fine_lattice_figure_shows_a_full_resolution_detail(tmp_path, monkeypatch):
+    """Above the display budget the scaffold figure is a decimated outline beside a detail at full
+    resolution: decimation cannot resolve a fine lattice's channels (it draws false ones)."""
+    from mandible_scaffold import render
+
+    box = trimesh.creation.box(extents=(9, 9, 12))
+    scaffold = _scaffold(box, r=0.5, t=1.5)
+    monkeypatch.setattr(render, "MAX_DISPLAY_FACES", len(scaffold.faces) // 4)
+    detail, half = report.scaffold_detail(scaffold)
+    assert 1.0 <= half < 4.5 and 0 < len(detail.faces) < len(scaffold.faces)
+    # full resolution: the detail's triangles are the scaffold's own, none merged
+    key = lambda m: {tuple(np.round(np.sort(m.vertices[f], axis=0).ravel(), 6)) for f in m.faces}
+    assert key(detail) <= key(scaffold)
+    write_mesh(scaffold, tmp_path / "scaffold.stl")
+    made = report.case_figures({"scaffold": tmp_path / "scaffold.stl"}, tmp_path / "out", problems := [])
+    assert not problems and set(made) == {"scaffold", "section"}
+    _not_blank(made["scaffold"])

@@ -37,6 +37,7 @@ edges, and mm axes. Written files are atomic (a temporary file, then a rename).
 
 from __future__ import annotations
 
+import functools
 import os
 from pathlib import Path
 from typing import Mapping, Sequence
@@ -130,31 +131,61 @@ def render_mesh(mesh_or_meshes, path: str | os.PathLike, views: Sequence = ("fro
     meshes = [mesh_or_meshes] if isinstance(mesh_or_meshes, trimesh.Trimesh) else list(mesh_or_meshes)
     if not meshes:
         raise InputError("render_mesh: no mesh given")
-    if backfaces not in ("cull", "show"):
-        raise InputError(f"render_mesh: backfaces must be 'cull' or 'show', got {backfaces!r}")
-    for n, m in enumerate(meshes):
-        if not isinstance(m, trimesh.Trimesh):
-            raise InputError(f"render_mesh: item {n} is a {type(m).__name__}, not a trimesh.Trimesh")
-        if len(m.faces) == 0:
-            raise InputError(f"render_mesh: mesh {n} has no faces")
     if isinstance(views, str):
         views = (views,)
     if not views:
         raise InputError("render_mesh: no view given")
-    rgba = _mesh_colors(colors, len(meshes))
+    if backfaces not in ("cull", "show"):
+        raise InputError(f"render_mesh: backfaces must be 'cull' or 'show', got {backfaces!r}")
+    _check_meshes(meshes, "render_mesh")
     display = [decimate_for_display(m, max_faces) for m in meshes]
-    tris = [np.asarray(m.vertices, dtype=float)[np.asarray(m.faces)] for m in display]
-    normals = [np.asarray(m.face_normals, dtype=float) for m in display]
-    allv = np.concatenate([np.asarray(m.vertices, dtype=float) for m in display])
+    return render_panels([{"meshes": display, "view": view} for view in views], path, title=title, colors=colors,
+                         size_px=size_px, labels=labels, backfaces=backfaces, dpi=dpi)
 
-    fig, axes = _figure(len(views), size_px, dpi, title)
-    for ax, view in zip(axes, views):
+
+def _check_meshes(meshes, who: str) -> None:
+    import trimesh
+
+    for n, m in enumerate(meshes):
+        if not isinstance(m, trimesh.Trimesh):
+            raise InputError(f"{who}: item {n} is a {type(m).__name__}, not a trimesh.Trimesh")
+        if len(m.faces) == 0:
+            raise InputError(f"{who}: mesh {n} has no faces")
+
+
+def render_panels(panels: Sequence[Mapping], path: str | os.PathLike, title: str | None = None,
+                  colors: Sequence | None = None, size_px: int = 600, labels: Sequence[str] | None = None,
+                  backfaces: str = "cull", dpi: int = 100) -> Path:
+    """Panels side by side in one PNG, each its own meshes from its own view (shown as given: no
+    decimation here), e.g. a decimated overview beside a full-resolution detail.
+
+    ``panels``: ``{"meshes": [trimesh, ...], "view": name or (toward_viewer, up), "name": panel
+    label (default the view's name), "backfaces": "cull" | "show" (default ``backfaces``)}``;
+    the i-th mesh of every panel gets ``colors[i]`` and ``labels[i]``. Otherwise as
+    :func:`render_mesh`.
+    """
+    if not panels:
+        raise InputError("render_panels: no panel given")
+    n_mesh = len(panels[0]["meshes"])
+    for k, panel in enumerate(panels):
+        if len(panel["meshes"]) != n_mesh:
+            raise InputError(f"render_panels: panel {k} has {len(panel['meshes'])} meshes, panel 0 has {n_mesh}")
+        _check_meshes(panel["meshes"], "render_panels")
+        if panel.get("backfaces", backfaces) not in ("cull", "show"):
+            raise InputError(f"render_panels: backfaces must be 'cull' or 'show', got {panel.get('backfaces')!r}")
+    rgba = _mesh_colors(colors, n_mesh)
+    fig, axes = _figure(len(panels), size_px, dpi, title)
+    for ax, panel in zip(axes, panels):
+        display, view = panel["meshes"], panel["view"]
+        tris = [np.asarray(m.vertices, dtype=float)[np.asarray(m.faces)] for m in display]
+        normals = [np.asarray(m.face_normals, dtype=float) for m in display]
+        allv = np.concatenate([np.asarray(m.vertices, dtype=float) for m in display])
         u, v, w = view_basis(view)
         (cu, fu, lu), (cv, fv, lv) = _axis_coord(u), _axis_coord(v)
-        _draw_view(ax, tris, normals, rgba, cu, cv, w, backfaces)
+        _draw_view(ax, tris, normals, rgba, cu, cv, w, panel.get("backfaces", backfaces))
         pu, pv = allv @ cu, allv @ cv
         _set_square_limits(ax, pu.min(), pu.max(), pv.min(), pv.max(), pad=0.16, flip_x=fu, flip_y=fv)
-        name = view if isinstance(view, str) else "custom"
+        name = panel.get("name") or (view if isinstance(view, str) else "custom")
         _decorate(ax, name, u, v, lu, lv)
     if labels:
         from matplotlib.patches import Patch
@@ -162,6 +193,46 @@ def render_mesh(mesh_or_meshes, path: str | os.PathLike, views: Sequence = ("fro
         handles = [Patch(facecolor=rgba[i], edgecolor="k", label=str(lab)) for i, lab in enumerate(labels)]
         axes[-1].legend(handles=handles, loc="lower right", fontsize=8, framealpha=0.8)
     return _save(fig, path, dpi)
+
+
+def crop_to_box(mesh, centre, half_mm: float):
+    """The faces of ``mesh`` with all three corners inside the axis-aligned cube of half side
+    ``half_mm`` (mm) about ``centre`` (LPS mm), full resolution (an open piece: render it with
+    back faces shown)."""
+    import trimesh
+
+    V = np.asarray(mesh.vertices)
+    inside = np.all(np.abs(V - np.asarray(centre, float)) <= half_mm, axis=1)
+    F = np.asarray(mesh.faces)
+    F = F[inside[F].all(axis=1)]
+    if len(F) == 0:
+        raise InputError(f"crop_to_box: no face within {half_mm:g} mm of {np.round(centre, 2).tolist()}")
+    used = np.unique(F)
+    remap = np.full(len(V), -1, np.int64)
+    remap[used] = np.arange(len(used))
+    return trimesh.Trimesh(V[used], remap[F], process=False)
+
+
+def display_mesh(path: str | os.PathLike, arrays: str | os.PathLike | None = None,
+                 max_faces: int = MAX_DISPLAY_FACES):
+    """:func:`decimate_for_display` of a stage STL (``arrays``: its indexed copy, see
+    :func:`~mandible_scaffold.meshqa.read_stl_welded`), remembered per file for the process: the
+    report's scaffold figure and its 3-D view start from the same decimated copy of a fine lattice
+    (decimating its millions of triangles takes seconds)."""
+    st = os.stat(path)
+    sa = os.stat(arrays) if arrays is not None and os.path.isfile(arrays) else None
+    return _display_mesh(os.path.abspath(path), st.st_size, st.st_mtime_ns,
+                         None if sa is None else (os.path.abspath(arrays), sa.st_size, sa.st_mtime_ns), max_faces)
+
+
+@functools.lru_cache(maxsize=4)
+def _display_mesh(path, size, mtime_ns, arrays, max_faces):
+    import trimesh
+
+    from .meshqa import read_stl_welded
+
+    v, f = read_stl_welded(path, arrays=None if arrays is None else arrays[0])
+    return decimate_for_display(trimesh.Trimesh(np.asarray(v, np.float64), np.asarray(f), process=False), max_faces)
 
 
 def decimate_for_display(mesh, max_faces: int = MAX_DISPLAY_FACES):

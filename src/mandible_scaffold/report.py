@@ -55,7 +55,7 @@ ARTEFACTS: dict[str, str] = {
     "mirror": "mirror.stl", "mirror_qa": "mirror.qa.json",
     "repair": "repair.stl", "repair_qa": "repair.qa.json",
     "prosthesis": "prosthesis.stl", "prosthesis_qa": "prosthesis.qa.json",
-    "scaffold": "scaffold.stl", "scaffold_qa": "scaffold.qa.json",
+    "scaffold": "scaffold.stl", "scaffold_qa": "scaffold.qa.json", "scaffold_arrays": "scaffold.mesh.npz",
     "ct": "ct.nrrd", "mask": "mandible_mask.nrrd",
     "segmentation": "segmentation.json", "plane": "plane.json", "metrics": "metrics.json",
     "provenance": "provenance.json",
@@ -220,7 +220,8 @@ def plane_info(plane: Mapping | None) -> dict:
     return out
 
 
-def _load_mesh(path):
+def _load_mesh(path, arrays=None):
+    """A stage mesh; ``arrays``: its indexed copy (``scaffold.mesh.npz``), read instead of welding."""
     import trimesh
 
     if str(path).lower().endswith(".stl"):
@@ -229,7 +230,7 @@ def _load_mesh(path):
         from .meshqa import read_stl_welded
 
         try:
-            v, f = read_stl_welded(path)
+            v, f = read_stl_welded(path, arrays=arrays)
             mesh = trimesh.Trimesh(v.astype(np.float64), np.array(f), process=False)
         except InputError:
             mesh = trimesh.load(str(path), force="mesh")
@@ -267,7 +268,7 @@ def case_figures(artefacts: Mapping[str, str | os.PathLike], out_dir: str | os.P
 
     def mesh(name):
         if name not in meshes:
-            meshes[name] = _load_mesh(have[name])
+            meshes[name] = _load_mesh(have[name], arrays=have.get(f"{name}_arrays"))
         return meshes[name]
 
     metrics = read_json(have.get("metrics"), problems)
@@ -337,9 +338,24 @@ def case_figures(artefacts: Mapping[str, str | os.PathLike], out_dir: str | os.P
                                title="prosthesis.stl", size_px=panel_px, colors=[_BLUE])
 
     attempt("prosthesis", ("prosthesis",), prosthesis)
-    attempt("scaffold", ("scaffold",), lambda p: render.render_mesh(
-        mesh("scaffold"), p, views=("oblique", "front", "top"), title="scaffold.stl", size_px=panel_px,
-        colors=[(0.85, 0.80, 0.62, 1.0)]))
+    def scaffold(path):
+        m, colour = mesh("scaffold"), [(0.85, 0.80, 0.62, 1.0)]
+        if len(m.faces) <= render.MAX_DISPLAY_FACES:
+            render.render_mesh(m, path, views=("oblique", "front", "top"), title="scaffold.stl", size_px=panel_px,
+                               colors=colour)
+            return
+        # a decimated fine lattice shows channels that are not there (moire of the clustering grid):
+        # the whole part only as an outline, the channels in a full-resolution detail
+        overview = render.display_mesh(have["scaffold"], arrays=have.get("scaffold_arrays"))
+        detail, half = scaffold_detail(m)
+        render.render_panels([{"meshes": [overview], "view": "oblique", "name": "oblique, decimated"},
+                              {"meshes": [detail], "view": "front", "name": "front, detail", "backfaces": "show"},
+                              {"meshes": [detail], "view": "top", "name": "top, detail", "backfaces": "show"}],
+                             path, title=f"scaffold.stl ({len(m.faces):,} triangles): the part decimated, the detail a "
+                                         f"{2 * half:.0f} mm cube at its centre at full resolution",
+                             size_px=panel_px, colors=colour)
+
+    attempt("scaffold", ("scaffold",), scaffold)
     attempt("section", ("scaffold",), lambda p: section_figure(mesh("scaffold"), p))
 
     def porosity(path):
@@ -372,6 +388,20 @@ def plane_slab(mesh, point, normal, thickness_mm: float = 0.4):
     frame = np.eye(4)
     frame[:3, 0], frame[:3, 1], frame[:3, 2], frame[:3, 3] = a, b, n, centre
     return trimesh.creation.box(extents=(size, size, thickness_mm), transform=frame)
+
+
+def scaffold_detail(mesh, max_faces: int | None = None):
+    """``(piece, half side mm)``: the scaffold's faces, at full resolution, in a cube about the
+    vertex nearest its vertex centroid, sized to hold about ``max_faces`` (default half the
+    display budget) at the mesh's mean face density, at least 2 mm across."""
+    from . import render
+
+    target = render.MAX_DISPLAY_FACES // 2 if max_faces is None else max_faces
+    V = np.asarray(mesh.vertices)
+    extent = np.ptp(V, axis=0)
+    side = max(2.0, float(np.cbrt(np.prod(np.maximum(extent, 1e-6)) * target / len(mesh.faces))))
+    centre = V[int(np.argmin(np.linalg.norm(V - V.mean(axis=0), axis=1)))]
+    return render.crop_to_box(mesh, centre, 0.5 * side), 0.5 * side
 
 
 def section_figure(mesh, path, normals: Sequence[Sequence[float]] = ((0, 0, 1), (0, 1, 0), (1, 0, 0))) -> dict:

@@ -216,7 +216,8 @@ def view_html(meshes: Mapping[str, tuple[np.ndarray, np.ndarray]], div_id: str =
 def load_display_meshes(paths: Mapping[str, Optional[str]], budgets: Mapping[str, int] = DISPLAY_FACES
                         ) -> tuple[dict, dict]:
     """Read and decimate the meshes of :data:`STYLE` present in ``paths`` (``{name: STL path}``).
-    Returns ``(meshes, info)`` with ``info[name] = {"faces": full, "shown": decimated}``."""
+    ``paths["<name>_arrays"]``, when given, is the stage's indexed copy of that STL (read instead of
+    welding it). Returns ``(meshes, info)`` with ``info[name] = {"faces": full, "shown": decimated}``."""
     import trimesh
 
     from .errors import InputError as _InputError
@@ -231,13 +232,17 @@ def load_display_meshes(paths: Mapping[str, Optional[str]], budgets: Mapping[str
         try:
             # the stages' STLs are welded meshes: their corners weld back by bit identity, so
             # the clustering sorts the unique vertices (a fine scaffold: 3.4 M, not 20.6 M corners)
-            v, f = read_stl_welded(p)
+            v, f = read_stl_welded(p, arrays=paths.get(f"{name}_arrays"))
         except _InputError:
             m = trimesh.load(str(p), force="mesh")
             v, f = m.vertices, m.faces
         n_faces = len(f)
         if n_faces > CLUSTER_ABOVE_FACES:
-            v, f = cluster(v, f, 0.7 * budget)
+            # the report's figure of this mesh decimated it already: start from that copy
+            from .render import display_mesh
+
+            d = display_mesh(p, arrays=paths.get(f"{name}_arrays"))
+            v, f = d.vertices, d.faces
         v, f = decimate(v, f, budget)
         meshes[name] = (v, f)
         info[name] = {"faces": int(n_faces), "shown": int(len(f))}
