@@ -25,6 +25,9 @@ refused (memory estimate above the limit) is reported with its message.
 per lattice, on the sample prosthesis and on ``lattice.bone_like_solid``, and compares the peak RSS
 with the estimate (target: within a factor 1.5).
 
+``chain.s`` is the sum of the four stages' wall times (the issue's measure); ``chain.run_wall_s``
+the wall time of the whole ``snakemake`` call (Snakemake's start-up and DAG included).
+
 Memory is in MB (10^6 bytes) throughout: the estimate, ``ru_maxrss`` converted, and Snakemake's
 ``max_rss`` (psutil; sampled, so it can miss a short peak that ``ru_maxrss`` sees).
 
@@ -41,6 +44,7 @@ import os
 import statistics
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import yaml
@@ -138,8 +142,10 @@ def run_chain(project: Path, case: str, cfg: Path) -> dict:
     cmd = ["snakemake", f"results/{case}/report/index.html", f"results/{case}/scaffold.3mf", "--cores", "2",
            "--configfile", str(cfg),
            "--forcerun", "scaffold", "--rerun-triggers", "mtime"]
+    t0 = time.perf_counter()
     proc = subprocess.run(cmd, cwd=project, capture_output=True, text=True)
-    out = {"load_1min": round(load, 2), "returncode": proc.returncode}
+    out = {"load_1min": round(load, 2), "returncode": proc.returncode,
+           "run_wall_s": round(time.perf_counter() - t0, 2)}
     for st in STAGES:
         p = logs / f"{st}.benchmark.tsv"
         out[st] = read_tsv(p) if p.is_file() else None
@@ -163,7 +169,10 @@ def summarise(lat, runs: list[dict], library: list[dict]) -> dict:
     done = [r for r in runs if all(r.get(st) for st in STAGES)]
     res["chain"] = {"s": median([sum(r[st]["s"] for st in STAGES) for r in done]),
                     "cpu_s": median([sum(r[st]["cpu_s"] or 0 for st in STAGES) for r in done]),
-                    "max_rss_mb": median([max(r[st]["max_rss_mb"] or 0 for st in STAGES) for r in done])}
+                    "max_rss_mb": median([max(r[st]["max_rss_mb"] or 0 for st in STAGES) for r in done]),
+                    # the whole snakemake call as the user waits for it: the stages plus Snakemake's
+                    # own start, DAG and job overheads (stages that can overlap on 2 cores do)
+                    "run_wall_s": median([r["run_wall_s"] for r in done])}
     ok = [x for x in library if "error" not in x]
     res["library"] = {"s": median([x["wall_s"] for x in ok]), "cpu_s": median([x.get("cpu_s") for x in ok]),
                       "peak_mb": median([x["peak_mb"] for x in ok]),

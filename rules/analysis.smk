@@ -40,7 +40,7 @@ rule export:
         "logs/{case}/export.log",
     benchmark:
         "logs/{case}/export.benchmark.tsv"
-    threads: 1
+    threads: 2  # the 3MF is deflated in a second thread while its text is formatted
     resources:
         mem_mb=3000,
         runtime=10,

@@ -206,3 +206,28 @@ def test_float32_text_reads_back_exactly():
     back = np.array([float(line[1:-1]) for line in text.splitlines()]).astype(np.float32)
     assert np.array_equal(back, v)
     assert text.splitlines()[-9:-6] == ["<0.00000000e+00>", "<0.00000000e+00>", "<1.00000000e+00>"]
+
+
+def test_overlapped_writer_keeps_order_and_raises_the_writers_error():
+    import io
+
+    buf = io.BytesIO()
+    E._write_overlapped(buf, (str(i).encode() + b"," for i in range(2000)))
+    assert buf.getvalue() == b"".join(str(i).encode() + b"," for i in range(2000))
+
+    class Full(io.BytesIO):
+        def write(self, data):
+            if self.tell() > 100:
+                raise OSError("No space left on device")
+            return super().write(data)
+
+    made = []
+
+    def chunks():
+        for i in range(10_000):
+            made.append(i)
+            yield b"x" * 50
+
+    with pytest.raises(OSError, match="No space left"):
+        E._write_overlapped(Full(), chunks())
+    assert len(made) < 10_000          # the producer stopped instead of formatting the rest

@@ -155,6 +155,13 @@ def test_scaffold_properties_on_lattice_block(lattice_block):
     # known bias: where the channels meet the skin, voxels at the rim of a mouth get small local
     # thickness (~5 % of the pore volume here), so the 5th percentile reads a third of the channel
     assert p["smallest_opening"]["value"] >= inscribed / 3 - h
+    # the stages' QA figures of the same meshes (metrics passes them on) give the same properties
+    a_s, v_s = P.mesh_area_volume(scaffold)
+    measured = {"scaffold_area_mm2": a_s * (1 + 1e-13), "scaffold_volume_mm3": v_s,
+                "prosthesis_volume_mm3": P.mesh_area_volume(cube)[1]}
+    again = P.scaffold_properties(scaffold, cube, r, t, beam_diameter_mm=0.4, measured=measured)["properties"]
+    assert again["specific_surface"]["value"] == pytest.approx(p["specific_surface"]["value"], rel=1e-12)
+    assert again["porosity"] == p["porosity"] and again["pore_size"] == p["pore_size"]
     res2 = P.scaffold_properties(scaffold, cube, r, t, beam_diameter_mm=0.8)
     assert {"thin_struts", "struts_below_beam"} <= {w["code"] for w in res2["warnings"]}
     thin = res2["properties"]["smallest_strut"]

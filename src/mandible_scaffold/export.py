@@ -309,14 +309,50 @@ def write_3mf(path: str | os.PathLike, case_id: str, parts: Mapping[str, trimesh
             z.writestr(_zipinfo("[Content_Types].xml"), _CONTENT_TYPES.encode("utf-8"))
             z.writestr(_zipinfo("_rels/.rels"), _RELS.encode("utf-8"))
             with z.open(_zipinfo(_MODEL_PATH), "w", force_zip64=size_estimate > 2 ** 31 - 2 ** 26) as f:
-                for chunk in _model_chunks(case_id, names, meshes, shifts, meta):
-                    f.write(chunk if isinstance(chunk, bytes) else chunk.encode("utf-8"))
+                _write_overlapped(f, (chunk if isinstance(chunk, bytes) else chunk.encode("utf-8")
+                                      for chunk in _model_chunks(case_id, names, meshes, shifts, meta)))
         os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     finally:
         if tmp.exists():
             tmp.unlink()
     return path
+
+
+def _write_overlapped(fh, chunks, depth: int = 4) -> None:
+    """Write the byte chunks to ``fh`` in a second thread while the next ones are made: deflate
+    (in the zip entry's ``write``) runs without the GIL, so compressing overlaps the text
+    formatting (a fine scaffold's 3MF: about 2.4 s of each). The order of the bytes is kept; an
+    error of either side is raised here."""
+    import queue
+    import threading
+
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    failed: list[BaseException] = []
+
+    def writer():
+        while True:
+            data = q.get()
+            if data is None:
+                return
+            if not failed:
+                try:
+                    fh.write(data)
+                except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
+                    failed.append(exc)
+
+    thread = threading.Thread(target=writer, name="3mf-deflate", daemon=True)
+    thread.start()
+    try:
+        for data in chunks:
+            if failed:
+                break
+            q.put(data)
+    finally:
+        q.put(None)
+        thread.join()
+    if failed:
+        raise failed[0]
 
 
 # --------------------------------------------------------------------------- all together

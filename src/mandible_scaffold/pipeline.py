@@ -271,9 +271,11 @@ def run_export(case_id: str, scaffold_path: str | Path, prosthesis_path: str | P
     return export_stl_parts(case_id, parts, out_dir, three_mf_path=out_3mf)
 
 
-def _add_properties(metrics: dict, lattice, fabrication, scaffold_stl, prosthesis_stl) -> None:
+def _add_properties(metrics: dict, lattice, fabrication, scaffold_stl, prosthesis_stl,
+                    scaffold_qa: dict | None = None, prosthesis_qa: dict | None = None) -> None:
     """metrics.json ``properties`` (pores, struts, interconnectivity, stiffness, permeability, ...,
-    :mod:`mandible_scaffold.properties`) and their out-of-band warnings."""
+    :mod:`mandible_scaffold.properties`) and their out-of-band warnings. The QA dicts (of these
+    same STLs: each stage checks the mesh its STL holds) give area and volumes."""
     import time
 
     from .config import parse_fabrication, parse_lattice
@@ -281,9 +283,14 @@ def _add_properties(metrics: dict, lattice, fabrication, scaffold_stl, prosthesi
 
     s, fab = parse_lattice(lattice), parse_fabrication(fabrication or {})
     t0 = time.perf_counter()
+    measured = None
+    if scaffold_qa and prosthesis_qa and all(q.get(k) is not None for q, k in (
+            (scaffold_qa, "area_mm2"), (scaffold_qa, "volume_mm3"), (prosthesis_qa, "volume_mm3"))):
+        measured = {"scaffold_area_mm2": scaffold_qa["area_mm2"], "scaffold_volume_mm3": scaffold_qa["volume_mm3"],
+                    "prosthesis_volume_mm3": prosthesis_qa["volume_mm3"]}
     res = scaffold_properties(load_triangles(scaffold_stl), load_triangles(prosthesis_stl), float(s.radius_mm),
                               float(s.spacing_mm), beam_diameter_mm=float(fab.beam_diameter_mm),
-                              solid_modulus_gpa=getattr(fab, "solid_modulus_gpa", None))
+                              solid_modulus_gpa=getattr(fab, "solid_modulus_gpa", None), measured=measured)
     # the time goes to the log, not metrics.json: its figures must repeat exactly run to run
     log.info("scaffold properties in %.1f s (voxel %.4g mm, regions %s)", time.perf_counter() - t0,
              res["properties"]["voxel_size"]["value"], [g["name"] for g in res["properties"]["regions"]])
@@ -316,7 +323,8 @@ def run_metrics(case_id: str, lattice, fabrication, paths: dict, out_metrics: st
                                                         "rms_mm", "confidence", "inlier_fraction")}
     metrics["prosthesis"] = {k: v for k, v in prosthesis_qa.get("report", {}).items() if k != "qa"}
     if "scaffold_mesh" in paths and "prosthesis_mesh" in paths:
-        _add_properties(metrics, lattice, fabrication, paths["scaffold_mesh"], paths["prosthesis_mesh"])
+        _add_properties(metrics, lattice, fabrication, paths["scaffold_mesh"], paths["prosthesis_mesh"],
+                        scaffold_qa, prosthesis_qa)
     from .checks import porosity_design_warnings
 
     metrics.setdefault("warnings", []).extend(porosity_design_warnings(metrics))

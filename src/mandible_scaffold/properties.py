@@ -33,7 +33,7 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import dataclass
-from typing import Optional, Sequence
+from typing import Mapping, Optional, Sequence
 
 import numpy as np
 
@@ -437,17 +437,23 @@ def _warn(code: str, message: str) -> dict:
 
 def scaffold_properties(scaffold_mesh, prosthesis_mesh, r: float, t: float, beam_diameter_mm: float = 0.4,
                         solid_modulus_gpa: Optional[float] = None, max_voxels: Optional[int] = None,
-                        cells: Optional[float] = None) -> dict:
+                        cells: Optional[float] = None, measured: Optional[Mapping[str, float]] = None) -> dict:
     """The ``properties`` section of ``metrics.json`` and its warnings.
 
     ``scaffold_mesh``, ``prosthesis_mesh``: triangles ``(m, 3, 3)`` mm of closed meshes
-    (:func:`load_triangles`).
+    (:func:`load_triangles`). ``measured``: ``{"scaffold_area_mm2", "scaffold_volume_mm3",
+    "prosthesis_volume_mm3"}`` of these same meshes when their stages' QA measured them already
+    (a fine scaffold's 7 M triangles take 1-2 s to sum again); else computed here.
     Each property is ``{value, unit, method, band}``; ``regions`` holds the voxel measures.
     Returns ``{"properties": {...}, "warnings": [dict, ...]}``.
     """
     es = tol.SOLID_MODULUS_GPA if solid_modulus_gpa is None else float(solid_modulus_gpa)
-    a_s, v_s = mesh_area_volume(scaffold_mesh)
-    _, v_p = mesh_area_volume(prosthesis_mesh)
+    if measured:
+        a_s, v_s, v_p = (float(measured[k]) for k in ("scaffold_area_mm2", "scaffold_volume_mm3",
+                                                      "prosthesis_volume_mm3"))
+    else:
+        a_s, v_s = mesh_area_volume(scaffold_mesh)
+        _, v_p = mesh_area_volume(prosthesis_mesh)
     if not (v_s > 0 and v_p > v_s):
         raise InputError(f"properties: need 0 < V_scaffold ({v_s:.6g} mm^3) < V_prosthesis ({v_p:.6g} mm^3); "
                          f"check that scaffold.stl and prosthesis.stl are closed and belong together")

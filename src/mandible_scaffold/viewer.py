@@ -241,8 +241,10 @@ def load_display_meshes(paths: Mapping[str, Optional[str]], budgets: Mapping[str
             # the report's figure of this mesh decimated it already: start from that copy
             from .render import display_mesh
 
+            # (quadric collapse of its 300 k faces would take seconds for an outline: the view
+            # cannot resolve a fine lattice's channels at this budget either way)
             d = display_mesh(p, arrays=paths.get(f"{name}_arrays"))
-            v, f = d.vertices, d.faces
+            v, f = cluster(d.vertices, d.faces, 0.7 * budget)
         v, f = decimate(v, f, budget)
         meshes[name] = (v, f)
         info[name] = {"faces": int(n_faces), "shown": int(len(f))}
