@@ -193,3 +193,34 @@ def test_mesh_arrays_are_the_stl_welded_and_byte_stable(tmp_path):
         read_mesh_arrays(tmp_path / "bad.npz")
     with pytest.raises(ValueError, match="float32-exact"):
         write_mesh_arrays(trimesh.Trimesh(mesh.vertices + 1e-9, mesh.faces, process=False), tmp_path / "x.npz", sha)
+
+
+def test_pinched_vertex_of_a_closed_mesh_is_not_vertex_manifold():
+    """Two closed boxes sharing one corner: every edge in two faces, consistent winding, but that
+    vertex joins two fans. The fan walk and its fallback (component count) agree."""
+    from mandible_scaffold.meshqa import _one_fan_per_vertex, mesh_qa_arrays
+
+    a = trimesh.creation.box(extents=(1, 1, 1))
+    a.apply_translation(-a.bounds[0])                       # corner at the origin, box in +
+    b = a.copy()
+    b.apply_translation(-b.bounds[1])                       # corner at the origin, box in -
+    V = np.vstack([a.vertices, b.vertices])
+    F = np.vstack([a.faces, b.faces + len(a.vertices)])
+    uniq, inv = np.unique(V.round(9), axis=0, return_inverse=True)
+    qa = mesh_qa_arrays(uniq, inv.reshape(-1)[F])
+    assert qa["watertight"] and qa["winding_consistent"] and not qa["vertex_manifold"] and not qa["manifold"]
+    sphere = trimesh.creation.icosphere(3)
+    assert mesh_qa_arrays(sphere.vertices, sphere.faces)["vertex_manifold"]
+
+    def corner_cycle(V, F):
+        a_, b_ = F.ravel(), F[:, [1, 2, 0]].ravel()
+        key = np.minimum(a_, b_) * len(V) + np.maximum(a_, b_)
+        order = np.argsort(key)
+        twin = np.empty(F.size, np.int64)
+        twin[order[0::2]], twin[order[1::2]] = order[1::2], order[0::2]
+        return twin[np.arange(F.size).reshape(-1, 3)[:, [2, 0, 1]].ravel()], a_
+
+    for verts, faces, want in ((uniq, inv.reshape(-1)[F], False), (sphere.vertices, sphere.faces, True)):
+        nxt, cv = corner_cycle(verts, np.asarray(faces, np.int64))
+        assert _one_fan_per_vertex(nxt, cv, len(verts)) is want
+        assert _one_fan_per_vertex(nxt, cv, len(verts), max_steps=1) is want

@@ -52,6 +52,32 @@ def _vertex_manifold(faces: np.ndarray, nv: int) -> bool:
     return bool(np.all(counts[used] == 1))
 
 
+def _one_fan_per_vertex(nxt: np.ndarray, corner_vertex: np.ndarray, nv: int, max_steps: int = 10_000) -> bool:
+    """Whether the corner permutation ``nxt`` ("next face around the vertex" of a closed oriented
+    mesh) has one cycle per used vertex: the cycle from each vertex's first corner, walked for all
+    vertices at once, must be as long as the vertex has corners. As many steps as the highest
+    valence (~50 on a fine lattice; 3-5x faster than scipy's components of 20 M corners); beyond
+    ``max_steps`` (a pathological fan) the cycles are counted as graph components instead."""
+    count = np.bincount(corner_vertex, minlength=nv)
+    first = np.full(nv, len(nxt), np.int64)
+    np.minimum.at(first, corner_vertex, np.arange(len(nxt), dtype=np.int64))
+    idx = np.flatnonzero(count)
+    start = first[idx]
+    cur, steps = nxt[start], 1
+    while len(idx) and steps <= max_steps:
+        back = cur == start
+        if np.any(count[idx[back]] != steps):
+            return False                    # a cycle shorter than the vertex's corners: two fans
+        keep = ~back
+        idx, start, cur = idx[keep], start[keep], nxt[cur[keep]]
+        steps += 1
+    if len(idx):
+        cyc = csr_matrix((np.ones(len(nxt), np.int8), nxt, np.arange(len(nxt) + 1)), shape=(len(nxt), len(nxt)))
+        n_cycles, _ = connected_components(cyc, directed=True, connection="strong")
+        return n_cycles == int(np.count_nonzero(count))
+    return True
+
+
 def _face_areas_normals(vertices: np.ndarray, faces: np.ndarray, chunk: int = 1_000_000):
     """Per-face area (mm^2) and unit normal (float64; zero for degenerate faces), in chunks."""
     area = np.empty(len(faces))
@@ -174,12 +200,8 @@ def mesh_qa_arrays(vertices: np.ndarray, faces: np.ndarray, *,
         twin[order[1::2]] = order[0::2]
         nxt = twin[np.arange(3 * nf).reshape(-1, 3)[:, [2, 0, 1]].ravel()]
         del twin
-        cyc = csr_matrix((np.ones(3 * nf, np.int8), nxt, np.arange(3 * nf + 1)), shape=(3 * nf, 3 * nf))
-        # on a permutation graph the strong components are its cycles, and scipy finds them
-        # without the transpose its weak components build (4x faster on 20 M corners)
-        n_cycles, _ = connected_components(cyc, directed=True, connection="strong")
-        vertex_manifold = n_cycles == int(vertex_used.sum())
-        del nxt, cyc
+        vertex_manifold = _one_fan_per_vertex(nxt, a, nv_all)
+        del nxt
     else:
         vertex_manifold = _vertex_manifold(F, nv_all)
     # Euler characteristic per shell, V - E + F
