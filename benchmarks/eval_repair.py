@@ -217,9 +217,11 @@ def condyle_centre(mesh, plane, side_sign):
     return v[side & (np.linalg.norm(v - top, axis=1) < 6.0)].mean(axis=0)
 
 
-def border_step(repair, intact, ds, plane, kind):
+def border_step(repair, intact, ds, plane, kind, half_width=3.0):
     """Step of the lower border (half) or posterior border (ramus) across the seam: the change of
-    that border's height from 3 mm before to 3 mm after the cut, repair minus intact, mm."""
+    that border's height from ``half_width`` mm before to ``half_width`` mm after the cut, repair
+    minus intact, mm. Over 3 mm it also counts where the mirrored bone simply differs from the
+    patient's beyond the cut; over 1 mm (``seam_jump_mm``) it is the repair's own discontinuity."""
     e_lr, e_ap, e_si = frame(plane)
     rp = ds.planes[0]
     p, n = np.asarray(rp.point, float), unit(rp.normal)
@@ -232,7 +234,7 @@ def border_step(repair, intact, ds, plane, kind):
         lp = min(loops, key=lambda lp: np.linalg.norm(lp.mean(axis=0) - p))
         return float(np.max(lp @ axis))
 
-    vals = [extreme(m, o) for m in (repair, intact) for o in (-3.0, 3.0)]
+    vals = [extreme(m, o) for m in (repair, intact) for o in (-half_width, half_width)]
     if any(x is None for x in vals):
         return float("nan")
     return abs((vals[1] - vals[0]) - (vals[3] - vals[2]))
@@ -422,6 +424,11 @@ def main(argv=None):
                                stump_misfit_mm=rpt.get("stump_misfit_mm") if rpt.get("stump_misfit_mm") is not None
                                else float("nan"),
                                branch_margin_mm=(rpt.get("branch") or {}).get("margin_mm"))
+                    unc = rpt["plane"].get("uncertainty") or {}
+                    row.update(plane_spread_mm=unc.get("plane_spread_mm"), plane_spread_p95_mm=unc.get(
+                        "plane_spread_p95_mm"), predicted_error_mm=unc.get("predicted_error_mm"),
+                        jackknife_deg=rpt["plane"].get("jackknife_deg"),
+                        warnings=[w["code"] for w in rpt["plane"].get("warnings") or []])
                     if kind in ONE_STUMP:
                         ref = np.asarray(plane0["transform"])
                         healthy = condyle_centre(intact, plane0, -sign)
@@ -433,7 +440,8 @@ def main(argv=None):
                                    condyle_truth_mm=head_distance(condyle_head(intact, plane0, sign), rep),
                                    condyle_err_mm=float(np.linalg.norm(rebuilt - plain)),
                                    condyle_natural_mm=float(np.linalg.norm(condyle_centre(intact, plane0, sign) - plain)),
-                                   seam_step_mm=border_step(rep, intact, ds, plane0, kind))
+                                   seam_step_mm=border_step(rep, intact, ds, plane0, kind),
+                                   seam_jump_mm=border_step(rep, intact, ds, plane0, kind, half_width=1.0))
                     if ci < 2 or kind == "midline" and ci < 4:
                         render([cut, mir, rep, intact], ["cut + region", "mirror", f"repair ({label})", "intact"],
                                Path(args.png) / f"eval_{name}_{kind}_{label}.png", region=region.mesh)
@@ -488,9 +496,11 @@ def print_kind_table(rows, kinds):
     from scipy.stats import spearmanr
 
     print("\n| kind | method | n | errors | mean med | mean P90 | HD95 med | HD95 P90 | within target | "
-          "branch right | r(stump misfit, mean) | r(plane confidence, mean) | condyle vs plain med/max | "
-          "condyle vs truth-plane med | condyle to intact head med | seam step med/max |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "branch right | r(stump misfit, mean) | r(plane confidence, mean) | r(plane spread, mean) | "
+          "r(predicted error, mean) | AUC(predicted error, off target) | condyle vs plain med/max | "
+          "condyle vs truth-plane med | condyle to intact head med | seam step med/max | seam step <= 1 mm | "
+          "seam jump (1 mm) med/max |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for kind in kinds:
         mine = [r for r in rows if r["defect"] == kind]
         for meth in sorted({r.get("method", "") for r in mine}):
@@ -510,6 +520,15 @@ def print_kind_table(rows, kinds):
                 x = np.array([r.get(key) if r.get(key) is not None else np.nan for r in ok], float)
                 good = np.isfinite(x)
                 return f"{spearmanr(x[good], mean[good])[0]:+.2f}" if good.sum() >= 4 else "n/a"
+            def auc(key):
+                x = np.array([r.get(key) if r.get(key) is not None else np.nan for r in ok], float)
+                off = np.array([not (r["mean_mm"] <= tm and r["hd95_mm"] <= th) for r in ok])
+                good = np.isfinite(x)
+                a, b = x[good & off], x[good & ~off]
+                if not len(a) or not len(b):
+                    return "n/a"
+                # Mann-Whitney: chance that an off-target case has the higher predicted error
+                return f"{np.mean([(ai > bi) + 0.5 * (ai == bi) for ai in a for bi in b]):.2f}"
             cond = one = head = step = ""
             if kind in ONE_STUMP:
                 cv = np.array([r.get("condyle_plain_mm", np.nan) for r in ok])
@@ -518,10 +537,15 @@ def print_kind_table(rows, kinds):
                 cond = f"{np.nanmedian(cv):.2f} / {np.nanmax(cv):.2f}"
                 one = f"{np.nanmedian(ct):.2f}"
                 head = f"{np.nanmedian([r.get('condyle_truth_mm', np.nan) for r in ok]):.2f}"
-                step = f"{np.nanmedian(st):.2f} / {np.nanmax(st):.2f}"
+                step = f"{np.nanmedian(st):.2f} / {np.nanmax(st):.2f} | {100 * np.mean(st[np.isfinite(st)] <= 1.0):.0f} %"
+                sj = np.array([r.get("seam_jump_mm", np.nan) for r in ok], float)
+                step += f" | {np.nanmedian(sj):.2f} / {np.nanmax(sj):.2f}" if np.isfinite(sj).any() else " | "
+            else:
+                step = " |  | "
             print(f"| {kind} | {meth} | {len(sel)} | {nerr} | {np.median(mean):.2f} | {np.percentile(mean, 90):.2f} | "
                   f"{np.median(hd):.2f} | {np.percentile(hd, 90):.2f} | {100 * within:.0f} % | {100 * branch:.0f} % | "
-                  f"{corr('stump_misfit_mm')} | {corr('confidence')} | {cond} | {one} | {head} | {step} |")
+                  f"{corr('stump_misfit_mm')} | {corr('confidence')} | {corr('plane_spread_mm')} | "
+                  f"{corr('predicted_error_mm')} | {auc('predicted_error_mm')} | {cond} | {one} | {head} | {step} |")
 
 
 if __name__ == "__main__":

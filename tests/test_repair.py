@@ -218,3 +218,108 @@ def test_one_stump_refuses_hole_filling(mandible):
     cut, _ = _cut(mandible, d)
     with pytest.raises(ConfigError, match="one-stump defect"):
         repair_model(cut, d, RepairSettings(method="hole_fill", symmetry=SymmetrySettings(n_samples=3000)))
+
+
+def _lower_border(mesh, p, n, off):
+    from mandible_scaffold.defect import section_loops
+
+    loops = section_loops(mesh, np.asarray(p) + off * np.asarray(n), n)
+    return float(min(loops, key=lambda lp: np.linalg.norm(lp.mean(axis=0) - p))[:, 2].min())
+
+
+def test_one_stump_section_morph_follows_a_local_difference_at_the_cut(mandible, monkeypatch):
+    # the defect side's lower border dips 2 mm towards the cut (a local difference of the two
+    # sides that no rigid fit of the stump follows); the healthy side has none. The plane is given
+    # (exact), so only the seam is tested.
+    import mandible_scaffold.tolerances as tol
+
+    asym = mandible.copy()
+    v = asym.vertices
+    sec0 = defect_region(mandible, DefectSettings(planes=[HALF], side="left"), MID).sections[0]
+    along = (v - sec0.point) @ sec0.normal
+    ramp = np.where(along <= 0, np.clip((along + 10) / 10, 0, 1), np.clip(1 - along / 3, 0, 1))
+    ramp = 3 * ramp ** 2 - 2 * ramp ** 3
+    asym.vertices[:, 2] -= 2.0 * ramp * (v[:, 0] > 0) * np.clip((-v[:, 2] - 2.0) / 6.0, 0, 1)
+    d = DefectSettings(planes=[HALF], side="left")
+    cut, region = _cut(asym, d)
+    sec = region.sections[0]
+    rs = RepairSettings(plane=MID, symmetry=SymmetrySettings(n_samples=3000))
+
+    def jump(rep):   # the repair's own lower border 1 mm either side of the cut
+        return abs(_lower_border(rep, sec.point, sec.normal, 1.0) - _lower_border(rep, sec.point, sec.normal, -1.0))
+
+    rep, _, report = repair_model(cut, d, rs)
+    assert report["warp"]["section_morph"]["applied"]
+    M = np.asarray(report["plane"]["transform"])
+    plain = M[:3, :3] @ _condyle(asym, -1) + M[:3, 3]
+    assert np.linalg.norm(_condyle(rep, 1) - plain) < 0.5       # the far end is not moved
+    # the same without the morph (its plausibility bound at zero): the rigid stump fit alone
+    monkeypatch.setattr(tol, "REPAIR_SECTION_MORPH_MAX_SHARE", 0.0)
+    rep0, _, report0 = repair_model(cut, d, rs)
+    assert not report0["warp"]["section_morph"]["applied"]
+    print(jump(rep), jump(rep0))
+    assert jump(rep) < 0.4 and jump(rep0) > jump(rep) + 0.4
+
+
+def test_uncertainty_of_an_exactly_symmetric_one_stump_repair_is_small(mandible):
+    d = DefectSettings(planes=[HALF], side="left")
+    cut, _ = _cut(mandible, d)
+    _, _, report = repair_model(cut, d, FAST)
+    unc = report["plane"]["uncertainty"]
+    assert unc["plane_spread_p95_mm"] < 1.0 and unc["predicted_error_mm"] < 1.0
+    assert not [w for w in report["plane"].get("warnings", []) if w["code"] == "repair_plane_uncertain"]
+
+
+# --------------------------------------------------------------------------- real masks, one stump
+
+
+def _eval_module():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "eval_repair.py"
+    spec = importlib.util.spec_from_file_location("eval_repair_for_tests", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _real_half(name, sign):
+    """A shared mask (Nikolov et al., CC BY 4.0) with the whole half behind a body cut 25 mm of arch
+    from the symphysis removed, as in benchmarks/eval_repair.py."""
+    from tests.conftest import shared_path
+
+    ev = _eval_module()
+    intact = ev.mask_mesh(shared_path("mandible_masks", f"validation_{name}.nrrd"))
+    plane0 = ev.find_symmetry_plane(intact)
+    ds = DefectSettings(**ev.defects_for(intact, plane0, sign)["half"])
+    region = defect_region(intact, ds, plane0)
+    cut = to_trimesh(to_manifold(intact, "intact") - region.manifold)
+    return ev, intact, plane0, ds, region, cut
+
+
+def test_real_half_defect_with_the_plane_given_has_no_seam_step_and_keeps_the_condyle():
+    # oncologist_0522c0519, right half: before the section morph the lower border stepped 2.4 mm at
+    # the seam with this plane (the two sides differ there); measured after: 0.3-0.5 mm
+    ev, intact, plane0, ds, region, cut = _real_half("oncologist_0522c0519", -1)
+    rs = RepairSettings(plane={"point": plane0["point"], "normal": plane0["normal"]})
+    rep, _, report = repair_model(cut, ds, rs)
+    assert report["warp"]["section_morph"]["applied"]
+    assert ev.border_step(rep, intact, ds, plane0, "half") <= 1.0
+    M = np.asarray(report["plane"]["transform"])
+    head = ev.condyle_head(cut, plane0, 1)       # the healthy (left) condyle, reflected
+    assert ev.head_distance(head @ M[:3, :3].T + M[:3, 3], rep) < 2.0
+    met = ev.surface_metrics(rep, intact, region, n=2000)
+    assert met["mean_mm"] < 1.0                   # measured 0.82 mm with the intact mandible's plane
+
+
+def test_real_half_defect_plane_is_found_and_flagged_as_weakly_fixed():
+    # oncologist_0522c0576, left half: the ICP alone ended on a reflection turned 66 deg (the front of
+    # the arch slid along the body) and the inlier check refused it (40 %)
+    from mandible_scaffold.defect import build_region
+    from mandible_scaffold.symmetry import find_symmetry_plane
+
+    ev, intact, plane0, ds, region, cut = _real_half("oncologist_0522c0576", 1)
+    plane = find_symmetry_plane(cut, exclude=build_region(cut, ds, None), settings=SymmetrySettings())
+    assert ev.plane_angle_deg(plane["normal"], plane0["normal"]) < 5.0      # measured 3.4 deg
+    assert plane["jackknife_deg"] > 2.0          # and its uncertainty says so (measured 12.8 deg)

@@ -390,14 +390,16 @@ class RepairSettings(StrictModel):
                              "within local_registration_mm of the defect (two stumps or a box); warp: that, then a "
                              "rigid fit on each stump and a smooth thin-plate warp between them (see "
                              "benchmarks/eval_repair.py for both); none: the plain reflection. One stump (rigid or "
-                             "warp): no re-fit, the stump fit fades out beyond the cut, so the far end (the condyle) "
-                             "stays at the plain reflection.")
+                             "warp): no re-fit; the stump fit and a morph of the mirror's cross-section at the cut onto "
+                             "the stump's fade out beyond the cut (over warp_blend_mm, at most half the way to the far "
+                             "end), so the seam has no step and the far end (the condyle) stays at the plain reflection.")
     warp_fit_mm: float = Field(tol.REPAIR_WARP_FIT_MM, gt=2, le=60,
                                description="Stump bone within this distance of a cut is fitted by each stump fit, mm.")
     warp_band_mm: float = Field(tol.REPAIR_WARP_BAND_MM, gt=0, le=20,
                                 description="Control points of the warp: mirror vertices this close to a cut, mm.")
     warp_blend_mm: float = Field(tol.REPAIR_WARP_BLEND_MM, gt=0, le=100,
-                                 description="One stump: the stump fit fades out over this distance beyond the cut, mm.")
+                                 description="One stump: the stump fit and the section morph fade out over this distance "
+                                             "beyond the cut (at most half the substitute's reach beyond it), mm.")
     warp_smoothing: float = Field(tol.REPAIR_WARP_SMOOTHING, ge=0,
                                   description="Smoothing of the thin-plate spline (0: exact at every control point).")
 

@@ -25,7 +25,7 @@ from . import tolerances as tol
 from .defect import (DefectRegion, build_region, check_manifold, classify_position, loft_mesh, mirror_margin,
                      stump_section, sweep_sections, to_manifold, to_trimesh, unit)
 from .errors import ConfigError, InputError, QAError
-from .symmetry import find_symmetry_plane, plane_dict, trimmed_icp
+from .symmetry import find_symmetry_plane, jackknife_spread, plane_dict, trimmed_icp
 
 
 # --------------------------------------------------------------------------- synthetic test shape
@@ -205,11 +205,26 @@ def warp_to_stumps(mirror, original, region: DefectRegion, settings):
         return mirror, out
     v = np.asarray(mirror.vertices, float)
     if len(region.sections) == 1:
-        sec, T = region.sections[0], fits[0]
+        sec = region.sections[0]
+        T = np.eye(4) if fits[0] is None else fits[0]
         along = (v - sec.point) @ sec.normal
-        h = np.clip(along / settings.warp_blend_mm, 0, 1)
-        w = 1 - (3 * h ** 2 - 2 * h ** 3)
+        inside = region.contains(v, margin=settings.warp_fit_mm)
+        # The fade must end well before the far end of the substitute (the condyle in its joint):
+        # a short ramus stump leaves only ~40 mm to the condyle.
+        reach = float(along[inside].max()) if inside.any() else settings.warp_blend_mm
+        blend = max(tol.REPAIR_SECTION_MORPH_MIN_BLEND_MM,
+                    min(settings.warp_blend_mm, tol.REPAIR_SECTION_MORPH_REACH_SHARE * reach))
+        h = np.clip(along / blend, 0, 1)
+        w = (1 - (3 * h ** 2 - 2 * h ** 3)) * inside
         disp = w[:, None] * _across(v @ T[:3, :3].T + T[:3, 3] - v, sec.normal)
+        # A rigid fit cannot follow a local difference of the two sides at the cut (a notch of the
+        # lower border on one side only): the residual between the stump's cross-section and the
+        # mirror's there is carried over, fading out the same way, so the seam has no step.
+        morph, minfo = _section_morph(v + disp, mirror.faces, sec)
+        out["section_morph"] = minfo
+        if morph is not None:
+            disp = disp + w[:, None] * morph
+        out["blend_mm"] = blend
     else:
         ctrl, vals = [], []
         rng = np.random.default_rng(settings.symmetry.seed)
@@ -240,8 +255,106 @@ def warp_to_stumps(mirror, original, region: DefectRegion, settings):
         out["warp"] = "not applied (the field would fold the surface)"
         return mirror, out
     out["warp"] = "thin-plate spline between the stumps" if len(region.sections) == 2 else \
-        f"stump fit faded out over {settings.warp_blend_mm:g} mm"
+        f"stump fit and section morph faded out over {out['blend_mm']:.0f} mm beyond the cut"
     return warped, out
+
+
+def _oriented_loop(loop, normal, n: int) -> np.ndarray:
+    """``loop`` resampled to ``n`` points by arc length, counter-clockwise about ``normal``."""
+    from .defect import _plane_basis, resample_loop
+
+    r = resample_loop(loop, n)
+    u, w = _plane_basis(normal)
+    x, y = r @ u, r @ w
+    if np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)) < 0:
+        r = r[::-1]
+    return r
+
+
+def _section_morph(v, faces, section):
+    """Per-vertex displacement (n, 3) that takes the mirror's cross-section at a cut onto the stump's.
+
+    ``v``, ``faces``: the placed mirror. The two sections are matched by arc length; a vertex gets
+    the inverse-distance mean of the displacements of the nearest matched points of the mirror's
+    section, measured in the cut plane. Returns (None, info) when the mirror has no section there or the match is
+    implausible (then the rigid stump fit alone closes the seam).
+    """
+    from .defect import pick_loop, section_loops
+
+    n_pts = tol.REPAIR_SECTION_MORPH_POINTS
+    p, nrm = section.point, section.normal
+    off = tol.DEFECT_SECTION_OFFSET_MM
+    loops = section_loops(trimesh.Trimesh(v, faces, process=False), p - off * nrm, nrm)
+    mloop = pick_loop(loops, section.centroid - off * nrm, nrm, 2 * section.radius) if loops else None
+    if mloop is None:
+        return None, {"applied": False, "why": "the mirror has no cross-section at the cut"}
+    # points matched by arc length (the cyclic shift that best aligns the two shapes), each
+    # displacement then kept only across the mirror's section (normal to it, in the cut plane):
+    # matched by arc length alone they also slide along the surface and move a rounded lower
+    # border; matched to the nearest point they miss a notch deeper than the sections are apart
+    a = _oriented_loop(section.loop, nrm, n_pts)
+    b = _oriented_loop(mloop + off * nrm, nrm, n_pts)
+    ca, cb = a.mean(axis=0), b.mean(axis=0)
+    costs = [np.sum((a - ca - np.roll(b, -k, axis=0) + cb) ** 2) for k in range(n_pts)]
+    b = np.roll(b, -int(np.argmin(costs)), axis=0)
+    across = unit(np.cross(np.roll(b, -1, axis=0) - np.roll(b, 1, axis=0), nrm))
+    d = np.einsum("ij,ij->i", a - b, across)[:, None] * across
+    d -= np.outer(d @ nrm, nrm)
+    mag = np.linalg.norm(d, axis=1)
+    info = {"applied": True, "max_mm": float(mag.max()), "mean_mm": float(mag.mean()),
+            "centroid_shift_mm": float(np.linalg.norm(_across((ca - cb)[None], nrm)[0]))}
+    if mag.max() > tol.REPAIR_SECTION_MORPH_MAX_SHARE * section.radius:
+        info.update(applied=False, why=f"the sections differ by up to {mag.max():.1f} mm (more than "
+                    f"{tol.REPAIR_SECTION_MORPH_MAX_SHARE:g} x the stump's radius): not one bone seen from two sides")
+        return None, info
+    # in-plane distances: a vertex beyond the cut takes the displacement of the section it continues
+    vp = v - np.outer((v - p) @ nrm, nrm)
+    dist, idx = cKDTree(b).query(vp, k=tol.REPAIR_SECTION_MORPH_NEIGHBOURS)
+    wts = 1.0 / np.maximum(dist, 0.25) ** 2
+    disp = np.einsum("ik,ikj->ij", wts, d[idx]) / wts.sum(axis=1, keepdims=True)
+    return disp, info
+
+
+def _uncertainty(original, M, region: DefectRegion, plane: dict, misfit, rs) -> dict:
+    """How far the substitute may be from the patient's own bone: an error estimate, mm.
+
+    ``plane_spread_mm``: jackknife standard error of where the registered reflection puts the bone
+    that becomes the substitute (the registration refitted with each block of matched bone left
+    out, :func:`symmetry.jackknife_spread`); it grows with the distance from the bone that fixes
+    the plane (a condyle 100 mm behind a short stretch of arch). ``stump_misfit_mm``: RMS misfit of
+    the placed mirror on the stumps (the two sides differ there). ``predicted_error_mm``: both
+    combined; it is meant to rank cases (which to check), not to be a calibrated error.
+    """
+    out = {"stump_misfit_mm": misfit, "plane_spread_mm": None, "plane_spread_p95_mm": None}
+    pts, _ = trimesh.sample.sample_surface(original, tol.REPAIR_UNCERTAINTY_SAMPLES, seed=rs.symmetry.seed + 11)
+    img = pts @ M[:3, :3].T + M[:3, 3]
+    sub = pts[region.contains(img)]
+    spread = jackknife_spread(plane, sub) if plane.get("jackknife_transforms") else None
+    if spread is not None:
+        out.update(plane_spread_mm=float(np.mean(spread)), plane_spread_p95_mm=float(np.percentile(spread, 95)))
+    parts = [x for x in (misfit, out["plane_spread_mm"]) if x is not None]
+    out["predicted_error_mm"] = float(np.sqrt(np.sum(np.square(parts)))) if parts else None
+    out["method"] = ("jackknife of the symmetry registration (blocks of matched bone left out) at the substitute, "
+                     "with the mirror's misfit on the stumps" if spread is not None else
+                     "the mirror's misfit on the stumps (the plane was given: its uncertainty is unknown)")
+    return out
+
+
+def _uncertainty_warnings(unc: dict, region: DefectRegion, rs) -> list[dict]:
+    from .checks import warning
+
+    out = []
+    p95 = unc.get("plane_spread_p95_mm")
+    if p95 is not None and p95 > tol.REPAIR_PLANE_SPREAD_WARN_MM:
+        where = ("the condyle and the far end of the rebuilt half" if region.kind == "one_stump"
+                 else "parts of the substitute")
+        out.append(warning(
+            "repair_plane_uncertain",
+            f"the mid-sagittal plane is poorly fixed by the bone that has a mirror partner: refitted without one "
+            f"part of it at a time, it moves {where} by {p95:.1f} mm (95th percentile; mean "
+            f"{unc['plane_spread_mm']:.1f} mm). Check the repair against the patient's joint and occlusion, or give "
+            "repair.plane (e.g. from the skull in the CT).", serious=False))
+    return out
 
 
 def _seam(section):
@@ -366,6 +479,11 @@ def repair_model(original: trimesh.Trimesh, defect_settings, repair_settings=Non
                                      for sec in region.sections], "warp": f"not applied (repair.fit = {rs.fit})"}
     misfit = [st["rms_before_mm"] for st in report.get("warp", {}).get("stumps", []) if "rms_before_mm" in st]
     report["stump_misfit_mm"] = float(np.mean(misfit)) if misfit else None
+    plane = dict(plane)
+    plane["uncertainty"] = _uncertainty(original, M, region, plane, report["stump_misfit_mm"], rs)
+    warns = _uncertainty_warnings(plane["uncertainty"], region, rs)
+    if warns:
+        plane["warnings"] = list(plane.get("warnings") or []) + warns
     position = region.position
     method = rs.method if rs.method != "auto" else ("mirror" if position in (1, 2) else "hole_fill")
     if region.kind == "planes":

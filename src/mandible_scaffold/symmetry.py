@@ -192,14 +192,25 @@ def find_symmetry_plane(mesh: trimesh.Trimesh, exclude=None, settings=None) -> d
     # the centroid is off the midline (a missing half moves it by 20 mm): the candidates are also
     # tried through the most anterior point (the symphysis lies on the midline).
     coarse = src[: max(300, len(src) // 5)]
-    centres = [c] if excl is None else [c, tp[int(np.argmin(tp[:, 1]))]]
+    # The chin's front is broad and often not symmetric: its single most anterior point can lie
+    # 10 mm off the midline, and a reflection that far off slides along the arch. The centroid
+    # of the front slab of bone (both sides of the chin) lies near the midline.
+    if excl is None:
+        centres = [c]
+    else:
+        front = tp[tp[:, 1] <= tp[:, 1].min() + tol.SYMMETRY_FRONT_SLAB_MM]
+        centres = [c, front.mean(axis=0)]
     results = [fit(n0, coarse, iters=min(40, s.max_iterations), centre=cc) for cc in centres for n0 in cands]
-    best0 = min(results, key=lambda r: r["rms"])
-    best = fit(best0["n0"], src, T0=best0["M"], centre=best0["centre"])
+    if excl is None:
+        best0 = min(results, key=lambda r: r["rms"])
+        best = fit(best0["n0"], src, T0=best0["M"], centre=best0["centre"])
+    else:
+        best0, best = _robust_choice(results, fit, coarse, src, tree, excl, s)
     best["n0"] = best0["n0"]
     M = best["M"]
     used = src if best["keep"] is None else src[best["keep"]]
     point, normal = plane_from_transform(M, used)
+    jack = _jackknife(M, best, src, tree, tp, tn, s)
     res = best["res"]
     inl = float(np.mean(res <= s.inlier_distance_mm))
     k = int(s.trim_fraction * len(res))
@@ -217,6 +228,8 @@ def find_symmetry_plane(mesh: trimesh.Trimesh, exclude=None, settings=None) -> d
         "n_points": int(len(used)),
         "method": "automatic: reflection + trimmed point-to-plane ICP, bisecting plane",
         "candidates": [{"init_normal": r["n0"].tolist(), "rms_mm": r["rms"]} for r in results],
+        "jackknife_transforms": [J.tolist() for J in jack],
+        "jackknife_deg": _jackknife_deg(jack, used),
     }
     if inl < s.min_inlier_fraction:
         raise QAError(f"symmetry plane: only {100 * inl:.0f} % of the healthy surface lies within "
@@ -224,6 +237,125 @@ def find_symmetry_plane(mesh: trimesh.Trimesh, exclude=None, settings=None) -> d
                       f"{s.min_inlier_fraction}); the registration is not trustworthy. Give the plane in "
                       "repair.plane, or check the mesh and the defect region.")
     return out
+
+
+def consistency_score(M, pts, tree, excl, tau: float) -> float:
+    """Mean loss of the reflection ``M`` over all samples ``pts``: a sample whose image lands on bone
+    costs its squared distance (capped at ``tau``); one landing in empty space, ``tau``²; one landing
+    in the defect (no partner can be there) a fixed share of that.
+
+    Unlike the trimmed residual of the ICP, which is taken over the samples chosen as having a
+    partner, it sees the bone a wrong reflection throws into empty space.
+    """
+    img = pts @ M[:3, :3].T + M[:3, 3]
+    inr = excl(img)
+    d, _ = tree.query(img[~inr], distance_upper_bound=tau, workers=1)
+    loss = np.minimum(d, tau) ** 2
+    return float((loss.sum() + tol.SYMMETRY_DEFECT_COST * tau ** 2 * inr.sum()) / len(pts))
+
+
+def _plane_search(n0, centre, pts, tree, excl, tau) -> tuple[np.ndarray, float]:
+    """The pure reflection that minimises :func:`consistency_score`, searched (Nelder-Mead: tilt of
+    the normal about two axes, offset along it) from a few tilts of ``n0`` through ``centre``."""
+    from scipy.optimize import minimize
+
+    n0 = np.asarray(n0, float) / np.linalg.norm(n0)
+    e1 = np.cross(n0, [0.0, 0.0, 1.0]) if abs(n0[2]) < 0.9 else np.cross(n0, [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n0, e1)
+
+    def refl(x):
+        n = n0 + x[0] * e1 + x[1] * e2
+        n = n / np.linalg.norm(n)
+        return reflection_matrix(centre + x[2] * n0, n)
+
+    a = np.radians(tol.SYMMETRY_SEARCH_TILT_DEG)
+    best = None
+    for x0 in ([0, 0, 0], [a, 0, 0], [-a, 0, 0], [0, a, 0], [0, -a, 0]):
+        r = minimize(lambda x: consistency_score(refl(x), pts, tree, excl, tau), x0, method="Nelder-Mead",
+                     options=dict(xatol=1e-4, fatol=1e-6, maxfev=tol.SYMMETRY_SEARCH_MAX_EVAL))
+        if best is None or r.fun < best.fun:
+            best = r
+    return refl(best.x), float(best.fun)
+
+
+def _robust_choice(results, fit, coarse, src, tree, excl, s):
+    """With a defect: the candidate, and its refinement, chosen by :func:`consistency_score`.
+
+    A large defect (a missing half) leaves a short arch with partners; the ICP, which scores only
+    the samples it keeps, can end on a reflection turned 30-60 deg that maps that arch along the
+    body with a small residual. So every coarse fit is scored on all samples; the best two
+    (and the sagittal LPS plane through the front of the chin) also seed a direct search of the
+    plane on that score; the ICP refines the best, and is kept only when it does not score worse.
+    """
+    tau = s.inlier_distance_mm
+    scored = sorted(results, key=lambda r: consistency_score(r["M"], coarse, tree, excl, tau))
+    seeds = [(r["n0"], r["centre"]) for r in scored[:2]] + [(np.array([1.0, 0.0, 0.0]), results[-1]["centre"])]
+    pool = [(consistency_score(r["M"], coarse, tree, excl, tau), r) for r in scored[:2]]
+    for n0, cc in seeds:
+        M, sc = _plane_search(n0, cc, coarse, tree, excl, tau)
+        pool.append((sc, dict(M=M, n0=np.asarray(n0, float), centre=cc, rms=float("nan"))))
+    best0 = min(pool, key=lambda t: t[0])[1]
+    best = fit(best0["n0"], src, T0=best0["M"], centre=best0["centre"])
+    direct = fit(best0["n0"], src, T0=best0["M"], centre=best0["centre"], iters=0)
+    if consistency_score(best["M"], src, tree, excl, tau) > consistency_score(direct["M"], src, tree, excl, tau):
+        best = direct
+    return best0, best
+
+
+def _jackknife(M, best, src, tree, tp, tn, s) -> list[np.ndarray]:
+    """The registration refitted with one block of the matched bone left out at a time.
+
+    The blocks are slabs along the matched bone's longest axis (with a missing half: the two ends
+    of the remaining arch and its middle). Each refit is the ICP from the transform found, on the
+    samples with partners there minus the block. Where the parts of the bone that have partners
+    fix the plane firmly, the refits stay; where the plane rests on a short, nearly circular
+    stretch of arch, they slide, and that spread (not the share of inliers, which is high on any
+    short stretch) measures how well the plane is fixed. (Direct searches on
+    :func:`consistency_score` were tried instead: they stay put where the ICP slides and
+    underrate the error of half defects.)
+    """
+    keep = np.ones(len(src), bool) if best["keep"] is None else best["keep"]
+    used = src[keep]
+    c = used.mean(axis=0)
+    axis = np.linalg.svd(used - c, full_matrices=False)[2][0]
+    t = (src - c) @ axis
+    edges = np.quantile(t[keep], np.linspace(0, 1, tol.SYMMETRY_JACKKNIFE_BLOCKS + 1))
+    refl0 = src @ M[:3, :3].T + M[:3, 3]
+    out = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        k = keep & ~((t >= lo) & (t <= hi))
+        if k.sum() < max(100, 0.05 * len(src)):
+            continue
+        T, _ = trimmed_icp(refl0, tree, tp, tn, trim=s.trim_fraction, iters=s.max_iterations, keep=k)
+        out.append(T @ M)
+    return out
+
+
+def _jackknife_deg(jack, points) -> Optional[float]:
+    """Jackknife standard error (deg) of the plane normal."""
+    if len(jack) < 2:
+        return None
+    ns = np.array([plane_from_transform(J, points)[1] for J in jack])
+    mean = unit_vec(ns.mean(axis=0))
+    ang = np.degrees(np.arccos(np.clip(ns @ mean, -1, 1)))
+    k = len(jack)
+    return float(np.sqrt((k - 1) / k * np.sum(ang ** 2)))
+
+
+def unit_vec(v):
+    return np.asarray(v, float) / np.linalg.norm(v)
+
+
+def jackknife_spread(plane: dict, points) -> Optional[np.ndarray]:
+    """Jackknife standard error (mm) of where the registered reflection puts each of ``points``."""
+    jack = [np.asarray(J, float) for J in plane.get("jackknife_transforms") or []]
+    if len(jack) < 2 or len(points) == 0:
+        return None
+    pts = np.asarray(points, float)
+    im = np.array([pts @ J[:3, :3].T + J[:3, 3] for J in jack])
+    k = len(jack)
+    return np.sqrt((k - 1) / k * np.sum(np.sum((im - im.mean(axis=0)) ** 2, axis=2), axis=0))
 
 
 def plane_dict(point, normal, **extra) -> dict:

@@ -420,3 +420,34 @@ QUALITY_CHECK_FLOOR = 0.25  # a mask with any check scoring below this is refuse
 # the scan's bone there the mask must hold (score 0 at the first, 1 at the second value).
 QUALITY_CORE_P = 0.7
 QUALITY_BONE_COVERAGE = (0.75, 0.9)
+
+# --------------------------------------------------------------------------- repair and symmetry plane (issue #10)
+#: One stump: the stump fit and the section morph fade out over repair.warp_blend_mm beyond the
+#: cut, but at most over this share of the substitute's reach beyond it (the far end, the condyle,
+#: stays at the plain reflection) and over no less than the next value (mm: a steeper fade kinks
+#: the border).
+REPAIR_SECTION_MORPH_REACH_SHARE = 0.5
+REPAIR_SECTION_MORPH_MIN_BLEND_MM = 8.0
+#: Points of the two cross-sections matched at the cut, and the nearest of them averaged per vertex.
+REPAIR_SECTION_MORPH_POINTS = 128
+REPAIR_SECTION_MORPH_NEIGHBOURS = 6
+#: The two sections at the cut may differ by at most this share of the stump's RMS radius at any
+#: point; more means the mirror's section is not the same bone (a wrong plane), not a side difference.
+REPAIR_SECTION_MORPH_MAX_SHARE = 0.8
+#: Jackknife of the symmetry registration (the plane's uncertainty): blocks of matched bone left out.
+SYMMETRY_JACKKNIFE_BLOCKS = 4
+#: Surface samples of the original mesh whose mirror images (in the region) are the substitute.
+REPAIR_UNCERTAINTY_SAMPLES = 8000
+#: Warn (repair_plane_uncertain) when the plane's jackknife moves the substitute by more than this
+#: (95th percentile, mm): the 2 mm a condyle may be off its joint.
+REPAIR_PLANE_SPREAD_WARN_MM = 2.0
+#: With a defect, the candidate planes also pass through the centroid of the bone within this
+#: distance (mm, LPS y) of the most anterior point (the chin's front, both sides of the midline).
+SYMMETRY_FRONT_SLAB_MM = 10.0
+#: Symmetry with a defect (consistency score): a sample reflected into the defect costs this share
+#: of the cost of one reflected into empty space (it may have had a partner there; it is not free,
+#: or a plane throwing all the bone into the defect would win).
+SYMMETRY_DEFECT_COST = 0.0625
+#: Direct plane search: starting tilts of the normal (deg) and evaluations per start.
+SYMMETRY_SEARCH_TILT_DEG = 10.0
+SYMMETRY_SEARCH_MAX_EVAL = 300
