@@ -29,7 +29,8 @@ with the estimate (target: within a factor 1.5).
 the wall time of the whole ``snakemake`` call (Snakemake's start-up and DAG included).
 
 Memory is in MB (10^6 bytes) throughout: the estimate, ``ru_maxrss`` converted, and Snakemake's
-``max_rss`` (psutil; sampled, so it can miss a short peak that ``ru_maxrss`` sees).
+``max_rss`` (psutil; sampled, so it can miss a short peak that ``ru_maxrss`` sees) beside each
+stage's own ``ru_maxrss`` (``peak_mb``, from the "done in ... peak memory" line of its log).
 
 Targets (issue 9): fine lattice (r 0.2, t 0.6, n 16): scaffold rule <= 1.5x the library call and
 <= 3 GiB; scaffold + metrics + export + report <= 60 s and <= 4 GiB.
@@ -110,6 +111,16 @@ def read_tsv(path: Path) -> dict:
     return {"s": float(row["s"]), "cpu_s": num("cpu_time"), "max_rss_mb": num("max_rss")}
 
 
+def log_peak_mb(path: Path):
+    """The stage's own peak memory (ru_maxrss) from its log's "done in ... peak memory N MB" line:
+    Snakemake's max_rss samples the process and can miss a short peak."""
+    import re
+
+    text = path.read_text() if path.is_file() else ""
+    found = re.findall(r"done in [0-9.]+ s, peak memory ([0-9.]+) MB", text)
+    return float(found[-1]) if found else None
+
+
 def child(code: str, *args) -> dict:
     proc = subprocess.run([sys.executable, "-c", code, *map(str, args)], capture_output=True, text=True)
     if proc.returncode != 0:
@@ -149,6 +160,8 @@ def run_chain(project: Path, case: str, cfg: Path) -> dict:
     for st in STAGES:
         p = logs / f"{st}.benchmark.tsv"
         out[st] = read_tsv(p) if p.is_file() else None
+        if out[st] is not None:
+            out[st]["peak_mb"] = log_peak_mb(logs / f"{st}.log")
     if proc.returncode != 0:
         log = logs / "scaffold.log"
         lines = [l for l in (log.read_text().splitlines() if log.is_file() else []) if "Error" in l or "memory" in l]
@@ -165,11 +178,12 @@ def summarise(lat, runs: list[dict], library: list[dict]) -> dict:
     res = {"lattice": {"radius_mm": lat[0], "spacing_mm": lat[1], "segments": lat[2]},
            "loads": [r["load_1min"] for r in runs]}
     for st in STAGES:
-        res[st] = {k: median([r[st][k] for r in runs if r.get(st)]) for k in ("s", "cpu_s", "max_rss_mb")}
+        res[st] = {k: median([r[st].get(k) for r in runs if r.get(st)]) for k in ("s", "cpu_s", "max_rss_mb", "peak_mb")}
     done = [r for r in runs if all(r.get(st) for st in STAGES)]
     res["chain"] = {"s": median([sum(r[st]["s"] for st in STAGES) for r in done]),
                     "cpu_s": median([sum(r[st]["cpu_s"] or 0 for st in STAGES) for r in done]),
                     "max_rss_mb": median([max(r[st]["max_rss_mb"] or 0 for st in STAGES) for r in done]),
+                    "peak_mb": median([max(r[st].get("peak_mb") or 0 for st in STAGES) for r in done]),
                     # the whole snakemake call as the user waits for it: the stages plus Snakemake's
                     # own start, DAG and job overheads (stages that can overlap on 2 cores do)
                     "run_wall_s": median([r["run_wall_s"] for r in done])}
@@ -181,8 +195,9 @@ def summarise(lat, runs: list[dict], library: list[dict]) -> dict:
         res["scaffold_over_library"] = round(res["scaffold"]["s"] / res["library"]["s"], 2)
     if res["scaffold"]["cpu_s"] and res["library"]["cpu_s"]:
         res["scaffold_over_library_cpu"] = round(res["scaffold"]["cpu_s"] / res["library"]["cpu_s"], 2)
-    if res["scaffold"]["max_rss_mb"] and res["library"]["memory_estimate_mb"]:
-        res["estimate_over_scaffold_peak"] = round(res["library"]["memory_estimate_mb"] / res["scaffold"]["max_rss_mb"], 2)
+    if res["scaffold"]["peak_mb"] and res["library"]["memory_estimate_mb"]:
+        # against the stage's true peak (ru_maxrss in its log), not the sampled max_rss
+        res["estimate_over_scaffold_peak"] = round(res["library"]["memory_estimate_mb"] / res["scaffold"]["peak_mb"], 2)
     errors = [r["error"] for r in runs if r.get("error")]
     if errors:
         res["errors"] = errors

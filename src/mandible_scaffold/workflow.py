@@ -392,6 +392,14 @@ def _job_outputs_and_accept(case_id: str, outputs, accept):
     return [str(o) for o in outputs], tuple(accept)
 
 
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process so far (``ru_maxrss``), MB (10^6 bytes)."""
+    import resource
+
+    kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return kb * (1 if sys.platform == "darwin" else 1024) / 1e6
+
+
 @contextlib.contextmanager
 def stage_logging(log_path: str | Path, stage: str, case_id: str, outputs=None, accept=None):
     """Send logging and warnings of one stage to its Snakemake log file.
@@ -439,7 +447,9 @@ def stage_logging(log_path: str | Path, stage: str, case_id: str, outputs=None, 
         log.error("unexpected failure:\n%s", traceback.format_exc())
         raise
     else:
-        log.info("case %s: stage %s done in %.2f s", case_id, stage, time.perf_counter() - start)
+        # the process's true peak (Snakemake's benchmark max_rss samples and can miss a short one)
+        log.info("case %s: stage %s done in %.2f s, peak memory %.0f MB", case_id, stage,
+                 time.perf_counter() - start, peak_rss_mb())
     finally:
         root.removeHandler(handler)
         handler.close()
