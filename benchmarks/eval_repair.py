@@ -373,6 +373,9 @@ def main(argv=None):
                     help="evaluate the real masks (default) or only the phantom")
     ap.add_argument("--fit", choices=["warp", "rigid", "none"], default="rigid",
                     help="repair.fit of the mirrored segment (lateral and angle cuts)")
+    ap.add_argument("--given-plane", action="store_true",
+                    help="one-stump kinds: also repair with the intact mandible's plane given (repair.plane), "
+                         "method 'mirror/given-plane': an oracle standing for a plane taken from the skull")
     ap.add_argument("--poisson-cases", type=int, default=4,
                     help="compare the poisson hole filling on the first N masks only (it is slow)")
     args = ap.parse_args(argv)
@@ -401,6 +404,8 @@ def main(argv=None):
             variants = [("mirror", None)]
             if kind == "midline":
                 variants = [("loft", "loft")] + ([("poisson", "poisson")] if ci < args.poisson_cases else [])
+            if kind in ONE_STUMP and args.given_plane:
+                variants.append(("given-plane", None))
             try:
                 ds = DefectSettings(**defs[kind])
                 region = defect_region(intact, ds, plane0)
@@ -414,10 +419,13 @@ def main(argv=None):
                 try:
                     rs = RepairSettings(hole_fill=HoleFillSettings(method=hf), fit=args.fit) if hf else \
                         RepairSettings(fit=args.fit)
+                    if label == "given-plane":
+                        rs = RepairSettings(fit=args.fit, plane={"point": plane0["point"], "normal": plane0["normal"]})
                     rep, mir, rpt = repair_model(cut, ds, rs)
                     met = surface_metrics(rep, intact, region)
                     ang = np.degrees(np.arccos(min(1.0, abs(np.dot(rpt["plane"]["normal"], plane0["normal"])))))
-                    row = dict(case=name, defect=kind, method=rpt["method"] + ("/" + hf if hf else ""),
+                    row = dict(case=name, defect=kind, method=rpt["method"] + ("/" + hf if hf else "") + (
+                               "/given-plane" if label == "given-plane" else ""),
                                position=rpt["position"], plane_rms=rpt["plane"].get("rms_mm", float("nan")),
                                plane_dev_deg=float(ang), seconds=time.time() - t1, **met)
                     row.update(confidence=rpt["plane"].get("confidence"),

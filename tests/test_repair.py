@@ -261,6 +261,39 @@ def test_one_stump_section_morph_follows_a_local_difference_at_the_cut(mandible,
     assert jump(rep) < 0.4 and jump(rep0) > jump(rep) + 0.4
 
 
+def test_two_stump_section_morph_closes_both_seams(mandible, monkeypatch):
+    # a lateral defect whose anterior stump's lower border dips 2 mm towards the cut (the healthy
+    # side has no dip); the rigid re-fit on both stumps cannot follow it, the morph at each cut does
+    import mandible_scaffold.tolerances as tol
+
+    d = DefectSettings(planes=[dict(point=[20, -38, 0], normal=[1, 0.5, 0]),
+                               dict(point=[38, -14, 0], normal=[1, 0.3, 0])], side="left")
+    sec0 = defect_region(mandible, d, MID).sections[0]
+    asym = mandible.copy()
+    v = asym.vertices
+    along = (v - sec0.point) @ sec0.normal
+    ramp = np.where(along <= 0, np.clip((along + 10) / 10, 0, 1), np.clip(1 - along / 3, 0, 1))
+    ramp = 3 * ramp ** 2 - 2 * ramp ** 3
+    asym.vertices[:, 2] -= 2.0 * ramp * (v[:, 0] > 0) * np.clip((-v[:, 2] - 2.0) / 6.0, 0, 1)
+    cut, region = _cut(asym, d)
+    sec = region.sections[0]
+    rs = RepairSettings(plane=MID, local_registration_mm=0, symmetry=SymmetrySettings(n_samples=3000))
+
+    def jump(rep):
+        return abs(_lower_border(rep, sec.point, sec.normal, 1.0) - _lower_border(rep, sec.point, sec.normal, -1.0))
+
+    rep, _, report = repair_model(cut, d, rs)
+    assert report["warp"]["section_morph"]["applied"]
+    monkeypatch.setattr(tol, "REPAIR_SECTION_MORPH_MAX_SHARE", 0.0)
+    rep0, _, report0 = repair_model(cut, d, rs)
+    assert not report0["warp"]["section_morph"]["applied"]
+    print(jump(rep), jump(rep0))
+    assert jump(rep) < 0.4 and jump(rep0) > jump(rep) + 0.4
+    # the substitute away from the dipped cut is the exact mirror (the morph fades out)
+    dist = _distances_in_region(rep, mandible, region)
+    assert np.median(dist) < 0.2
+
+
 def test_uncertainty_of_an_exactly_symmetric_one_stump_repair_is_small(mandible):
     d = DefectSettings(planes=[HALF], side="left")
     cut, _ = _cut(mandible, d)

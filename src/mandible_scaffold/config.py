@@ -387,7 +387,9 @@ class RepairSettings(StrictModel):
     overlap_mm: float = Field(0.3, gt=0, le=2, description="Overlap of substitute and stump at each seam.")
     fit: Literal["warp", "rigid", "none"] = Field(
         "rigid", description="How the mirrored segment is fitted to the stumps. rigid: one rigid re-fit on the bone "
-                             "within local_registration_mm of the defect (two stumps or a box); warp: that, then a "
+                             "within local_registration_mm of the defect (two stumps or a box), then (two stumps, one "
+                             "side) the mirror's cross-section at each cut morphed onto the stump's, fading out half "
+                             "way to the other cut; warp: the re-fit, then a "
                              "rigid fit on each stump and a smooth thin-plate warp between them (see "
                              "benchmarks/eval_repair.py for both); none: the plain reflection. One stump (rigid or "
                              "warp): no re-fit; the stump fit and a morph of the mirror's cross-section at the cut onto "

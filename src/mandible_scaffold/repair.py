@@ -315,6 +315,33 @@ def _section_morph(v, faces, section):
     return disp, info
 
 
+def _morph_at_both_cuts(mirror, region: DefectRegion, rs):
+    """Two stumps, after the rigid re-fit on both: each cut's section morph (:func:`_section_morph`),
+    fading out over half the way to the other cut, so both seams close and the middle of the
+    segment stays where the re-fit put it."""
+    v = np.asarray(mirror.vertices, float)
+    secs = region.sections
+    gap = float(np.linalg.norm(secs[0].centroid - secs[1].centroid))
+    blend = min(rs.warp_blend_mm, tol.REPAIR_SECTION_MORPH_REACH_SHARE * gap)
+    inside = region.contains(v, margin=rs.warp_fit_mm)
+    disp = np.zeros_like(v)
+    infos = []
+    for sec in secs:
+        morph, info = _section_morph(v, mirror.faces, sec)
+        infos.append(info)
+        if morph is None:
+            continue
+        h = np.clip(((v - sec.point) @ sec.normal) / blend, 0, 1)
+        disp += ((1 - (3 * h ** 2 - 2 * h ** 3)) * inside)[:, None] * morph
+    if not any(i.get("applied") for i in infos):
+        return mirror, {"sections": infos, "applied": False}
+    out = mirror.copy()
+    out.vertices = v + disp
+    if not out.is_volume or out.volume <= 0:
+        return mirror, {"sections": infos, "applied": False, "why": "the morph would fold the surface"}
+    return out, {"sections": infos, "applied": True, "blend_mm": blend}
+
+
 def _uncertainty(original, M, region: DefectRegion, plane: dict, misfit, rs) -> dict:
     """How far the substitute may be from the patient's own bone: an error estimate, mm.
 
@@ -477,6 +504,9 @@ def repair_model(original: trimesh.Trimesh, defect_settings, repair_settings=Non
         # not applied, but how far the placed mirror misses each stump is the repair's confidence
         report["warp"] = {"stumps": [_stump_fit(mirror, original, sec, rs, rs.warp_fit_mm)[1]
                                      for sec in region.sections], "warp": f"not applied (repair.fit = {rs.fit})"}
+        if region.kind == "planes" and rs.fit == "rigid" and region.position in (1, 2):
+            mirror, report["warp"]["section_morph"] = _morph_at_both_cuts(mirror, region, rs)
+            region = build_region(original, defect_settings, plane, extra=[mirror], hole_fill=rs.hole_fill)
     misfit = [st["rms_before_mm"] for st in report.get("warp", {}).get("stumps", []) if "rms_before_mm" in st]
     report["stump_misfit_mm"] = float(np.mean(misfit)) if misfit else None
     plane = dict(plane)
