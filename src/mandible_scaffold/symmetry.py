@@ -280,27 +280,36 @@ def _plane_search(n0, centre, pts, tree, excl, tau) -> tuple[np.ndarray, float]:
 
 
 def _robust_choice(results, fit, coarse, src, tree, excl, s):
-    """With a defect: the candidate, and its refinement, chosen by :func:`consistency_score`.
+    """With a defect: the ICP's choice (lowest trimmed RMS), unless it slid.
 
     A large defect (a missing half) leaves a short arch with partners; the ICP, which scores only
     the samples it keeps, can end on a reflection turned 30-60 deg that maps that arch along the
-    body with a small residual. So every coarse fit is scored on all samples; the best two
-    (and the sagittal LPS plane through the front of the chin) also seed a direct search of the
-    plane on that score; the ICP refines the best, and is kept only when it does not score worse.
+    body with a small residual. :func:`consistency_score` over all samples shows such a slide (it
+    throws bone into empty space): the best two coarse fits by that score, and the sagittal LPS
+    plane through the front of the chin, seed a direct search of the plane on it, and when the
+    ICP's choice scores more than ``SYMMETRY_SLIDE_SCORE_RATIO`` times worse than the best found,
+    that one is taken instead (refined by the ICP when that does not score worse). The score is
+    not the selector otherwise: where the ICP did not slide it places the plane better (measured
+    on half defects of the shared masks: 1.2-2.7 deg against 1.3-4.5 deg).
     """
     tau = s.inlier_distance_mm
+    best0 = min(results, key=lambda r: r["rms"])
+    best = fit(best0["n0"], src, T0=best0["M"], centre=best0["centre"])
     scored = sorted(results, key=lambda r: consistency_score(r["M"], coarse, tree, excl, tau))
     seeds = [(r["n0"], r["centre"]) for r in scored[:2]] + [(np.array([1.0, 0.0, 0.0]), results[-1]["centre"])]
     pool = [(consistency_score(r["M"], coarse, tree, excl, tau), r) for r in scored[:2]]
     for n0, cc in seeds:
         M, sc = _plane_search(n0, cc, coarse, tree, excl, tau)
         pool.append((sc, dict(M=M, n0=np.asarray(n0, float), centre=cc, rms=float("nan"))))
-    best0 = min(pool, key=lambda t: t[0])[1]
-    best = fit(best0["n0"], src, T0=best0["M"], centre=best0["centre"])
-    direct = fit(best0["n0"], src, T0=best0["M"], centre=best0["centre"], iters=0)
-    if consistency_score(best["M"], src, tree, excl, tau) > consistency_score(direct["M"], src, tree, excl, tau):
-        best = direct
-    return best0, best
+    alt0 = min(pool, key=lambda t: t[0])[1]
+    s_icp = consistency_score(best["M"], src, tree, excl, tau)
+    s_alt = consistency_score(alt0["M"], src, tree, excl, tau)
+    if s_icp <= tol.SYMMETRY_SLIDE_SCORE_RATIO * s_alt:
+        return best0, best
+    alt = fit(alt0["n0"], src, T0=alt0["M"], centre=alt0["centre"])
+    if consistency_score(alt["M"], src, tree, excl, tau) > s_alt:
+        alt = fit(alt0["n0"], src, T0=alt0["M"], centre=alt0["centre"], iters=0)
+    return alt0, alt
 
 
 def _jackknife(M, best, src, tree, tp, tn, s) -> list[np.ndarray]:

@@ -451,3 +451,6 @@ SYMMETRY_DEFECT_COST = 0.0625
 #: Direct plane search: starting tilts of the normal (deg) and evaluations per start.
 SYMMETRY_SEARCH_TILT_DEG = 10.0
 SYMMETRY_SEARCH_MAX_EVAL = 300
+#: The ICP's plane (with a defect) is taken as slid when its consistency score is more than this
+#: many times the best direct search's (seen on half defects: a slid fit about 5-6x, an unslid one 1.05x).
+SYMMETRY_SLIDE_SCORE_RATIO = 1.5
