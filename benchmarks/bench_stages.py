@@ -28,6 +28,10 @@ with the estimate (target: within a factor 1.5).
 ``chain.s`` is the sum of the four stages' wall times (the issue's measure); ``chain.run_wall_s``
 the wall time of the whole ``snakemake`` call (Snakemake's start-up and DAG included).
 
+The stages keep freed memory in their heap (``workflow.tune_allocator``, glibc); the library
+call is timed both as a user's fresh interpreter runs it (``library``) and with the same allocator
+setting (``library_allocator_as_stages``), and the stage is compared with both.
+
 Memory is in MB (10^6 bytes) throughout: the estimate, ``ru_maxrss`` converted, and Snakemake's
 ``max_rss`` (psutil; sampled, so it can miss a short peak that ``ru_maxrss`` sees) beside each
 stage's own ``ru_maxrss`` (``peak_mb``, from the "done in ... peak memory" line of its log).
@@ -57,6 +61,9 @@ LIBRARY = r"""
 import json, resource, sys, time
 import trimesh
 from mandible_scaffold import lattice as L
+if sys.argv[5] == "tuned":
+    from mandible_scaffold.workflow import tune_allocator
+    tune_allocator()
 r, t, n = float(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
 P = trimesh.load(sys.argv[1], force="mesh") if sys.argv[1] != "-" else L.bone_like_solid()
 t0 = time.perf_counter()
@@ -71,6 +78,8 @@ import json, resource, sys, time, tempfile, os
 from mandible_scaffold.config import LatticeSettings
 from mandible_scaffold.errors import ConfigError
 from mandible_scaffold.pipeline import run_scaffold
+from mandible_scaffold.workflow import tune_allocator
+tune_allocator()                     # as every stage does (workflow.stage_logging)
 r, t, n = float(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
 src = sys.argv[1]
 out = tempfile.mkdtemp(prefix="bench_stage_")
@@ -215,13 +224,21 @@ def bench_project(args) -> list[dict]:
     for text in args.lattice or DEFAULT_LATTICES:
         lat = parse_lattice(text)
         cfg = case_file(project, args.case, lat)
-        runs, library = [], []
+        runs, library, library_tuned = [], [], []
         for i in range(args.runs):
             runs.append(run_chain(project, args.case, cfg))
-            library.append(child(LIBRARY, prosthesis, *lat))
+            library.append(child(LIBRARY, prosthesis, *lat, "plain"))
+            library_tuned.append(child(LIBRARY, prosthesis, *lat, "tuned"))
             print(f"  {tag(lat)} run {i + 1}: " + json.dumps({k: v for k, v in runs[-1].items()}), flush=True)
             print(f"  {tag(lat)} library {i + 1}: " + json.dumps(library[-1]), flush=True)
+            print(f"  {tag(lat)} library, allocator as the stages {i + 1}: " + json.dumps(library_tuned[-1]), flush=True)
         res = summarise(lat, runs, library)
+        tuned = [x for x in library_tuned if "error" not in x]
+        res["library_allocator_as_stages"] = {"s": median([x["wall_s"] for x in tuned]),
+                                              "peak_mb": median([x["peak_mb"] for x in tuned])}
+        if res["scaffold"]["s"] and res["library_allocator_as_stages"]["s"]:
+            res["scaffold_over_library_allocator_as_stages"] = round(
+                res["scaffold"]["s"] / res["library_allocator_as_stages"]["s"], 2)
         out.append(res)
         print(json.dumps(res), flush=True)
     return out
@@ -240,8 +257,11 @@ def bench_memory(args) -> list[dict]:
             if ok:
                 est = ok[0]["memory_estimate"]["peak_mb"]
                 peak = median([r["peak_mb"] for r in ok])
+                m = ok[0]["memory_estimate"]
                 row.update(wall_s=median([r["wall_s"] for r in ok]), peak_mb=peak, estimate_mb=est,
-                           ratio=round(est / peak, 2), triangles=ok[0]["triangles"])
+                           ratio=round(est / peak, 2), triangles=ok[0]["triangles"],
+                           boolean_negative_triangles=m["boolean_negative_triangles"],
+                           scaffold_triangles_expected=m["scaffold_triangles_expected"])
             else:
                 row["result"] = rows[0]
             out.append(row)

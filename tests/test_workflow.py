@@ -221,3 +221,23 @@ def test_missing_slice_refused_then_interpolated_under_snakemake(project, tmp_pa
     assert proc.returncode == 0, out
     assert out.count("[gap/import_ct] WARNING (serious, accepted) dicom_slices_interpolated") == 1
     assert "[accepted by input.on_missing_slice: interpolate]" in out
+
+
+def test_allocator_tuning_is_glibc_only_and_safe_to_repeat():
+    """Stages keep freed large arrays in their heap on glibc (mallopt); elsewhere nothing is set."""
+    import ctypes
+    import sys
+
+    from mandible_scaffold.workflow import tune_allocator
+
+    first, again = tune_allocator(), tune_allocator()
+    assert first == again
+    try:
+        glibc = sys.platform.startswith("linux") and hasattr(ctypes.CDLL(None), "gnu_get_libc_version")
+    except OSError:
+        glibc = False
+    assert first is bool(glibc)
+    import numpy as np
+
+    a = np.ones(50_000_000 // 8)          # a 50 MB array still allocates, frees and reads back
+    assert a.sum() == len(a)

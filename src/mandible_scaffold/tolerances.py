@@ -126,11 +126,19 @@ LATTICE_SURFACE_CELL_INSIDE = 0.5
 #: Boolean phase, per scaffold triangle in the assembly and QA phase, and per triangle of a full
 #: mesh negative. Set from benchmarks/bench_stages.py --memory-only on 8 cases (the sample
 #: prosthesis and lattice.bone_like_solid at r/t/n 1/3/32, 0.25/1.0/16, 0.25/0.8/16, 0.2/0.6/16:
-#: peaks 0.26-2.2 GB); the estimate is 0.75-1.21x the measured peak on all of them.
+#: peaks 0.26-2.4 GB). The stages keep freed memory in their heap (ALLOC_* below), which raised
+#: the assembly/QA phase's peak (per scaffold triangle 330 -> 380 bytes); the estimate is then
+#: 0.75-1.28x the measured peak (ru_maxrss) on all of them.
 LATTICE_MEM_BASE_MB = 200.0
 LATTICE_MEM_BOOLEAN_BYTES = 560.0
-LATTICE_MEM_SCAFFOLD_BYTES = 330.0
+LATTICE_MEM_SCAFFOLD_BYTES = 380.0
 LATTICE_MEM_NEGATIVE_BYTES = 120.0
+
+#: glibc allocator of the stage processes (workflow.tune_allocator): arrays up to this size come
+#: from the heap rather than a fresh mmap (the largest value mallopt takes, 2^31 - 1 bytes), and
+#: the heap keeps up to this much freed memory at its top instead of trimming it.
+ALLOC_MMAP_THRESHOLD_BYTES = 2**31 - 1
+ALLOC_TRIM_THRESHOLD_BYTES = 2**31 - 1
 #: Mesh QA runs manifold3d's own check (about 2 µs per triangle) on meshes up to this many
 #: triangles; bigger ones (fine-lattice scaffolds) rest on the equivalent edge-pairing and
 #: vertex-fan checks of meshqa.mesh_qa_arrays.

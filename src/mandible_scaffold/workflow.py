@@ -392,6 +392,34 @@ def _job_outputs_and_accept(case_id: str, outputs, accept):
     return [str(o) for o in outputs], tuple(accept)
 
 
+def tune_allocator() -> bool:
+    """Keep the memory of freed large arrays in this process (glibc ``mallopt``) instead of handing
+    it back to the system at every ``free``; returns whether it was set (glibc only).
+
+    By default glibc serves each array over 32 MB by a fresh ``mmap`` and unmaps it on free, so
+    every big numpy temporary faults in newly zeroed pages: on the 2-core VM of the benchmarks
+    that was 3.7 s of system time in the 8 s QA of a fine scaffold (7 M triangles), and the
+    scaffold stage as a whole went from 28.7 to 22.3 s with it set, at 11 % more peak memory
+    (the heap holds what it freed). The stages are short-lived processes, so what the heap keeps
+    is returned when they end. Thresholds: ``tolerances.ALLOC_MMAP_THRESHOLD_BYTES``,
+    ``ALLOC_TRIM_THRESHOLD_BYTES``.
+    """
+    import ctypes
+
+    from . import tolerances as tol
+
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None)
+        libc.gnu_get_libc_version            # glibc, not musl: mallopt's parameters differ
+    except (OSError, AttributeError):
+        return False
+    m_trim_threshold, m_mmap_threshold = -1, -3
+    return bool(libc.mallopt(m_mmap_threshold, ctypes.c_int(tol.ALLOC_MMAP_THRESHOLD_BYTES)) == 1
+                and libc.mallopt(m_trim_threshold, ctypes.c_int(tol.ALLOC_TRIM_THRESHOLD_BYTES)) == 1)
+
+
 def peak_rss_mb() -> float:
     """Peak resident memory of this process so far (``ru_maxrss``), MB (10^6 bytes)."""
     import resource
@@ -428,7 +456,8 @@ def stage_logging(log_path: str | Path, stage: str, case_id: str, outputs=None, 
     logging.captureWarnings(True)
     log = logging.getLogger(f"mandible_scaffold.{stage}")
     start = time.perf_counter()
-    log.info("case %s: stage %s started", case_id, stage)
+    log.info("case %s: stage %s started%s", case_id, stage,
+             " (freed memory kept in the process heap)" if tune_allocator() else "")
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("always")
