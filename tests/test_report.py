@@ -242,3 +242,12 @@ def test_fine_lattice_figure_shows_a_full_resolution_detail(tmp_path, monkeypatc
     made = report.case_figures({"scaffold": tmp_path / "scaffold.stl"}, tmp_path / "out", problems := [])
     assert not problems and set(made) == {"scaffold", "section"}
     _not_blank(made["scaffold"])
+
+
+def test_symmetry_table_shows_the_plane_uncertainty(tmp_path):
+    write_json({"point": [0.1, 0, 0], "normal": [1, 0, 0], "rms_mm": 0.4,
+                "uncertainty": {"plane_spread_mm": 1.234, "stump_misfit_mm": 0.5, "predicted_error_mm": 1.1,
+                                "note": "text is not a figure"}}, tmp_path / "plane.json")
+    rows = dict(map(tuple, report.case_tables({"plane": tmp_path / "plane.json"})["symmetry"]["rows"]))
+    assert rows["plane spread at the rebuilt bone (mm, jackknife)"] == "1.23"
+    assert rows["predicted repair error (mm; ranks cases, not calibrated)"] == "1.10"

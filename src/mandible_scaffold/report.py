@@ -217,6 +217,8 @@ def plane_info(plane: Mapping | None) -> dict:
             out[k] = plane[k]
     if isinstance(plane.get("branch"), Mapping):   # mirror or hole filling, and by what margin
         out["branch"] = dict(plane["branch"])
+    if isinstance(plane.get("uncertainty"), Mapping):   # the plane's spread at the rebuilt bone
+        out["uncertainty"] = {k: number(v) for k, v in plane["uncertainty"].items() if number(v) is not None}
     return out
 
 
@@ -479,6 +481,11 @@ def case_tables(artefacts: Mapping[str, str | os.PathLike], provenance: Mapping 
             rows += [["repair branch", str(plane["branch"].get("method"))],
                      ["mirror covers the cuts by (mm; negative: they cross the plane)",
                       _fmt(plane["branch"].get("margin_mm"), 2)]]
+        unc_labels = {"plane_spread_mm": "plane spread at the rebuilt bone (mm, jackknife)",
+                      "stump_misfit_mm": "mirror misfit on the stumps (mm)",
+                      "predicted_error_mm": "predicted repair error (mm; ranks cases, not calibrated)"}
+        rows += [[label, _fmt(plane["uncertainty"][k], 2)] for k, label in unc_labels.items()
+                 if k in plane.get("uncertainty", {})]
         tables["symmetry"] = {"title": "Symmetry plane", "columns": ["quantity", "value"], "rows": rows,
                               "note": "From plane.json (mid-sagittal plane used for mirroring)."}
 
