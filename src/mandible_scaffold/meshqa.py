@@ -59,8 +59,7 @@ def _one_fan_per_vertex(nxt: np.ndarray, corner_vertex: np.ndarray, nv: int, max
     valence (~50 on a fine lattice; 3-5x faster than scipy's components of 20 M corners); beyond
     ``max_steps`` (a pathological fan) the cycles are counted as graph components instead."""
     count = np.bincount(corner_vertex, minlength=nv)
-    first = np.full(nv, len(nxt), np.int64)
-    np.minimum.at(first, corner_vertex, np.arange(len(nxt), dtype=np.int64))
+    first = first_use(corner_vertex, nv)
     idx = np.flatnonzero(count)
     start = first[idx]
     cur, steps = nxt[start], 1
@@ -84,13 +83,28 @@ def _face_areas_normals(vertices: np.ndarray, faces: np.ndarray, chunk: int = 1_
     normal = np.empty((len(faces), 3))
     for s in range(0, len(faces), chunk):
         f = faces[s:s + chunk]
-        v0 = vertices[f[:, 0]]
-        c = np.cross(vertices[f[:, 1]] - v0, vertices[f[:, 2]] - v0)
-        n2 = np.sqrt(np.einsum("ij,ij->i", c, c))
-        area[s:s + len(f)] = 0.5 * n2
-        with np.errstate(invalid="ignore", divide="ignore"):
-            normal[s:s + len(f)] = np.where(n2[:, None] > 0, c / n2[:, None], 0.0)
+        _corner_areas_normals(*(vertices[f[:, i]] for i in range(3)), area[s:s + len(f)], normal[s:s + len(f)])
     return area, normal
+
+
+def _corner_areas_normals(v0, v1, v2, areas=None, normals=None) -> None:
+    """Fill ``areas`` (mm^2) and unit ``normals`` (0 for degenerate faces) of the triangles with
+    corners ``v0, v1, v2`` (n, 3): the one expression behind every area and STL normal here."""
+    c = np.cross(v1 - v0, v2 - v0)
+    n2 = np.sqrt(np.einsum("ij,ij->i", c, c))
+    if areas is not None:
+        areas[...] = 0.5 * n2
+    if normals is not None:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            normals[...] = np.where(n2[:, None] > 0, c / n2[:, None], 0.0)
+
+
+def first_use(index: np.ndarray, n: int) -> np.ndarray:
+    """For each of ``n`` items, the first position in ``index`` naming it (``len(index)`` if none):
+    e.g. each vertex's first corner in ``faces.ravel()``."""
+    first = np.full(n, len(index), np.int64)
+    np.minimum.at(first, index, np.arange(len(index), dtype=np.int64))
+    return first
 
 
 def signed_volume(vertices: np.ndarray, faces: np.ndarray, chunk: int = 2_000_000) -> float:
@@ -116,13 +130,8 @@ def _volume_areas_normals(vertices: np.ndarray, faces: np.ndarray, chunk: int = 
         if areas is None and normals is None:
             continue
         del a, b, d
-        n = np.cross(v1 - v0, v2 - v0)
-        n2 = np.sqrt(np.einsum("ij,ij->i", n, n))
-        if areas is not None:
-            areas[s:s + len(f)] = 0.5 * n2
-        if normals is not None:
-            with np.errstate(invalid="ignore", divide="ignore"):
-                normals[s:s + len(f)] = np.where(n2[:, None] > 0, n / n2[:, None], 0.0)
+        _corner_areas_normals(v0, v1, v2, None if areas is None else areas[s:s + len(f)],
+                              None if normals is None else normals[s:s + len(f)])
     return total
 
 
@@ -497,7 +506,8 @@ def _read_arrays_for(path: str, size: int, mtime_ns: int, stl_bytes: int):
     except InputError as exc:
         import logging
 
-        logging.getLogger(__name__).warning("%s; welding the STL instead", exc)
+        # the figures and the view stay right (the STL is welded): a slower report, nothing to act on
+        logging.getLogger(__name__).info("%s; welding the STL instead", exc)
         return None
     if info["stl_bytes"] != stl_bytes or 84 + 50 * len(f) != stl_bytes:
         return None
@@ -544,9 +554,7 @@ def stl_read_order(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     records, and so the STL bytes, do not change). The mesh itself when already in that order."""
     F = np.asarray(mesh.faces, np.int64)
     nv = len(mesh.vertices)
-    first = np.full(nv, F.size, np.int64)
-    np.minimum.at(first, F.ravel(), np.arange(F.size, dtype=np.int64))
-    perm = np.argsort(first, kind="stable")
+    perm = np.argsort(first_use(F.ravel(), nv), kind="stable")
     if np.array_equal(perm, np.arange(nv)):
         return mesh
     rank = np.empty(nv, np.int64)

@@ -238,11 +238,11 @@ def load_display_meshes(paths: Mapping[str, Optional[str]], budgets: Mapping[str
             v, f = m.vertices, m.faces
         n_faces = len(f)
         if n_faces > CLUSTER_ABOVE_FACES:
-            # the report's figure of this mesh decimated it already: start from that copy
+            # start from the copy the report's figure decimated already, and cluster it: quadric
+            # collapse of its 300 k faces would take seconds for an outline, and at this budget the
+            # view cannot resolve a fine lattice's channels either way
             from .render import display_mesh
 
-            # (quadric collapse of its 300 k faces would take seconds for an outline: the view
-            # cannot resolve a fine lattice's channels at this budget either way)
             d = display_mesh(p, arrays=paths.get(f"{name}_arrays"))
             v, f = cluster(d.vertices, d.faces, 0.7 * budget)
         v, f = decimate(v, f, budget)
