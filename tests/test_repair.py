@@ -356,3 +356,20 @@ def test_real_half_defect_plane_is_found_and_flagged_as_weakly_fixed():
     plane = find_symmetry_plane(cut, exclude=build_region(cut, ds, None), settings=SymmetrySettings())
     assert ev.plane_angle_deg(plane["normal"], plane0["normal"]) < 5.0      # measured 3.4 deg
     assert plane["jackknife_deg"] > 2.0          # and its uncertainty says so (measured 12.8 deg)
+
+
+def test_refused_section_morph_becomes_a_warning():
+    """A seam closed without its section morph can step: the refusal reaches the user as a
+    plane.json warning (console, report box, study summary), not only as a figure in the JSON."""
+    from mandible_scaffold.repair import _morph_warnings
+
+    one = _morph_warnings({"section_morph": {"applied": False, "why": "the sections differ by up to 15.0 mm"}})
+    assert [w["code"] for w in one] == ["repair_seam_not_morphed"] and "15.0 mm" in one[0]["message"]
+    assert one[0]["serious"] is False and "repair.plane" in one[0]["message"]
+    two = _morph_warnings({"section_morph": {"applied": True, "sections": [
+        {"applied": True}, {"applied": False, "why": "the mirror has no cross-section at the cut"}]}})
+    assert len(two) == 1 and "cut 2" in two[0]["message"]
+    folded = _morph_warnings({"section_morph": {"applied": False, "why": "the morph would fold the surface",
+                                                "sections": [{"applied": True}, {"applied": True}]}})
+    assert len(folded) == 1 and "fold" in folded[0]["message"]
+    assert _morph_warnings({"section_morph": {"applied": True}}) == [] and _morph_warnings({}) == []

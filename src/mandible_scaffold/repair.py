@@ -215,7 +215,7 @@ def warp_to_stumps(mirror, original, region: DefectRegion, settings):
         blend = max(tol.REPAIR_SECTION_MORPH_MIN_BLEND_MM,
                     min(settings.warp_blend_mm, tol.REPAIR_SECTION_MORPH_REACH_SHARE * reach))
         h = np.clip(along / blend, 0, 1)
-        w = (1 - (3 * h ** 2 - 2 * h ** 3)) * inside
+        w = _fade(h) * inside
         disp = w[:, None] * _across(v @ T[:3, :3].T + T[:3, 3] - v, sec.normal)
         # A rigid fit cannot follow a local difference of the two sides at the cut (a notch of the
         # lower border on one side only): the residual between the stump's cross-section and the
@@ -257,6 +257,32 @@ def warp_to_stumps(mirror, original, region: DefectRegion, settings):
     out["warp"] = "thin-plate spline between the stumps" if len(region.sections) == 2 else \
         f"stump fit and section morph faded out over {out['blend_mm']:.0f} mm beyond the cut"
     return warped, out
+
+
+def _fade(h: np.ndarray) -> np.ndarray:
+    """1 at the cut (h = 0) to 0 at h = 1, smoothstep: no kink at either end of the fade."""
+    return 1 - (3 * h ** 2 - 2 * h ** 3)
+
+
+def _morph_warnings(warp: dict) -> list[dict]:
+    """A warning when a cut's section morph was refused: the seam there is closed by the rigid
+    stump fit alone and can show a step (a wrong plane is the usual cause)."""
+    from .checks import warning
+
+    sm = warp.get("section_morph") if isinstance(warp, dict) else None
+    if not isinstance(sm, dict):
+        return []
+    per_cut = sm.get("sections", [sm])
+    why = [f"cut {k + 1}: {i['why']}" for k, i in enumerate(per_cut)
+           if isinstance(i, dict) and not i.get("applied") and i.get("why")]
+    if "sections" in sm and not sm.get("applied") and sm.get("why"):
+        why.append(sm["why"])
+    if not why:
+        return []
+    return [warning("repair_seam_not_morphed",
+                    f"the mirror's cross-section was not morphed onto the stump's ({'; '.join(why)}): the seam may "
+                    "show a step there; look at the repair at the cut, and if the mirrored bone sits visibly off "
+                    "the stump give repair.plane (the automatic plane is the usual cause)", serious=False)]
 
 
 def _oriented_loop(loop, normal, n: int) -> np.ndarray:
@@ -332,7 +358,7 @@ def _morph_at_both_cuts(mirror, region: DefectRegion, rs):
         if morph is None:
             continue
         h = np.clip(((v - sec.point) @ sec.normal) / blend, 0, 1)
-        disp += ((1 - (3 * h ** 2 - 2 * h ** 3)) * inside)[:, None] * morph
+        disp += (_fade(h) * inside)[:, None] * morph
     if not any(i.get("applied") for i in infos):
         return mirror, {"sections": infos, "applied": False}
     out = mirror.copy()
@@ -511,7 +537,7 @@ def repair_model(original: trimesh.Trimesh, defect_settings, repair_settings=Non
     report["stump_misfit_mm"] = float(np.mean(misfit)) if misfit else None
     plane = dict(plane)
     plane["uncertainty"] = _uncertainty(original, M, region, plane, report["stump_misfit_mm"], rs)
-    warns = _uncertainty_warnings(plane["uncertainty"], region, rs)
+    warns = _uncertainty_warnings(plane["uncertainty"], region, rs) + _morph_warnings(report.get("warp", {}))
     if warns:
         plane["warnings"] = list(plane.get("warnings") or []) + warns
     position = region.position
