@@ -21,7 +21,13 @@ shells: main part and separated stump), repaired with the truth resection planes
 with the intact phantom mandible; the automatic plane is compared with the truth mid-sagittal
 plane.
 
+Mirror floor (``--floor``, ``--floor-only``): for every cut, the intact mandible's own mirror image
+put into the region by the plain reflection across its own plane, and by the rigid map that fits it
+best to the truth there. The second uses the answer; a case off target in it is the patient's
+asymmetry, one off target only in the repair is the repair's placement (plane or stump fit).
+
 Usage:  python benchmarks/eval_repair.py [--cases N] [--png DIR] [--json OUT] [--phantom full|coarse|none]
+                                         [--only KINDS] [--given-plane] [--floor | --floor-only]
 """
 
 from __future__ import annotations
@@ -262,6 +268,38 @@ def surface_metrics(repair, intact, region, n=4000):
             "gt_volume_mm3": float(gt.volume())}
 
 
+def mirror_floor(intact, region, plane0, overlap_mm=1.0):
+    """What a mirror can do at best here: {label: metrics} for the intact mandible's own mirror
+    image put into the region (a) by the plain reflection across the intact mandible's plane and
+    (b) moved by the rigid map that fits it best to the truth inside the region (trimmed
+    point-to-plane ICP onto the intact surface there). (b) uses the answer: no rigid placement of
+    the mirrored bone does much better, so a case off target in (b) is the patient's asymmetry,
+    not the repair's method."""
+    from scipy.spatial import cKDTree
+
+    from mandible_scaffold.repair import transform_mesh
+    from mandible_scaffold.symmetry import trimmed_icp
+
+    M = np.asarray(plane0["transform"], float)
+    tp, fi = trimesh.sample.sample_surface_even(intact, 40000, seed=5)
+    tn = intact.face_normals[fi]
+    near = region.contains(tp, margin=2.0)
+    mir = transform_mesh(intact, M)
+    sp, _ = trimesh.sample.sample_surface_even(mir, 40000, seed=6)
+    sp = sp[region.contains(sp, margin=2.0)]
+    T, _ = trimmed_icp(sp, cKDTree(tp[near]), tp[near], tn[near], trim=0.9, iters=80)
+    A = to_manifold(intact, "intact") - region.manifold
+    grown = region.grown(overlap_mm)
+    out = {}
+    for label, Mx in (("plain-reflection", M), ("best-rigid", T @ M)):
+        B = to_manifold(transform_mesh(intact, Mx), "mirror") ^ grown
+        U = A + B
+        shells = U.decompose()
+        rep = to_trimesh(max(shells, key=lambda m: m.volume()))
+        out[label] = surface_metrics(rep, intact, region)
+    return out
+
+
 def render(meshes, titles, path, region=None):
     import matplotlib
     matplotlib.use("Agg")
@@ -376,6 +414,10 @@ def main(argv=None):
     ap.add_argument("--given-plane", action="store_true",
                     help="one-stump kinds: also repair with the intact mandible's plane given (repair.plane), "
                          "method 'mirror/given-plane': an oracle standing for a plane taken from the skull")
+    ap.add_argument("--floor", action="store_true",
+                    help="also the mirror floor (mirror_floor): the intact mandible's mirror image by its own plane, "
+                         "and placed by its best rigid fit to the truth; methods 'floor/...'")
+    ap.add_argument("--floor-only", action="store_true", help="only the mirror floor, no repair")
     ap.add_argument("--poisson-cases", type=int, default=4,
                     help="compare the poisson hole filling on the first N masks only (it is slow)")
     args = ap.parse_args(argv)
@@ -414,6 +456,14 @@ def main(argv=None):
                 rows.append(dict(case=name, defect=kind, error=str(e)[:120]))
                 print(rows[-1], flush=True)
                 continue
+            if args.floor or args.floor_only:
+                t1 = time.time()
+                for label, met in mirror_floor(intact, region, plane0).items():
+                    rows.append(dict(case=name, defect=kind, method=f"floor/{label}", position=0,
+                                     plane_rms=float("nan"), plane_dev_deg=0.0, seconds=time.time() - t1, **met))
+                    print({k: (round(v, 3) if isinstance(v, float) else v) for k, v in rows[-1].items()}, flush=True)
+                if args.floor_only:
+                    continue
             for label, hf in variants:
                 t1 = time.time()
                 try:
@@ -523,6 +573,7 @@ def print_kind_table(rows, kinds):
             tm, th = TARGETS[kind]
             within = sum(1 for r in ok if r["mean_mm"] <= tm and r["hd95_mm"] <= th) / len(sel)
             branch = sum(1 for r in ok if r["method"].split("/")[0] == EXPECTED_METHOD[kind]) / len(ok)
+            branch_txt = "n/a" if meth.startswith("floor/") else f"{100 * branch:.0f} %"
 
             def corr(key):
                 x = np.array([r.get(key) if r.get(key) is not None else np.nan for r in ok], float)
@@ -538,7 +589,7 @@ def print_kind_table(rows, kinds):
                 # Mann-Whitney: chance that an off-target case has the higher predicted error
                 return f"{np.mean([(ai > bi) + 0.5 * (ai == bi) for ai in a for bi in b]):.2f}"
             cond = one = head = step = ""
-            if kind in ONE_STUMP:
+            if kind in ONE_STUMP and not meth.startswith("floor/"):
                 cv = np.array([r.get("condyle_plain_mm", np.nan) for r in ok])
                 ct = np.array([r.get("condyle_err_mm", np.nan) for r in ok])
                 st = np.array([r.get("seam_step_mm", np.nan) for r in ok])
@@ -551,7 +602,7 @@ def print_kind_table(rows, kinds):
             else:
                 step = " |  | "
             print(f"| {kind} | {meth} | {len(sel)} | {nerr} | {np.median(mean):.2f} | {np.percentile(mean, 90):.2f} | "
-                  f"{np.median(hd):.2f} | {np.percentile(hd, 90):.2f} | {100 * within:.0f} % | {100 * branch:.0f} % | "
+                  f"{np.median(hd):.2f} | {np.percentile(hd, 90):.2f} | {100 * within:.0f} % | {branch_txt} | "
                   f"{corr('stump_misfit_mm')} | {corr('confidence')} | {corr('plane_spread_mm')} | "
                   f"{corr('predicted_error_mm')} | {auc('predicted_error_mm')} | {cond} | {one} | {head} | {step} |")
 

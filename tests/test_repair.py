@@ -373,3 +373,37 @@ def test_refused_section_morph_becomes_a_warning():
                                                 "sections": [{"applied": True}, {"applied": True}]}})
     assert len(folded) == 1 and "fold" in folded[0]["message"]
     assert _morph_warnings({"section_morph": {"applied": True}}) == [] and _morph_warnings({}) == []
+
+
+# --------------------------------------------------------------------------- the mirror floor of eval_repair
+
+
+def test_mirror_floor_of_a_symmetric_mandible_is_zero_and_the_best_fit_never_worse(mandible):
+    # benchmarks/eval_repair.mirror_floor: what any mirror could do. On an exactly symmetric model
+    # the plain reflection is the truth; the rigid fit to the truth must not make it worse.
+    from mandible_scaffold.symmetry import reflection_matrix
+
+    ev = _eval_module()
+    d = DefectSettings(planes=[HALF], side="left")
+    region = defect_region(mandible, d, MID)
+    plane = dict(MID, transform=reflection_matrix(MID["point"], MID["normal"]).tolist())
+    floor = ev.mirror_floor(mandible, region, plane)
+    assert floor["plain-reflection"]["mean_mm"] < 0.1
+    assert floor["best-rigid"]["mean_mm"] <= floor["plain-reflection"]["mean_mm"] + 0.05
+    assert abs(floor["plain-reflection"]["vol_err_pct"]) < 1.0
+
+
+def test_mirror_floor_on_a_real_ramus_separates_placement_from_asymmetry():
+    # radiographer_0522c0727a, ramus + condyle (measured: plain reflection across the intact
+    # mandible's plane 0.82 mm mean / 2.44 mm HD95, best rigid placement 0.32 / 0.91): the two
+    # sides' rami have the same shape, the reflection places it 0.5 mm off on average
+    from tests.conftest import shared_path
+
+    ev = _eval_module()
+    intact = ev.mask_mesh(shared_path("mandible_masks", "validation_radiographer_0522c0727a.nrrd"))
+    plane0 = ev.find_symmetry_plane(intact)
+    ds = DefectSettings(**ev.defects_for(intact, plane0, 1)["ramus"])
+    floor = ev.mirror_floor(intact, defect_region(intact, ds, plane0), plane0)
+    plain, best = floor["plain-reflection"], floor["best-rigid"]
+    assert best["mean_mm"] < 0.6 and best["hd95_mm"] < 1.5
+    assert best["mean_mm"] < plain["mean_mm"] - 0.2
