@@ -23,8 +23,9 @@ plane.
 
 Mirror floor (``--floor``, ``--floor-only``): for every cut, the intact mandible's own mirror image
 put into the region by the plain reflection across its own plane, and by the rigid map that fits it
-best to the truth there. The second uses the answer; a case off target in it is the patient's
-asymmetry, one off target only in the repair is the repair's placement (plane or stump fit).
+best to the truth there. The second uses the answer and ignores the seams; a case off target in
+it is the patient's asymmetry, one off target only in the repair is the repair's placement (plane,
+stump fit) or a shape difference that shows only where the mirror must meet the stumps.
 
 Usage:  python benchmarks/eval_repair.py [--cases N] [--png DIR] [--json OUT] [--phantom full|coarse|none]
                                          [--only KINDS] [--given-plane] [--floor | --floor-only]
@@ -272,9 +273,11 @@ def mirror_floor(intact, region, plane0, overlap_mm=1.0):
     """What a mirror can do at best here: {label: metrics} for the intact mandible's own mirror
     image put into the region (a) by the plain reflection across the intact mandible's plane and
     (b) moved by the rigid map that fits it best to the truth inside the region (trimmed
-    point-to-plane ICP onto the intact surface there). (b) uses the answer: no rigid placement of
-    the mirrored bone does much better, so a case off target in (b) is the patient's asymmetry,
-    not the repair's method."""
+    point-to-plane ICP onto the intact surface there). (b) uses the answer and ignores the seams
+    (it may leave a step at a stump): no rigid placement of the mirrored bone does much better
+    inside the region, so a case off target in (b) is the patient's asymmetry. A case on target in
+    (b) but not in the repair is placement, or a shape difference that only shows at the seams
+    (a repair that meets both stumps cannot always take (b)'s pose)."""
     from scipy.spatial import cKDTree
 
     from mandible_scaffold.repair import transform_mesh
