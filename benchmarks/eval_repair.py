@@ -485,6 +485,9 @@ def main(argv=None):
                                stump_misfit_mm=rpt.get("stump_misfit_mm") if rpt.get("stump_misfit_mm") is not None
                                else float("nan"),
                                branch_margin_mm=(rpt.get("branch") or {}).get("margin_mm"))
+                    sm = (rpt.get("warp") or {}).get("section_morph") or {}
+                    cuts = [c for c in sm.get("sections", [sm]) if isinstance(c, dict) and "mean_mm" in c]
+                    row["section_diff_mm"] = float(np.mean([c["mean_mm"] for c in cuts])) if cuts else None
                     unc = rpt["plane"].get("uncertainty") or {}
                     row.update(plane_spread_mm=unc.get("plane_spread_mm"), plane_spread_p95_mm=unc.get(
                         "plane_spread_p95_mm"), predicted_error_mm=unc.get("predicted_error_mm"),

@@ -284,9 +284,17 @@ def test_two_stump_section_morph_closes_both_seams(mandible, monkeypatch):
 
     rep, _, report = repair_model(cut, d, rs)
     assert report["warp"]["section_morph"]["applied"]
+    # the sides differ at the dipped cut only: the difference counts into the predicted error
+    unc = report["plane"]["uncertainty"]
+    diffs = [c["mean_mm"] for c in report["warp"]["section_morph"]["sections"]]
+    assert diffs[0] > 0.1 > diffs[1]
+    assert unc["section_difference_mm"] == pytest.approx(np.mean(diffs))
+    assert unc["predicted_error_mm"] >= unc["section_difference_mm"]
     monkeypatch.setattr(tol, "REPAIR_SECTION_MORPH_MAX_SHARE", 0.0)
     rep0, _, report0 = repair_model(cut, d, rs)
     assert not report0["warp"]["section_morph"]["applied"]
+    # a refused morph still measured the difference
+    assert report0["plane"]["uncertainty"]["section_difference_mm"] == pytest.approx(unc["section_difference_mm"], rel=0.2)
     print(jump(rep), jump(rep0))
     assert jump(rep) < 0.4 and jump(rep0) > jump(rep) + 0.4
     # the substitute away from the dipped cut is the exact mirror (the morph fades out)
@@ -300,6 +308,7 @@ def test_uncertainty_of_an_exactly_symmetric_one_stump_repair_is_small(mandible)
     _, _, report = repair_model(cut, d, FAST)
     unc = report["plane"]["uncertainty"]
     assert unc["plane_spread_p95_mm"] < 1.0 and unc["predicted_error_mm"] < 1.0
+    assert unc["section_difference_mm"] is not None and unc["section_difference_mm"] < 0.3
     assert not [w for w in report["plane"].get("warnings", []) if w["code"] == "repair_plane_uncertain"]
 
 

@@ -368,28 +368,46 @@ def _morph_at_both_cuts(mirror, region: DefectRegion, rs):
     return out, {"sections": infos, "applied": True, "blend_mm": blend}
 
 
-def _uncertainty(original, M, region: DefectRegion, plane: dict, misfit, rs) -> dict:
+def section_difference(warp: dict) -> float | None:
+    """Mean over the cuts of how far the mirror's cross-section had to move to meet the stump's
+    (:func:`_section_morph`, mean displacement, mm; also when the morph was refused), or None
+    when no section was compared (hole filling, ``repair.fit`` none or warp)."""
+    sm = warp.get("section_morph") if isinstance(warp, dict) else None
+    if not isinstance(sm, dict):
+        return None
+    cuts = [c for c in sm.get("sections", [sm]) if isinstance(c, dict) and c.get("mean_mm") is not None]
+    return float(np.mean([c["mean_mm"] for c in cuts])) if cuts else None
+
+
+def _uncertainty(original, M, region: DefectRegion, plane: dict, misfit, rs, section_diff=None) -> dict:
     """How far the substitute may be from the patient's own bone: an error estimate, mm.
 
     ``plane_spread_mm``: jackknife standard error of where the registered reflection puts the bone
     that becomes the substitute (the registration refitted with each block of matched bone left
     out, :func:`symmetry.jackknife_spread`); it grows with the distance from the bone that fixes
     the plane (a condyle 100 mm behind a short stretch of arch). ``stump_misfit_mm``: RMS misfit of
-    the placed mirror on the stumps (the two sides differ there). ``predicted_error_mm``: both
-    combined; it is meant to rank cases (which to check), not to be a calibrated error.
+    the placed mirror on the stumps (the two sides differ there). ``section_difference_mm``
+    (:func:`section_difference`): how different the two sides' cross-sections are at the cuts;
+    sides that differ there tend to differ in between (on the 14 shared masks it ranks the cases
+    by their error better than the other two for lateral and half defects:
+    benchmarks/eval_repair.py). ``predicted_error_mm``: the three combined (root sum of squares);
+    it is meant to rank cases (which to check), not to be a calibrated error.
     """
-    out = {"stump_misfit_mm": misfit, "plane_spread_mm": None, "plane_spread_p95_mm": None}
+    out = {"stump_misfit_mm": misfit, "section_difference_mm": section_diff, "plane_spread_mm": None,
+           "plane_spread_p95_mm": None}
     pts, _ = trimesh.sample.sample_surface(original, tol.REPAIR_UNCERTAINTY_SAMPLES, seed=rs.symmetry.seed + 11)
     img = pts @ M[:3, :3].T + M[:3, 3]
     sub = pts[region.contains(img)]
     spread = jackknife_spread(plane, sub) if plane.get("jackknife_transforms") else None
     if spread is not None:
         out.update(plane_spread_mm=float(np.mean(spread)), plane_spread_p95_mm=float(np.percentile(spread, 95)))
-    parts = [x for x in (misfit, out["plane_spread_mm"]) if x is not None]
+    parts = [x for x in (misfit, out["plane_spread_mm"], section_diff) if x is not None]
     out["predicted_error_mm"] = float(np.sqrt(np.sum(np.square(parts)))) if parts else None
     out["method"] = ("jackknife of the symmetry registration (blocks of matched bone left out) at the substitute, "
-                     "with the mirror's misfit on the stumps" if spread is not None else
-                     "the mirror's misfit on the stumps (the plane was given: its uncertainty is unknown)")
+                     "with the mirror's misfit on the stumps and the difference of the sections at the cuts"
+                     if spread is not None else
+                     "the mirror's misfit on the stumps and the difference of the sections at the cuts (the plane "
+                     "was given: its uncertainty is unknown)")
     return out
 
 
@@ -536,7 +554,8 @@ def repair_model(original: trimesh.Trimesh, defect_settings, repair_settings=Non
     misfit = [st["rms_before_mm"] for st in report.get("warp", {}).get("stumps", []) if "rms_before_mm" in st]
     report["stump_misfit_mm"] = float(np.mean(misfit)) if misfit else None
     plane = dict(plane)
-    plane["uncertainty"] = _uncertainty(original, M, region, plane, report["stump_misfit_mm"], rs)
+    plane["uncertainty"] = _uncertainty(original, M, region, plane, report["stump_misfit_mm"], rs,
+                                        section_difference(report.get("warp", {})))
     warns = _uncertainty_warnings(plane["uncertainty"], region, rs) + _morph_warnings(report.get("warp", {}))
     if warns:
         plane["warnings"] = list(plane.get("warnings") or []) + warns

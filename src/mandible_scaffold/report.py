@@ -483,6 +483,7 @@ def case_tables(artefacts: Mapping[str, str | os.PathLike], provenance: Mapping 
                       _fmt(plane["branch"].get("margin_mm"), 2)]]
         unc_labels = {"plane_spread_mm": "plane spread at the rebuilt bone (mm, jackknife)",
                       "stump_misfit_mm": "mirror misfit on the stumps (mm)",
+                      "section_difference_mm": "difference of the two sides' sections at the cuts (mm)",
                       "predicted_error_mm": "predicted repair error (mm; ranks cases, not calibrated)"}
         rows += [[label, _fmt(plane["uncertainty"][k], 2)] for k, label in unc_labels.items()
                  if k in plane.get("uncertainty", {})]
