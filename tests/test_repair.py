@@ -75,6 +75,29 @@ def test_hole_fill_midline(mandible):
     dist = _distances_in_region(rep, mandible, region)
     assert dist.mean() < 0.5 and np.percentile(dist, 95) < 1.5
     assert abs(_region_volume(rep, region) / _region_volume(mandible, region) - 1) < 0.08
+    # the symmetric cuts of a symmetric model: each stump is the other's mirror image
+    compared = report["warp"]["section_compare"]
+    assert len(compared) == 2 and all(c["mean_mm"] < 0.3 for c in compared)
+    assert report["plane"]["uncertainty"]["section_difference_mm"] < 0.3
+
+
+def test_midline_stumps_that_differ_raise_the_predicted_error(mandible):
+    # the same midline gap; one stump's lower border dips 2 mm towards its cut (the other has none):
+    # the loft still bridges it, and the two stumps' difference shows in the predicted error
+    d = DefectSettings(planes=[dict(point=[15, -41.6, 0], normal=[1, 0.35, 0]),
+                               dict(point=[-15, -41.6, 0], normal=[-1, 0.35, 0])])
+    sec0 = defect_region(mandible, d, MID).sections[0]
+    asym = mandible.copy()
+    v = asym.vertices
+    along = (v - sec0.point) @ sec0.normal
+    ramp = np.clip((along + 10) / 10, 0, 1) * (along <= 0)
+    asym.vertices[:, 2] -= 2.0 * (3 * ramp ** 2 - 2 * ramp ** 3) * (v[:, 0] > 0) * np.clip((-v[:, 2] - 2.0) / 6.0, 0, 1)
+    rs = RepairSettings(plane=MID, symmetry=SymmetrySettings(n_samples=3000))
+    _, _, sym = repair_model(_cut(mandible, d)[0], d, rs)
+    _, _, dip = repair_model(_cut(asym, d)[0], d, rs)
+    a, b = (r["plane"]["uncertainty"] for r in (sym, dip))
+    assert b["section_difference_mm"] > a["section_difference_mm"] + 0.2
+    assert b["predicted_error_mm"] > a["predicted_error_mm"] + 0.2
 
 
 def test_hole_fill_uses_the_mirror_where_it_can(mandible):

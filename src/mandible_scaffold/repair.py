@@ -370,12 +370,19 @@ def _morph_at_both_cuts(mirror, region: DefectRegion, rs):
 
 def section_difference(warp: dict) -> float | None:
     """Mean over the cuts of how far the mirror's cross-section had to move to meet the stump's
-    (:func:`_section_morph`, mean displacement, mm; also when the morph was refused), or None
-    when no section was compared (hole filling, ``repair.fit`` none or warp)."""
-    sm = warp.get("section_morph") if isinstance(warp, dict) else None
-    if not isinstance(sm, dict):
+    (:func:`_section_morph`, mean displacement, mm; also when the morph was refused; for a gap
+    across the midline the comparison without a morph), or None when no section was compared
+    (``repair.fit`` none or warp, or the mirror has no section at the cuts)."""
+    if not isinstance(warp, dict):
         return None
-    cuts = [c for c in sm.get("sections", [sm]) if isinstance(c, dict) and c.get("mean_mm") is not None]
+    sm = warp.get("section_morph")
+    if isinstance(sm, dict):
+        cuts = sm.get("sections", [sm])
+    elif isinstance(warp.get("section_compare"), list):
+        cuts = warp["section_compare"]
+    else:
+        return None
+    cuts = [c for c in cuts if isinstance(c, dict) and c.get("mean_mm") is not None]
     return float(np.mean([c["mean_mm"] for c in cuts])) if cuts else None
 
 
@@ -551,6 +558,11 @@ def repair_model(original: trimesh.Trimesh, defect_settings, repair_settings=Non
         if region.kind == "planes" and rs.fit == "rigid" and region.position in (1, 2):
             mirror, report["warp"]["section_morph"] = _morph_at_both_cuts(mirror, region, rs)
             region = build_region(original, defect_settings, plane, extra=[mirror], hole_fill=rs.hole_fill)
+        elif region.kind == "planes":
+            # A gap across the midline is bridged, not mirrored; the mirror still shows how different
+            # the two stumps are (at a cut, the other stump's mirror image against this one)
+            report["warp"]["section_compare"] = [_section_morph(np.asarray(mirror.vertices, float), mirror.faces,
+                                                                sec)[1] for sec in region.sections]
     misfit = [st["rms_before_mm"] for st in report.get("warp", {}).get("stumps", []) if "rms_before_mm" in st]
     report["stump_misfit_mm"] = float(np.mean(misfit)) if misfit else None
     plane = dict(plane)
