@@ -439,3 +439,17 @@ def test_mirror_floor_on_a_real_ramus_separates_placement_from_asymmetry():
     plain, best = floor["plain-reflection"], floor["best-rigid"]
     assert best["mean_mm"] < 0.6 and best["hd95_mm"] < 1.5
     assert best["mean_mm"] < plain["mean_mm"] - 0.2
+
+
+def test_one_stump_repair_with_an_automatic_plane_is_always_flagged(mandible):
+    # on the shared masks an automatic plane left 13 of 14 whole-half repairs off target, 3 of them
+    # with a small jackknife spread: a one-stump repair on an automatic plane always says so
+    d = DefectSettings(planes=[HALF], side="left")
+    cut, _ = _cut(mandible, d)
+    _, _, auto = repair_model(cut, d, FAST)
+    codes = [w["code"] for w in auto["plane"].get("warnings", [])]
+    assert "repair_plane_one_stump" in codes or "repair_plane_uncertain" in codes
+    assert not ("repair_plane_one_stump" in codes and "repair_plane_uncertain" in codes)
+    _, _, given = repair_model(cut, d, RepairSettings(plane=MID, symmetry=SymmetrySettings(n_samples=3000)))
+    codes = [w["code"] for w in given["plane"].get("warnings", [])]
+    assert "repair_plane_one_stump" not in codes and "repair_plane_uncertain" not in codes

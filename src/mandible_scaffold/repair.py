@@ -432,6 +432,17 @@ def _uncertainty_warnings(unc: dict, region: DefectRegion, rs) -> list[dict]:
             f"part of it at a time, it moves {where} by {p95:.1f} mm (95th percentile; mean "
             f"{unc['plane_spread_mm']:.1f} mm). Check the repair against the patient's joint and occlusion, or give "
             "repair.plane (e.g. from the skull in the CT).", serious=False))
+    elif region.kind == "one_stump" and rs.plane is None:
+        # The jackknife misses part of it: on the shared clinical masks an automatic plane left 13 of
+        # 14 whole-half and 10 of 14 ramus repairs off target, with the spread under the bar in 3 and 3
+        out.append(warning(
+            "repair_plane_one_stump",
+            "with one stump the mid-sagittal plane is fitted to the bone that still has a mirror partner (the arch "
+            "in front of the cut, or the body below a ramus cut); its turn about the vertical is weakly fixed, and "
+            "a turn of 1 deg moves the rebuilt condyle by about 3.5 mm (twice the angle times its ~100 mm from the "
+            f"chin; spread here {unc.get('plane_spread_p95_mm') or 0:.1f} "
+            "mm, 95th percentile). Check the repair against the patient's joint and occlusion, or give repair.plane "
+            "(e.g. from the skull in the CT).", serious=False))
     return out
 
 
