@@ -371,8 +371,8 @@ def _morph_at_both_cuts(mirror, region: DefectRegion, rs):
 def section_difference(warp: dict) -> float | None:
     """Mean over the cuts of how far the mirror's cross-section had to move to meet the stump's
     (:func:`_section_morph`, mean displacement, mm; also when the morph was refused; for a gap
-    across the midline the comparison without a morph), or None when no section was compared
-    (``repair.fit`` none or warp, or the mirror has no section at the cuts)."""
+    across the midline or with ``repair.fit: none`` the comparison without a morph), or None when
+    no section was compared (``repair.fit: warp``, or the mirror has no section at the cuts)."""
     if not isinstance(warp, dict):
         return None
     sm = warp.get("section_morph")
@@ -570,8 +570,8 @@ def repair_model(original: trimesh.Trimesh, defect_settings, repair_settings=Non
             mirror, report["warp"]["section_morph"] = _morph_at_both_cuts(mirror, region, rs)
             region = build_region(original, defect_settings, plane, extra=[mirror], hole_fill=rs.hole_fill)
         elif region.kind == "planes":
-            # A gap across the midline is bridged, not mirrored; the mirror still shows how different
-            # the two stumps are (at a cut, the other stump's mirror image against this one)
+            # no morph (a gap across the midline is bridged; repair.fit none keeps the reflection): the
+            # mirror still shows how different the two sides are at each cut, for the confidence
             report["warp"]["section_compare"] = [_section_morph(np.asarray(mirror.vertices, float), mirror.faces,
                                                                 sec)[1] for sec in region.sections]
     misfit = [st["rms_before_mm"] for st in report.get("warp", {}).get("stumps", []) if "rms_before_mm" in st]
