@@ -48,7 +48,7 @@ sys.path.insert(0, str(ROOT / "src"))
 
 from mandible_scaffold.defect import defect_region, section_loops, to_manifold, to_trimesh, unit  # noqa: E402
 from mandible_scaffold.errors import ScaffoldError  # noqa: E402
-from mandible_scaffold.repair import repair_model, section_difference  # noqa: E402
+from mandible_scaffold.repair import repair_model  # noqa: E402
 from mandible_scaffold.config import DefectSettings, HoleFillSettings, RepairSettings  # noqa: E402
 from mandible_scaffold.symmetry import find_symmetry_plane  # noqa: E402
 from mandible_scaffold.volume import load_nrrd  # noqa: E402
@@ -485,8 +485,8 @@ def main(argv=None):
                                stump_misfit_mm=rpt.get("stump_misfit_mm") if rpt.get("stump_misfit_mm") is not None
                                else float("nan"),
                                branch_margin_mm=(rpt.get("branch") or {}).get("margin_mm"))
-                    row["section_diff_mm"] = section_difference(rpt.get("warp") or {})
                     unc = rpt["plane"].get("uncertainty") or {}
+                    row["section_diff_mm"] = unc.get("section_difference_mm")
                     row.update(plane_spread_mm=unc.get("plane_spread_mm"), plane_spread_p95_mm=unc.get(
                         "plane_spread_p95_mm"), predicted_error_mm=unc.get("predicted_error_mm"),
                         jackknife_deg=rpt["plane"].get("jackknife_deg"),

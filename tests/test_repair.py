@@ -450,6 +450,12 @@ def test_one_stump_repair_with_an_automatic_plane_is_always_flagged(mandible):
     codes = [w["code"] for w in auto["plane"].get("warnings", [])]
     assert "repair_plane_one_stump" in codes or "repair_plane_uncertain" in codes
     assert not ("repair_plane_one_stump" in codes and "repair_plane_uncertain" in codes)
+    # the turn's effect is this repair's own figure: twice sin(1 deg) times the substitute's reach
+    reach = auto["plane"]["uncertainty"]["far_end_mm"]
+    assert 40 < reach < 150
+    if "repair_plane_one_stump" in codes:
+        msg = next(w["message"] for w in auto["plane"]["warnings"] if w["code"] == "repair_plane_one_stump")
+        assert f"{2 * np.sin(np.radians(1.0)) * reach:.1f} mm" in msg and "repair.plane" in msg
     _, _, given = repair_model(cut, d, RepairSettings(plane=MID, symmetry=SymmetrySettings(n_samples=3000)))
     codes = [w["code"] for w in given["plane"].get("warnings", [])]
     assert "repair_plane_one_stump" not in codes and "repair_plane_uncertain" not in codes

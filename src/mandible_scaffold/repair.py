@@ -404,7 +404,12 @@ def _uncertainty(original, M, region: DefectRegion, plane: dict, misfit, rs, sec
            "plane_spread_p95_mm": None}
     pts, _ = trimesh.sample.sample_surface(original, tol.REPAIR_UNCERTAINTY_SAMPLES, seed=rs.symmetry.seed + 11)
     img = pts @ M[:3, :3].T + M[:3, 3]
-    sub = pts[region.contains(img)]
+    inside = region.contains(img)
+    sub = pts[inside]
+    if inside.any():
+        # how far the substitute reaches from the plane: a turn of the plane by 1 deg moves its
+        # far end by 2 sin(1 deg) times this (the reflection turns by twice the plane)
+        out["far_end_mm"] = float(np.percentile(np.linalg.norm(img[inside] - np.asarray(plane["point"]), axis=1), 95))
     spread = jackknife_spread(plane, sub) if plane.get("jackknife_transforms") else None
     if spread is not None:
         out.update(plane_spread_mm=float(np.mean(spread)), plane_spread_p95_mm=float(np.percentile(spread, 95)))
@@ -435,13 +440,15 @@ def _uncertainty_warnings(unc: dict, region: DefectRegion, rs) -> list[dict]:
     elif region.kind == "one_stump" and rs.plane is None:
         # The jackknife misses part of it: on the shared clinical masks an automatic plane left 13 of
         # 14 whole-half and 10 of 14 ramus repairs off target, with the spread under the bar in 3 and 3
+        reach = unc.get("far_end_mm")
+        turn = (f"; a turn of the plane by 1 deg moves the far end of the rebuilt bone ({reach:.0f} mm from the "
+                f"plane's point) by {2 * np.sin(np.radians(1.0)) * reach:.1f} mm") if reach else ""
+        spread = f" (jackknife spread {p95:.1f} mm, 95th percentile)" if p95 is not None else ""
         out.append(warning(
             "repair_plane_one_stump",
-            "with one stump the mid-sagittal plane is fitted to the bone that still has a mirror partner (the arch "
-            "in front of the cut, or the body below a ramus cut); its turn about the vertical is weakly fixed, and "
-            "a turn of 1 deg moves the rebuilt condyle by about 3.5 mm (twice the angle times its ~100 mm from the "
-            f"chin; spread here {unc.get('plane_spread_p95_mm') or 0:.1f} "
-            "mm, 95th percentile). Check the repair against the patient's joint and occlusion, or give repair.plane "
+            "with one stump the mid-sagittal plane is fitted only to the bone that still has a mirror partner (the "
+            f"arch in front of the cut, or the body below a ramus cut), and its turn about the vertical is weakly "
+            f"fixed{spread}{turn}. Check the repair against the patient's joint and occlusion, or give repair.plane "
             "(e.g. from the skull in the CT).", serious=False))
     return out
 
