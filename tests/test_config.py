@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -107,3 +108,30 @@ def test_cli_validate_reports_good_and_bad(tmp_path, capsys, monkeypatch):
     assert main(["validate", "config/cases/phantom_left.yaml"]) == 0
     assert main(["validate", str(bad)]) == 1
     assert "case.id" in capsys.readouterr().err
+
+
+def test_midsagittal_plane_from_landmarks_in_both_frames():
+    lps = {"nasion": [1.0, -90.0, 40.0], "sella": [0.5, -20.0, 30.0], "basion": [0.0, 10.0, -10.0],
+           "menton": [1.5, -80.0, -80.0]}
+    case = parse_case(_case(repair={"plane": {"landmarks": lps}}))
+    point, normal, info = case.repair.plane.fitted()
+    assert np.degrees(np.arccos(normal[0])) < 1.5 and abs(point[0] - 0.75) < 1e-9
+    assert info["given_as"] == "4 landmarks (LPS)" and info["landmark_max_off_mm"] < 0.5
+    ras = {k: [-v[0], -v[1], v[2]] for k, v in lps.items()}
+    p2, n2, _ = parse_case(_case(repair={"plane": {"landmarks": list(ras.values()), "frame": "RAS"}})).repair.plane.fitted()
+    assert np.allclose(p2, point) and np.allclose(n2, normal)
+
+
+@pytest.mark.parametrize("plane, says", [
+    ({"landmarks": [[0, 0, 0], [0, 50, 0], [0, 100, 1]]}, "nearly on one line"),
+    ({"landmarks": {"a": [0, 0, 0], "b": [0, 50, 0], "c": [0, 0, 50], "d": [12, 40, 40], "e": [0, 30, 60]}},
+     "d 7.5"),
+    ({"landmarks": [[0, 0, 0], [50, 0, 0], [0, 0, 50]]}, "not sagittal"),
+    ({"landmarks": [[0, 0, 0], [0, 10, 0]]}, "three or more"),
+    ({"point": [0, 0, 0]}, "point and normal"),
+    ({"point": [0, 0, 0], "normal": [1, 0, 0], "landmarks": [[0, 0, 0], [0, 9, 0], [0, 0, 9]]}, "not both"),
+])
+def test_midsagittal_plane_refused_with_the_reason(plane, says):
+    with pytest.raises(ConfigError) as err:
+        parse_case(_case(repair={"plane": plane}), "case.yaml")
+    assert "repair.plane" in str(err.value) and says in str(err.value)

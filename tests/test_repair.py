@@ -59,7 +59,7 @@ def test_right_side_and_given_plane(mandible):
     cut, region = _cut(mandible, d)
     rs = RepairSettings(plane={"point": [0, 0, 0], "normal": [-1, 0, 0]}, local_registration_mm=0)
     rep, _, report = repair_model(cut, d, rs)
-    assert report["position"] == 2 and report["side"] == "right" and report["plane"]["method"] == "given"
+    assert report["position"] == 2 and report["side"] == "right" and report["plane"]["method"] == "given: point and normal (LPS)"
     assert report["plane"]["normal"] == [1.0, 0.0, 0.0]
     assert _distances_in_region(rep, mandible, region).mean() < 0.1
 
@@ -459,3 +459,41 @@ def test_one_stump_repair_with_an_automatic_plane_is_always_flagged(mandible):
     _, _, given = repair_model(cut, d, RepairSettings(plane=MID, symmetry=SymmetrySettings(n_samples=3000)))
     codes = [w["code"] for w in given["plane"].get("warnings", [])]
     assert "repair_plane_one_stump" not in codes and "repair_plane_uncertain" not in codes
+
+
+def test_given_plane_from_landmarks_is_checked_against_the_bone(mandible):
+    d = DefectSettings(planes=[dict(point=[20, -38, 0], normal=[1, 0.5, 0]),
+                               dict(point=[38, -14, 0], normal=[1, 0.3, 0])], side="left")
+    cut, region = _cut(mandible, d)
+    # midline points as 3D Slicer shows them (RAS): the same plane x = 0
+    marks = {"chin": [0.0, 45.0, -5.0], "back": [0.0, -10.0, 10.0], "top": [0.0, 30.0, 25.0]}
+    rs = RepairSettings(plane={"landmarks": marks, "frame": "RAS"}, local_registration_mm=0,
+                        symmetry=SymmetrySettings(n_samples=3000))
+    rep, _, report = repair_model(cut, d, rs)
+    plane = report["plane"]
+    assert plane["method"] == "given: 3 landmarks (RAS)" and plane["landmarks"]["chin"] == [-0.0, -45.0, -5.0]
+    assert np.allclose(plane["normal"], [1, 0, 0]) and plane["agreement"]["inlier_fraction"] > 0.9
+    assert plane["confidence"] == plane["agreement"]["inlier_fraction"]
+    assert _distances_in_region(rep, mandible, region).mean() < 0.1
+    # the same points read as LPS, shifted 8 mm off the midline: refused, naming the setting and the frame
+    off = {k: [v[0] + 8.0, v[1], v[2]] for k, v in marks.items()}
+    rs_bad = RepairSettings(plane={"landmarks": off}, local_registration_mm=0, symmetry=SymmetrySettings(n_samples=3000))
+    with pytest.raises(QAError) as err:
+        repair_model(cut, d, rs_bad)
+    msg = str(err.value)
+    assert "repair.plane (3 landmarks (LPS))" in msg and "min_inlier_fraction" in msg and "frame: RAS" in msg
+
+
+def test_given_plane_check_on_a_real_half_separates_the_midline_from_a_wrong_plane():
+    # oncologist_0522c0519, right half cut away: across the intact mandible's own plane 98 % of the bone
+    # left mirrors onto bone (measured); the same plane 5 mm to the side 37 %, read in the wrong frame
+    # (RAS for LPS) 21 %. The repair's bar is repair.symmetry.min_inlier_fraction (0.6).
+    from mandible_scaffold.symmetry import plane_agreement
+
+    ev, intact, plane0, ds, region, cut = _real_half("oncologist_0522c0519", -1)
+    p, n = np.asarray(plane0["point"]), np.asarray(plane0["normal"])
+    flip = np.array([-1.0, -1.0, 1.0])
+    ok = plane_agreement(cut, p, n, exclude=region)["inlier_fraction"]
+    moved = plane_agreement(cut, p + 5.0 * n, n, exclude=region)["inlier_fraction"]
+    ras = plane_agreement(cut, p * flip, n * flip, exclude=region)["inlier_fraction"]
+    assert ok > 0.9 and moved < 0.5 and ras < 0.5

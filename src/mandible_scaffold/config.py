@@ -266,6 +266,85 @@ class PlaneSpec(StrictModel):
         return _unit(v, "normal")
 
 
+class MidSagittalPlane(StrictModel):
+    """The mid-sagittal plane, given instead of found: a point and a normal, or three or more
+    midline landmarks (e.g. nasion, sella, basion, anterior nasal spine, the chin's midline),
+    through which a plane is fitted by least squares.
+
+    Coordinates are mm in ``frame``: LPS (the project's frame, DICOM) or RAS (what 3D Slicer's
+    views and markups table show; x and y are negated on reading).
+    """
+
+    point: Optional[Vec3] = Field(None, description="A point on the plane (with normal).")
+    normal: Optional[Vec3] = Field(None, description="Plane normal, any length but zero (with point).")
+    landmarks: Optional[Union[dict[str, Vec3], list[Vec3]]] = Field(
+        None, description="Three or more points on the midline, as a list or as {name: point} (names appear "
+                          "in the messages); a plane is fitted through them. Instead of point and normal.")
+    frame: Literal["LPS", "RAS"] = Field("LPS", description="Patient frame of point, normal and landmarks.")
+
+    @model_validator(mode="after")
+    def _one_way(self):
+        has_pn = self.point is not None or self.normal is not None
+        if self.landmarks is not None and has_pn:
+            raise ValueError("give either point and normal or landmarks, not both")
+        if self.landmarks is None:
+            if self.point is None or self.normal is None:
+                raise ValueError("give point and normal (both), or landmarks (three or more midline points)")
+            if not np.all(np.isfinite(self.point)):
+                raise ValueError(f"point must be finite, got {self.point}")
+            _unit(self.normal, "normal")
+        else:
+            self.fitted()
+        return self
+
+    def _lps(self, v) -> np.ndarray:
+        a = np.asarray(v, float)
+        return a * np.array([-1.0, -1.0, 1.0]) if self.frame == "RAS" else a
+
+    def fitted(self) -> tuple[np.ndarray, np.ndarray, dict]:
+        """(point, unit normal, info) in LPS mm; ``info`` says how the plane was given (for plane.json).
+
+        Landmarks: the least-squares plane (centroid, smallest principal axis). Refused when they
+        are fewer than three, nearly collinear, one lies more than ``tol.PLANE_LANDMARK_MAX_OFF_MM``
+        off their plane, or the plane is not sagittal (normal more than
+        ``tol.PLANE_LANDMARK_MAX_TILT_DEG`` from left-right): those are not midline points, or are in
+        another frame.
+        """
+        if self.landmarks is None:
+            n = self._lps(self.normal)
+            return self._lps(self.point), n / np.linalg.norm(n), {"given_as": f"point and normal ({self.frame})"}
+        names, pts = ((list(self.landmarks), list(self.landmarks.values())) if isinstance(self.landmarks, dict)
+                      else ([f"#{k + 1}" for k in range(len(self.landmarks))], self.landmarks))
+        P = np.array([self._lps(p) for p in pts], float).reshape(-1, 3)
+        if len(P) < 3:
+            raise ValueError(f"landmarks: {len(P)} given; a plane needs three or more midline points")
+        if not np.all(np.isfinite(P)):
+            raise ValueError("landmarks must be finite")
+        c = P.mean(axis=0)
+        _, sv, vt = np.linalg.svd(P - c, full_matrices=False)
+        if sv[1] < tol.PLANE_LANDMARK_MIN_SPREAD_MM * np.sqrt(len(P)):
+            raise ValueError(f"landmarks {', '.join(names)} lie nearly on one line (spread across it "
+                             f"{sv[1] / np.sqrt(len(P)):.1f} mm RMS): give points that span the midline in two "
+                             "directions (e.g. nasion, sella and basion, or add the chin)")
+        n = vt[2]
+        if n[0] < 0:
+            n = -n
+        off = np.abs((P - c) @ n)
+        if off.max() > tol.PLANE_LANDMARK_MAX_OFF_MM:
+            each = ", ".join(f"{name} {d:.1f}" for name, d in zip(names, off))
+            raise ValueError(f"the landmarks do not lie on one plane: off their least-squares plane by {each} mm "
+                             f"(limit {tol.PLANE_LANDMARK_MAX_OFF_MM:g} mm); is every one a midline point, and in the "
+                             f"{self.frame} frame?")
+        tilt = float(np.degrees(np.arccos(min(1.0, abs(n[0])))))
+        if tilt > tol.PLANE_LANDMARK_MAX_TILT_DEG:
+            raise ValueError(f"the plane through landmarks {', '.join(names)} is not sagittal: its normal "
+                             f"{np.round(n, 3).tolist()} (LPS{', read from RAS' if self.frame == 'RAS' else ''}) is {tilt:.0f} deg "
+                             "from left-right "
+                             f"(limit {tol.PLANE_LANDMARK_MAX_TILT_DEG:g}); give midline points")
+        return c, n, {"given_as": f"{len(P)} landmarks ({self.frame})", "landmarks": dict(zip(names, P.tolist())),
+                      "landmark_rms_mm": float(np.sqrt(np.mean(off ** 2))), "landmark_max_off_mm": float(off.max())}
+
+
 class ResectionPlane(PlaneSpec):
     """One resection plane, as planned for a segmental resection.
 
@@ -375,7 +454,10 @@ class RepairSettings(StrictModel):
     method: Literal["auto", "mirror", "hole_fill"] = Field(
         "auto", description="auto: mirror for a one-sided defect (Position 1 or 2), hole filling for one "
                             "crossing the mid-sagittal plane (Position 3).")
-    plane: Optional[PlaneSpec] = Field(None, description="Mid-sagittal plane; default: found automatically.")
+    plane: Optional[MidSagittalPlane] = Field(
+        None, description="Mid-sagittal plane (point and normal, or midline landmarks); default: found "
+                          "automatically. Checked against the bone left: the share of it that mirrors onto bone "
+                          "must reach symmetry.min_inlier_fraction.")
     symmetry: SymmetrySettings = SymmetrySettings()
     hole_fill: HoleFillSettings = HoleFillSettings()
     local_registration_mm: float = Field(

@@ -25,7 +25,7 @@ from . import tolerances as tol
 from .defect import (DefectRegion, build_region, check_manifold, classify_position, loft_mesh, mirror_margin,
                      stump_section, sweep_sections, to_manifold, to_trimesh, unit)
 from .errors import ConfigError, InputError, QAError
-from .symmetry import find_symmetry_plane, jackknife_spread, plane_dict, trimmed_icp
+from .symmetry import find_symmetry_plane, jackknife_spread, plane_agreement, plane_dict, trimmed_icp
 
 
 # --------------------------------------------------------------------------- synthetic test shape
@@ -423,6 +423,11 @@ def _uncertainty(original, M, region: DefectRegion, plane: dict, misfit, rs, sec
     return out
 
 
+#: Where a user gets a mid-sagittal plane when the automatic one is not good enough.
+_PLANE_HINT = ("repair.plane.landmarks: three or more midline points of the skull in the CT, such as nasion, "
+               "sella and basion")
+
+
 def _uncertainty_warnings(unc: dict, region: DefectRegion, rs) -> list[dict]:
     from .checks import warning
 
@@ -436,7 +441,7 @@ def _uncertainty_warnings(unc: dict, region: DefectRegion, rs) -> list[dict]:
             f"the mid-sagittal plane is poorly fixed by the bone that has a mirror partner: refitted without one "
             f"part of it at a time, it moves {where} by {p95:.1f} mm (95th percentile; mean "
             f"{unc['plane_spread_mm']:.1f} mm). Check the repair against the patient's joint and occlusion, or give "
-            "repair.plane (e.g. from the skull in the CT).", serious=False))
+            f"repair.plane (e.g. {_PLANE_HINT}).", serious=False))
     elif region.kind == "one_stump" and rs.plane is None:
         # The jackknife misses part of it: on the shared clinical masks an automatic plane left 13 of
         # 14 whole-half and 10 of 14 ramus repairs off target, with the spread under the bar in 3 and 3
@@ -449,7 +454,7 @@ def _uncertainty_warnings(unc: dict, region: DefectRegion, rs) -> list[dict]:
             "with one stump the mid-sagittal plane is fitted only to the bone that still has a mirror partner (the "
             f"arch in front of the cut, or the body below a ramus cut), and its turn about the vertical is weakly "
             f"fixed{spread}{turn}. Check the repair against the patient's joint and occlusion, or give repair.plane "
-            "(e.g. from the skull in the CT).", serious=False))
+            f"(e.g. {_PLANE_HINT}).", serious=False))
     return out
 
 
@@ -506,6 +511,31 @@ def _poisson_patch(base: trimesh.Trimesh, loft: trimesh.Trimesh, gap_region, set
 # --------------------------------------------------------------------------- main entry
 
 
+def _given_plane(original, region: DefectRegion, rs) -> dict:
+    """``repair.plane`` (point and normal, or landmarks) as a plane dict, checked against the bone:
+    the share of the bone left that mirrors onto bone across it (:func:`symmetry.plane_agreement`)
+    must reach ``repair.symmetry.min_inlier_fraction``, the automatic fit's criterion. On the 14
+    shared masks the intact mandible's own plane scores 0.82-1.00 with a defect cut out; turned by
+    5 deg 0.51-0.78, moved 5 mm 0.16-0.45, read as RAS when it was LPS mostly below 0.35."""
+    point, normal, info = rs.plane.fitted()
+    agree = plane_agreement(original, point, normal, exclude=region, settings=rs.symmetry)
+    # the agreement is the given plane's confidence, as the inlier fraction is the fitted one's
+    plane = plane_dict(point, normal, **info, agreement=agree, confidence=agree["inlier_fraction"],
+                       inlier_fraction=agree["inlier_fraction"], rms_mm=agree["rms_mm"])
+    plane["method"] = f"given: {info['given_as']}"
+    if agree["inlier_fraction"] < rs.symmetry.min_inlier_fraction:
+        frame_hint = ("RAS (3D Slicer's views show RAS: set repair.plane.frame: RAS)" if rs.plane.frame == "LPS"
+                      else "LPS (the project's frame: set repair.plane.frame: LPS)")
+        raise QAError(f"repair.plane ({info['given_as']}): only {100 * agree['inlier_fraction']:.0f} % of the bone "
+                      f"left lies within {agree['inlier_distance_mm']:g} mm of its mirror image across it "
+                      f"(repair.symmetry.min_inlier_fraction = {rs.symmetry.min_inlier_fraction:g}); a mid-sagittal "
+                      f"plane of this mandible mirrors most of it onto bone. Check that the plane is the midline and in "
+                      f"the frame given; if the coordinates are {frame_hint}; or drop repair.plane to fit it "
+                      "automatically. If the plane is meant (a patient whose jaw is not symmetric about it), lower "
+                      "repair.symmetry.min_inlier_fraction.")
+    return plane
+
+
 def repair_model(original: trimesh.Trimesh, defect_settings, repair_settings=None):
     """Repair model of a mandible with a defect.
 
@@ -538,7 +568,7 @@ def repair_model(original: trimesh.Trimesh, defect_settings, repair_settings=Non
     report: dict = {"original_shells": int(len(original.split(only_watertight=False)))}
     region0 = build_region(original, defect_settings, None, hole_fill=rs.hole_fill)
     if rs.plane is not None:
-        plane = plane_dict(rs.plane.point, rs.plane.normal)
+        plane = _given_plane(original, region0, rs)
     else:
         try:
             plane = find_symmetry_plane(original, exclude=region0, settings=rs.symmetry)
@@ -546,8 +576,8 @@ def repair_model(original: trimesh.Trimesh, defect_settings, repair_settings=Non
             if region0.kind != "one_stump":
                 raise
             raise QAError(f"{exc} With one stump the plane can only be fitted to the arch in front of the cut "
-                          "(the other half has no partner): give repair.plane (the mid-sagittal plane, e.g. from "
-                          "the skull in the patient's CT) or lower repair.symmetry.min_inlier_fraction after "
+                          "(the other half has no partner): give repair.plane (the mid-sagittal plane; "
+                          f"e.g. {_PLANE_HINT}) or lower repair.symmetry.min_inlier_fraction after "
                           "checking plane.json and the repair.") from None
     M = np.asarray(plane["transform"], float)
     mirror = transform_mesh(original, M)

@@ -375,3 +375,41 @@ def plane_dict(point, normal, **extra) -> dict:
         n = -n
     return {"point": list(map(float, point)), "normal": n.tolist(),
             "transform": reflection_matrix(point, n).tolist(), "method": "given", **extra}
+
+
+def plane_agreement(mesh: trimesh.Trimesh, point, normal, exclude=None, settings=None) -> dict:
+    """How well the bone left mirrors onto itself across a given plane (LPS mm).
+
+    The same sampling and exclusion as :func:`find_symmetry_plane`, but no registration: the
+    healthy samples are reflected across (``point``, ``normal``), those whose image lands in the
+    defect (with its margin) are dropped (they have no partner), and the rest are scored by the
+    distance of their image to the healthy surface.
+
+    Returns
+    -------
+    dict with ``inlier_fraction`` (share of images within ``settings.inlier_distance_mm`` of bone,
+    the automatic fit's confidence measure), ``rms_mm`` (trimmed, as the fit's), ``n_points`` and
+    ``inlier_distance_mm``. A plane given in the wrong frame (RAS for LPS) or off the midline shows as
+    a low inlier fraction.
+    """
+    from .config import SymmetrySettings
+
+    s = settings or SymmetrySettings()
+    pts, _ = _sample(mesh, 5 * s.n_samples, s.seed)
+    excl = _exclusion(exclude, s.exclude_margin_mm)
+    healthy = np.ones(len(pts), bool) if excl is None else ~excl(pts)
+    tp = pts[healthy]
+    rng = np.random.default_rng(s.seed)
+    src = tp[rng.choice(len(tp), size=min(s.n_samples, len(tp)), replace=False)]
+    S = reflection_matrix(point, normal)
+    img = src @ S[:3, :3].T + S[:3, 3]
+    if excl is not None:
+        img = img[~excl(img)]
+    if len(img) == 0:
+        return {"inlier_fraction": 0.0, "rms_mm": float("inf"), "n_points": 0,
+                "inlier_distance_mm": s.inlier_distance_mm}
+    d, _ = cKDTree(tp).query(img, workers=1)
+    k = max(1, int(s.trim_fraction * len(d)))
+    return {"inlier_fraction": float(np.mean(d <= s.inlier_distance_mm)),
+            "rms_mm": float(np.sqrt(np.mean(np.sort(d)[:k] ** 2))), "n_points": int(len(img)),
+            "inlier_distance_mm": s.inlier_distance_mm}

@@ -462,3 +462,11 @@ SYMMETRY_SEARCH_MAX_EVAL = 300
 #: The ICP's plane (with a defect) is taken as slid when its consistency score is more than this
 #: many times the best direct search's (seen on half defects: a slid fit about 5-6x, an unslid one 1.05x).
 SYMMETRY_SLIDE_SCORE_RATIO = 1.5
+#: Mid-sagittal plane from landmarks (repair.plane.landmarks): the points must spread at least this
+#: far across their main line (RMS, mm) or the plane could turn about that line; none may lie more than
+#: MAX_OFF_MM off their least-squares plane (a point off the midline or in another frame; midline
+#: landmarks of an asymmetric face are off by a few mm); the plane must be within MAX_TILT_DEG of
+#: sagittal (heads in the scanner are tilted by up to ~10-15 deg; 90 is an axial or coronal plane).
+PLANE_LANDMARK_MIN_SPREAD_MM = 5.0
+PLANE_LANDMARK_MAX_OFF_MM = 5.0
+PLANE_LANDMARK_MAX_TILT_DEG = 30.0
