@@ -516,7 +516,8 @@ def _given_plane(original, region: DefectRegion, rs) -> dict:
     the share of the bone left that mirrors onto bone across it (:func:`symmetry.plane_agreement`)
     must reach ``repair.symmetry.min_inlier_fraction``, the automatic fit's criterion. On the 14
     shared masks the intact mandible's own plane scores 0.82-1.00 with a defect cut out; turned by
-    5 deg 0.51-0.78, moved 5 mm 0.16-0.45, read as RAS when it was LPS mostly below 0.35."""
+    5 deg 0.51-0.78, moved 5 mm 0.20-0.45, read as RAS when it was LPS mostly below 0.35 (not where the
+    scan's origin lies on the midline: there the flip leaves the plane in place)."""
     point, normal, info = rs.plane.fitted()
     agree = plane_agreement(original, point, normal, exclude=region, settings=rs.symmetry)
     # the agreement is the given plane's confidence, as the inlier fraction is the fitted one's
