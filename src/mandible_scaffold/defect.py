@@ -52,7 +52,7 @@ def check_manifold(man, what: str):
 
     st = man.status()
     if st != m3.Error.NoError:
-        raise QAError(f"{what}: manifold3d refuses the mesh ({st}); it is not a valid solid")
+        raise QAError(f"{what}: manifold3d refuses the mesh ({st.name}); it is not a valid solid")
     return man
 
 

@@ -233,7 +233,9 @@ def mesh_qa_arrays(vertices: np.ndarray, faces: np.ndarray, *,
         try:
             man = manifold3d.Manifold(manifold3d.Mesh(vert_properties=np.asarray(V, np.float32),
                                                       tri_verts=np.asarray(F, np.uint32)))
-            status = str(man.status()).split(".")[-1]
+            # the enum member name: its str() changed across manifold3d releases
+            # ("Error.NoError" up to 3.x, "No error" in 4.0)
+            status = man.status().name
             del man
         except Exception as exc:  # manifold3d refuses some inputs outright
             status = f"error: {exc}"
