@@ -268,3 +268,25 @@ def test_scaffold_stage_writes_cells_qa_and_digest(small_solid, tmp_path):
     with pytest.raises(ConfigError, match="resources.mem_mb"):
         run_scaffold(LatticeSettings(**FINE_SMALL), tmp_path / "prosthesis.stl", out / "negative.npz",
                      out / "scaffold.stl", out / "scaffold.qa.json", mem_mb=1)
+
+
+def test_sliver_voids_are_told_from_enclosed_pores():
+    # a solid with two closed voids: a 4 µm thin pocket (what a channel grazing the surface leaves)
+    # and a 0.5 mm pore; only the pocket is a sliver
+    from mandible_scaffold.lattice import _sliver_voids
+
+    outer = trimesh.creation.box(extents=(10, 10, 10))
+    pocket = trimesh.creation.box(extents=(0.5, 0.5, 0.004))
+    pore = trimesh.creation.box(extents=(0.5, 0.5, 0.5))
+    pocket.apply_translation((2, 0, 0))
+    pore.apply_translation((-2, 0, 0))
+    pocket.invert()
+    pore.invert()
+    parts = [outer, pocket, pore]
+    verts = np.vstack([p.vertices for p in parts])
+    offs = np.cumsum([0] + [len(p.vertices) for p in parts[:-1]])
+    faces = np.vstack([p.faces + o for p, o in zip(parts, offs)])
+    face_shell = np.concatenate([np.full(len(p.faces), k) for k, p in enumerate(parts)])
+    shell_vol = np.array([p.volume for p in parts])
+    assert shell_vol[1] < 0 and shell_vol[2] < 0
+    assert _sliver_voids(verts, faces, face_shell, shell_vol, np.array([1, 2])).tolist() == [1]

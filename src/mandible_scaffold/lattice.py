@@ -948,6 +948,23 @@ def _shells(verts, faces, n_result_faces, inner: Optional[Tiling], inner_cluster
     return face_shell, vol
 
 
+def _sliver_voids(verts, faces, face_shell, shell_vol, cavity_ids) -> np.ndarray:
+    """Cavity shells that are slivers, not pores: mean thickness 3|V|/A below
+    ``tol.LATTICE_SLIVER_THICKNESS_MM``. Where a channel's wall nearly grazes the prosthesis'
+    surface the subtraction can leave a closed pocket of 1e-4 mm^3, a few micrometres thick; whether
+    it appears depends on the CPU's floating point (seen on one machine and not on another with the
+    same package versions). An enclosed pore of the lattice is as thick as a channel.
+    """
+    if not len(cavity_ids):
+        return cavity_ids
+    on = np.isin(face_shell, cavity_ids)
+    tri = verts[faces[on]]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    shell_area = np.bincount(face_shell[on], weights=area, minlength=len(shell_vol))[cavity_ids]
+    thickness = 3.0 * np.abs(shell_vol[cavity_ids]) / np.maximum(shell_area, 1e-300)
+    return cavity_ids[thickness < tol.LATTICE_SLIVER_THICKNESS_MM]
+
+
 def _prosthesis_shells(pm: m3d.Manifold) -> tuple[int, int]:
     parts = pm.decompose()
     vols = [p.volume() for p in parts]
@@ -1056,9 +1073,13 @@ def make_scaffold(prosthesis: trimesh.Trimesh, settings: SettingsLike, *, with_n
     main = solid_ids[np.argsort(shell_vol[solid_ids])[::-1][:max(p_solids, 1)]]
     frag = np.setdiff1d(solid_ids, main)
     frag_vol = float(shell_vol[frag].sum())
-    if len(frag):
+    slivers = _sliver_voids(verts, faces, face_shell, shell_vol, cavity_ids)
+    sliver_vol = float(-shell_vol[slivers].sum())
+    cavity_ids = np.setdiff1d(cavity_ids, slivers)
+    if len(frag) or len(slivers):
         is_frag = np.zeros(len(shell_vol), bool)
         is_frag[frag] = True
+        is_frag[slivers] = True
         faces = faces[~is_frag[face_shell]]
         # drop the fragments' vertices, keeping the order (a mask and a running count, no sort)
         used = np.zeros(len(verts), bool)
@@ -1122,6 +1143,8 @@ def make_scaffold(prosthesis: trimesh.Trimesh, settings: SettingsLike, *, with_n
                    "prosthesis_solid": int(p_solids), "prosthesis_cavities": int(p_cavities)},
         "fragments_removed": int(len(frag)),
         "fragments_volume_mm3": frag_vol,
+        "sliver_voids_removed": int(len(slivers)),
+        "sliver_voids_volume_mm3": sliver_vol,
         "enclosed_pores": max(enclosed, 0),
         "all_pores_open": enclosed <= 0,
         "checks": {"prosthesis": p_info, "negative": n_info, "boolean_result": r_info, "scaffold": s_info},

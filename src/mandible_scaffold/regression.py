@@ -46,6 +46,9 @@ triangulation, ICP convergence) while catching real changes of method:
 * mid-sagittal plane: 0.25 deg between normals (the phantom's plane is known to better than 0.01
   deg), 0.25 mm for its offset from the origin, 0.05 mm for the RMS asymmetry, 0.02 for confidence;
 * counts that follow the geometry (triangles, lattice cells, genus), relative: 2 %;
+* small pieces dropped from the prosthesis (under ``prosthesis.min_fragment_mm3``), absolute: 1. They
+  are slivers of the Booleans along the cuts: on the phantom midline case one machine left one and
+  another none, with the same package versions (the CPU's floating point);
 * categories (defect position, side, method, teeth method, watertight, shells, manifold status,
   printability): exact.
 
@@ -131,6 +134,7 @@ TOLERANCES: list[tuple[str, dict]] = [
     ("scaffold.triangles", {"rel": 0.02}),
     ("scaffold.cells.*", {"rel": 0.02}),
     ("qa.*.genus", {"rel": 0.02}),
+    ("prosthesis.fragments", {"abs": 1}),
     ("*", {"exact": True}),
 ]
 

@@ -145,6 +145,11 @@ ALLOC_TRIM_THRESHOLD_BYTES = 2**31 - 1
 QA_MANIFOLD3D_MAX_FACES = 3_000_000
 #: Relative tolerance on the volume when comparing a tiled negative with a Boolean union.
 LATTICE_VOLUME_REL_TOL = 1e-6
+#: A closed void in the scaffold thinner than this on average (3 |volume| / area, mm) is a sliver left
+#: where a channel grazes the prosthesis' surface, filled; a lattice pore is as thick as 1.5 x the
+#: channel radius (0.15 mm at r = 0.1 mm), and no printer resolves 10 µm. Seen: two voids of 5e-5 and
+#: 7e-5 mm^3, 4-6 µm thick, on the mesh sample case on one machine and not on another (same packages).
+LATTICE_SLIVER_THICKNESS_MM = 0.01
 #: Porosity (fraction) and pore size (mm) ranges recommended for bone scaffolds (paper §4.2).
 POROSITY_RANGE = (0.50, 0.90)
 PORE_SIZE_RANGE_MM = (0.100, 0.500)
