@@ -27,8 +27,14 @@ best to the truth there. The second uses the answer and ignores the seams; a cas
 it is the patient's asymmetry, one off target only in the repair is the repair's placement (plane,
 stump fit) or a shape difference that shows only where the mirror must meet the stumps.
 
+Withheld bone (``--withheld``, one-stump kinds): the intact mandible's plane refitted with the
+region's bone withheld, as the repair must fit it, but on the intact surface (no cut faces). When it
+places the substitute where the repair's plane does, the plane error is what the bone left can tell
+(the patient's arch in front of the cut is not symmetric about the whole mandible's plane), not the
+fit.
+
 Usage:  python benchmarks/eval_repair.py [--cases N] [--png DIR] [--json OUT] [--phantom full|coarse|none]
-                                         [--only KINDS] [--given-plane] [--floor | --floor-only]
+                                         [--only KINDS] [--given-plane] [--floor | --floor-only] [--withheld]
 """
 
 from __future__ import annotations
@@ -303,6 +309,31 @@ def mirror_floor(intact, region, plane0, overlap_mm=1.0):
     return out
 
 
+def placement_mm(intact, region, M0, M, n=20000):
+    """(mean, 95th percentile) mm between where ``M`` and ``M0`` (4x4 improper maps) put the bone that
+    becomes the substitute: the healthy bone whose image under ``M0`` lands in the region."""
+    P, _ = trimesh.sample.sample_surface_even(intact, n, seed=1)
+    P = P[region.contains(P)]
+    H = (np.linalg.inv(M0) @ np.c_[P, np.ones(len(P))].T).T[:, :3]
+    d = np.linalg.norm(H @ M[:3, :3].T + M[:3, 3] - P, axis=1)
+    return float(d.mean()), float(np.percentile(d, 95))
+
+
+def withheld_plane(intact, region, plane0, M_repair):
+    """The plane fitted to the *intact* mandible with the region's bone withheld (the same exclusion
+    as the repair's fit, but no cut faces): its angle to the intact mandible's plane and the placement
+    of the substitute (:func:`placement_mm`) by it and by the repair's own plane. When the two
+    placements agree, the repair's plane error is what the bone left can tell, not the cut mesh or
+    the fit."""
+    p = find_symmetry_plane(intact, exclude=region)
+    M0 = np.asarray(plane0["transform"], float)
+    mw = placement_mm(intact, region, M0, np.asarray(p["transform"], float))
+    mr = placement_mm(intact, region, M0, np.asarray(M_repair, float))
+    return dict(plane_withheld_deg=plane_angle_deg(p["normal"], plane0["normal"]),
+                placement_withheld_mm=mw[0], placement_withheld_p95_mm=mw[1],
+                placement_mm=mr[0], placement_p95_mm=mr[1])
+
+
 def render(meshes, titles, path, region=None):
     import matplotlib
     matplotlib.use("Agg")
@@ -421,6 +452,9 @@ def main(argv=None):
                     help="also the mirror floor (mirror_floor): the intact mandible's mirror image by its own plane, "
                          "and placed by its best rigid fit to the truth; methods 'floor/...'")
     ap.add_argument("--floor-only", action="store_true", help="only the mirror floor, no repair")
+    ap.add_argument("--withheld", action="store_true",
+                    help="one-stump kinds: also the plane of the intact mandible fitted with the region's bone "
+                         "withheld (withheld_plane), and where it and the repair's plane place the substitute")
     ap.add_argument("--poisson-cases", type=int, default=4,
                     help="compare the poisson hole filling on the first N masks only (it is slow)")
     args = ap.parse_args(argv)
@@ -504,6 +538,8 @@ def main(argv=None):
                                    condyle_natural_mm=float(np.linalg.norm(condyle_centre(intact, plane0, sign) - plain)),
                                    seam_step_mm=border_step(rep, intact, ds, plane0, kind),
                                    seam_jump_mm=border_step(rep, intact, ds, plane0, kind, half_width=1.0))
+                        if args.withheld and label != "given-plane":
+                            row.update(withheld_plane(intact, region, plane0, rpt["plane"]["transform"]))
                     if ci < 2 or kind == "midline" and ci < 4:
                         render([cut, mir, rep, intact], ["cut + region", "mirror", f"repair ({label})", "intact"],
                                Path(args.png) / f"eval_{name}_{kind}_{label}.png", region=region.mesh)
@@ -541,9 +577,30 @@ def main(argv=None):
         if nerr:
             print(f"  {kind:8s} errors: {nerr}")
     print_kind_table(real, kinds)
+    if args.withheld:
+        print_withheld(real)
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
     return 0
+
+
+def print_withheld(rows):
+    """Per one-stump kind: the repair's plane against the intact mandible's plane with the same bone
+    withheld (medians, and the rank correlation of the two placements)."""
+    from scipy.stats import spearmanr
+
+    print("\n| kind | n | plane dev deg (repair) | plane dev deg (withheld) | placement mm (repair) | "
+          "placement mm (withheld) | Spearman r |")
+    print("|---|---|---|---|---|---|---|")
+    for kind in ONE_STUMP:
+        sel = [r for r in rows if r["defect"] == kind and "placement_withheld_mm" in r]
+        if len(sel) < 3:
+            continue
+        a = [r["placement_mm"] for r in sel]
+        b = [r["placement_withheld_mm"] for r in sel]
+        print(f"| {kind} | {len(sel)} | {np.median([r['plane_dev_deg'] for r in sel]):.2f} | "
+              f"{np.median([r['plane_withheld_deg'] for r in sel]):.2f} | {np.median(a):.2f} | {np.median(b):.2f} | "
+              f"{spearmanr(a, b)[0]:+.2f} |")
 
 
 TARGETS = {"lateral": (1.0, 2.5), "angle": (1.0, 2.5), "half": (1.0, 2.5), "ramus": (1.0, 2.5),

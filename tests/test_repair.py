@@ -497,3 +497,21 @@ def test_given_plane_check_on_a_real_half_separates_the_midline_from_a_wrong_pla
     moved = plane_agreement(cut, p + 5.0 * n, n, exclude=region)["inlier_fraction"]
     ras = plane_agreement(cut, p * flip, n * flip, exclude=region)["inlier_fraction"]
     assert ok > 0.9 and moved < 0.5 and ras < 0.5
+
+
+def test_withheld_plane_of_a_symmetric_mandible_places_the_substitute_exactly(mandible):
+    # benchmarks/eval_repair.withheld_plane: the intact model's plane refitted with the half's bone
+    # withheld. On an exactly symmetric model it is the true plane, and a plane turned by 2 deg
+    # displaces the substitute by millimetres (2 x 2 deg over ~50 mm of reach)
+    from scipy.spatial.transform import Rotation
+
+    from mandible_scaffold.symmetry import reflection_matrix
+
+    ev = _eval_module()
+    d = DefectSettings(planes=[HALF], side="left")
+    region = defect_region(mandible, d, MID)
+    plane = dict(MID, transform=reflection_matrix(MID["point"], MID["normal"]).tolist())
+    turned = reflection_matrix(MID["point"], Rotation.from_euler("z", 2, degrees=True).apply(MID["normal"]))
+    out = ev.withheld_plane(mandible, region, plane, turned)
+    assert out["plane_withheld_deg"] < 0.5 and out["placement_withheld_mm"] < 0.3
+    assert 1.0 < out["placement_mm"] < 5.0
