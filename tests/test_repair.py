@@ -481,7 +481,7 @@ def test_given_plane_from_landmarks_is_checked_against_the_bone(mandible):
     with pytest.raises(QAError) as err:
         repair_model(cut, d, rs_bad)
     msg = str(err.value)
-    assert "repair.plane (3 landmarks (LPS))" in msg and "min_inlier_fraction" in msg and "frame: RAS" in msg
+    assert "repair.plane (3 landmarks (LPS))" in msg and "min_inlier_fraction" in msg and "set frame: RAS" in msg
 
 
 def test_given_plane_check_on_a_real_half_separates_the_midline_from_a_wrong_plane():

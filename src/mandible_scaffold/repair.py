@@ -525,14 +525,14 @@ def _given_plane(original, region: DefectRegion, rs) -> dict:
                        inlier_fraction=agree["inlier_fraction"], rms_mm=agree["rms_mm"])
     plane["method"] = f"given: {info['given_as']}"
     if agree["inlier_fraction"] < rs.symmetry.min_inlier_fraction:
-        frame_hint = ("RAS (3D Slicer's views show RAS: set repair.plane.frame: RAS)" if rs.plane.frame == "LPS"
-                      else "LPS (the project's frame: set repair.plane.frame: LPS)")
+        other = "RAS" if rs.plane.frame == "LPS" else "LPS"
         raise QAError(f"repair.plane ({info['given_as']}): only {100 * agree['inlier_fraction']:.0f} % of the bone "
                       f"left lies within {agree['inlier_distance_mm']:g} mm of its mirror image across it "
-                      f"(repair.symmetry.min_inlier_fraction = {rs.symmetry.min_inlier_fraction:g}); a mid-sagittal "
-                      f"plane of this mandible mirrors most of it onto bone. Check that the plane is the midline and in "
-                      f"the frame given; if the coordinates are {frame_hint}; or drop repair.plane to fit it "
-                      "automatically. If the plane is meant (a patient whose jaw is not symmetric about it), lower "
+                      f"(repair.symmetry.min_inlier_fraction = {rs.symmetry.min_inlier_fraction:g}), where a "
+                      "mid-sagittal plane of this mandible mirrors most of it onto bone. Check that the plane is the "
+                      f"midline and that its coordinates are in the frame given (repair.plane.frame = {rs.plane.frame}; "
+                      f"if they are {other}, set frame: {other}; 3D Slicer's views show RAS), or drop repair.plane "
+                      "to fit it automatically. If the plane is meant (a jaw not symmetric about it), lower "
                       "repair.symmetry.min_inlier_fraction.")
     return plane
 

@@ -406,7 +406,7 @@ def plane_agreement(mesh: trimesh.Trimesh, point, normal, exclude=None, settings
     if excl is not None:
         img = img[~excl(img)]
     if len(img) == 0:
-        return {"inlier_fraction": 0.0, "rms_mm": float("inf"), "n_points": 0,
+        return {"inlier_fraction": 0.0, "rms_mm": None, "n_points": 0,
                 "inlier_distance_mm": s.inlier_distance_mm}
     d, _ = cKDTree(tp).query(img, workers=1)
     k = max(1, int(s.trim_fraction * len(d)))
