@@ -405,6 +405,15 @@ def test_refused_section_morph_becomes_a_warning():
                                                 "sections": [{"applied": True}, {"applied": True}]}})
     assert len(folded) == 1 and "fold" in folded[0]["message"]
     assert _morph_warnings({"section_morph": {"applied": True}}) == [] and _morph_warnings({}) == []
+    # the mirror sits on the stump's bone (the sample phantom: a tooth at the cut on the healthy side
+    # only, 0.02 mm misfit): the message does not blame the plane
+    tooth = _morph_warnings({"stumps": [{"rms_before_mm": 0.02}, {"rms_before_mm": 0.03}],
+                             "section_morph": {"applied": True, "sections": [
+                                 {"applied": False, "why": "the sections differ by up to 11.0 mm"}, {"applied": True}]}})
+    assert len(tooth) == 1 and "plane is not the cause" in tooth[0]["message"] and "tooth" in tooth[0]["message"]
+    off = _morph_warnings({"stumps": [{"rms_before_mm": 2.5}],
+                           "section_morph": {"applied": False, "why": "the sections differ by up to 11.0 mm"}})
+    assert "the automatic plane is the usual cause" in off[0]["message"]
 
 
 # --------------------------------------------------------------------------- the mirror floor of eval_repair

@@ -162,6 +162,9 @@ def run_repair(defect, repair, original_path: str | Path, out_repair: str | Path
     qa = require_qa(repaired, stage="repair (repair.stl)")
     plane = dict(report["plane"])
     plane.pop("candidates", None)
+    # "method" is the repair's (mirror or hole filling); how the plane itself was had (fitted, or given
+    # as a point and normal or as landmarks) is kept beside it
+    plane["plane_method"] = plane.get("method")
     plane.update(frame="LPS", position=report["position"], side=report["side"], method=report["method"])
     plane["branch"] = report.get("branch")   # why mirror or hole filling, and by what margin (mm)
     plane["stump_misfit_mm"] = report.get("stump_misfit_mm")   # the placed mirror's misfit at the stumps

@@ -266,23 +266,40 @@ def _fade(h: np.ndarray) -> np.ndarray:
 
 def _morph_warnings(warp: dict) -> list[dict]:
     """A warning when a cut's section morph was refused: the seam there is closed by the rigid
-    stump fit alone and can show a step (a wrong plane is the usual cause)."""
+    stump fit alone and can show a step. Where the placed mirror fits the stump's bone beside that
+    cut closely (``warp["stumps"][k]["rms_before_mm"]`` within ``tol.REPAIR_STUMP_MATCH_MM``) the
+    plane is not the cause: the sections differ in one part only (on the sample phantom, a tooth the
+    healthy side has at the cut and the stump lost with the segment), and the message says so."""
     from .checks import warning
 
     sm = warp.get("section_morph") if isinstance(warp, dict) else None
     if not isinstance(sm, dict):
         return []
     per_cut = sm.get("sections", [sm])
-    why = [f"cut {k + 1}: {i['why']}" for k, i in enumerate(per_cut)
-           if isinstance(i, dict) and not i.get("applied") and i.get("why")]
+    stumps = warp.get("stumps") or []
+    why, matched = [], []
+    for k, i in enumerate(per_cut):
+        if isinstance(i, dict) and not i.get("applied") and i.get("why"):
+            why.append(f"cut {k + 1}: {i['why']}")
+            fit = stumps[k] if k < len(stumps) and isinstance(stumps[k], dict) else {}
+            rms = fit.get("rms_before_mm")
+            if rms is not None and rms <= tol.REPAIR_STUMP_MATCH_MM:
+                matched.append(f"cut {k + 1}: {rms:.2f} mm RMS")
     if "sections" in sm and not sm.get("applied") and sm.get("why"):
         why.append(sm["why"])
     if not why:
         return []
+    if matched and len(matched) == len(why):
+        advice = (f"the mirror fits the stump's bone beside the cut closely ({'; '.join(matched)}), so the plane is "
+                  "not the cause: the two sides differ in one part of the section only (a tooth at the cut on one "
+                  "side, e.g. one taken out with the segment: teeth are removed from the prosthesis; or bone one "
+                  "side lacks); look at the repair at the cut")
+    else:
+        advice = ("look at the repair at the cut, and if the mirrored bone sits visibly off the stump give "
+                  "repair.plane (the automatic plane is the usual cause)")
     return [warning("repair_seam_not_morphed",
                     f"the mirror's cross-section was not morphed onto the stump's ({'; '.join(why)}): the seam may "
-                    "show a step there; look at the repair at the cut, and if the mirrored bone sits visibly off "
-                    "the stump give repair.plane (the automatic plane is the usual cause)", serious=False)]
+                    f"show a step there; {advice}", serious=False)]
 
 
 def _oriented_loop(loop, normal, n: int) -> np.ndarray:
@@ -331,7 +348,8 @@ def _section_morph(v, faces, section):
             "centroid_shift_mm": float(np.linalg.norm(_across((ca - cb)[None], nrm)[0]))}
     if mag.max() > tol.REPAIR_SECTION_MORPH_MAX_SHARE * section.radius:
         info.update(applied=False, why=f"the sections differ by up to {mag.max():.1f} mm (more than "
-                    f"{tol.REPAIR_SECTION_MORPH_MAX_SHARE:g} x the stump's radius): not one bone seen from two sides")
+                    f"{tol.REPAIR_SECTION_MORPH_MAX_SHARE:g} x the stump's radius): too different to morph one "
+                    "onto the other")
         return None, info
     # in-plane distances: a vertex beyond the cut takes the displacement of the section it continues
     vp = v - np.outer((v - p) @ nrm, nrm)

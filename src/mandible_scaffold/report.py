@@ -212,7 +212,7 @@ def plane_info(plane: Mapping | None) -> dict:
                None)
     out = {"point": vec(plane.get("point")), "normal": vec(plane.get("normal")), "rms_mm": rms,
            "confidence": number(plane.get("confidence"))}
-    for k in ("rms_all_mm", "inlier_fraction", "glide_deg", "n_points", "method"):
+    for k in ("rms_all_mm", "inlier_fraction", "glide_deg", "n_points", "method", "plane_method"):
         if k in plane and (number(plane[k]) is not None or isinstance(plane[k], str)):
             out[k] = plane[k]
     if isinstance(plane.get("branch"), Mapping):   # mirror or hole filling, and by what margin
@@ -475,7 +475,8 @@ def case_tables(artefacts: Mapping[str, str | os.PathLike], provenance: Mapping 
         rows = [["point (mm, LPS)", _fmt(plane.get("point"))], ["normal", _fmt(plane.get("normal"), 3)],
                 ["RMS asymmetry (mm)", _fmt(plane.get("rms_mm"), 3)], ["confidence", _fmt(plane.get("confidence"), 3)]]
         labels = {"rms_all_mm": "RMS of all residuals (mm)", "inlier_fraction": "inlier fraction",
-                  "glide_deg": "glide (deg)", "n_points": "points used", "method": "method"}
+                  "glide_deg": "glide (deg)", "n_points": "points used", "method": "repair method",
+                  "plane_method": "plane (fitted or given)"}
         rows += [[labels[k], _fmt(plane[k], 3)] for k in labels if k in plane]
         if "branch" in plane:
             rows += [["repair branch", str(plane["branch"].get("method"))],

@@ -447,6 +447,10 @@ REPAIR_SECTION_MORPH_NEIGHBOURS = 6
 #: The two sections at the cut may differ by at most this share of the stump's RMS radius at any
 #: point; more means the mirror's section is not the same bone (a wrong plane), not a side difference.
 REPAIR_SECTION_MORPH_MAX_SHARE = 0.8
+#: A placed mirror whose RMS misfit on the stump's bone beside a cut is within this (mm) sits on the
+#: stump: a refused morph there is a difference of the sections, not of the plane (real masks with
+#: a good plane: 0.15-0.55 mm; the sample phantom 0.02 mm).
+REPAIR_STUMP_MATCH_MM = 1.0
 #: Jackknife of the symmetry registration (the plane's uncertainty): blocks of matched bone left out.
 SYMMETRY_JACKKNIFE_BLOCKS = 4
 #: Surface samples of the original mesh whose mirror images (in the region) are the substitute.
