@@ -337,9 +337,9 @@ class MidSagittalPlane(StrictModel):
                              f"{self.frame} frame?")
         tilt = float(np.degrees(np.arccos(min(1.0, abs(n[0])))))
         if tilt > tol.PLANE_LANDMARK_MAX_TILT_DEG:
+            read = ", read from RAS" if self.frame == "RAS" else ""
             raise ValueError(f"the plane through landmarks {', '.join(names)} is not sagittal: its normal "
-                             f"{np.round(n, 3).tolist()} (LPS{', read from RAS' if self.frame == 'RAS' else ''}) is {tilt:.0f} deg "
-                             "from left-right "
+                             f"{np.round(n, 3).tolist()} (LPS{read}) is {tilt:.0f} deg from left-right "
                              f"(limit {tol.PLANE_LANDMARK_MAX_TILT_DEG:g}); give midline points")
         return c, n, {"given_as": f"{len(P)} landmarks ({self.frame})", "landmarks": dict(zip(names, P.tolist())),
                       "landmark_rms_mm": float(np.sqrt(np.mean(off ** 2))), "landmark_max_off_mm": float(off.max())}

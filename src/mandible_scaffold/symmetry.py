@@ -115,6 +115,19 @@ def _sample(mesh, n, seed):
     return np.asarray(pts), np.asarray(mesh.face_normals[fi])
 
 
+def _healthy_samples(mesh, exclude, s):
+    """Surface samples outside the exclude region (with its margin): target points and normals
+    ``(tp, tn)``, the registration's subsample ``src`` (``s.n_samples``), the exclusion test and the
+    share of the surface left. One sampling for the automatic fit and the check of a given plane."""
+    pts, nrm = _sample(mesh, 5 * s.n_samples, s.seed)
+    excl = _exclusion(exclude, s.exclude_margin_mm)
+    healthy = np.ones(len(pts), bool) if excl is None else ~excl(pts)
+    tp, tn = pts[healthy], nrm[healthy]
+    rng = np.random.default_rng(s.seed)
+    src = tp[rng.choice(len(tp), size=min(s.n_samples, len(tp)), replace=False)] if len(tp) else tp
+    return tp, tn, src, excl, float(healthy.mean())
+
+
 def find_symmetry_plane(mesh: trimesh.Trimesh, exclude=None, settings=None) -> dict:
     """Mid-sagittal plane of ``mesh`` (LPS mm), ignoring the ``exclude`` region.
 
@@ -140,16 +153,11 @@ def find_symmetry_plane(mesh: trimesh.Trimesh, exclude=None, settings=None) -> d
     s = settings or SymmetrySettings()
     if len(mesh.faces) < 20:
         raise InputError("find_symmetry_plane: the mesh has almost no faces")
-    pts, nrm = _sample(mesh, 5 * s.n_samples, s.seed)
-    excl = _exclusion(exclude, s.exclude_margin_mm)
-    healthy = np.ones(len(pts), bool) if excl is None else ~excl(pts)
-    if healthy.sum() < 0.2 * len(pts):
+    tp, tn, src, excl, share = _healthy_samples(mesh, exclude, s)
+    if share < 0.2:
         raise InputError("find_symmetry_plane: the exclude region covers most of the mandible; "
                          "nothing is left to register")
-    tp, tn = pts[healthy], nrm[healthy]
     tree = cKDTree(tp)
-    rng = np.random.default_rng(s.seed)
-    src = tp[rng.choice(len(tp), size=min(s.n_samples, len(tp)), replace=False)]
 
     c = src.mean(axis=0)
     _, _, vt = np.linalg.svd(src - c, full_matrices=False)
@@ -395,12 +403,7 @@ def plane_agreement(mesh: trimesh.Trimesh, point, normal, exclude=None, settings
     from .config import SymmetrySettings
 
     s = settings or SymmetrySettings()
-    pts, _ = _sample(mesh, 5 * s.n_samples, s.seed)
-    excl = _exclusion(exclude, s.exclude_margin_mm)
-    healthy = np.ones(len(pts), bool) if excl is None else ~excl(pts)
-    tp = pts[healthy]
-    rng = np.random.default_rng(s.seed)
-    src = tp[rng.choice(len(tp), size=min(s.n_samples, len(tp)), replace=False)]
+    tp, _, src, excl, _ = _healthy_samples(mesh, exclude, s)
     S = reflection_matrix(point, normal)
     img = src @ S[:3, :3].T + S[:3, 3]
     if excl is not None:
