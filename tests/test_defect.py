@@ -69,6 +69,29 @@ def test_angle_region_excludes_opposite_angle(mandible):
     assert region.position == 1
 
 
+@pytest.mark.parametrize("z", [0.0, 4.0])
+def test_cuts_meeting_inside_the_bone_are_refused(mandible, z):
+    # the same body cut with the ramus cut lowered into the body's cut face (which spans z -7..10):
+    # below its point (z = 0) the wedge would be the bone above the ramus cut, above it (z = 4) a
+    # notch under the body's upper part; neither is a segment
+    d = _planes([44.0, -2.0, 1.5], [0.2, 1, 0], [48.0, 17.5, z], [0, 0, 1], side="left")
+    with pytest.raises(ConfigError, match=r"defect\.planes\[1\].*passes through the bone's cut face at "
+                                          r"defect\.planes\[0\]: \d+ % of that face lies beyond it") as exc:
+        defect_region(mandible, d, MID)
+    assert "ramus cut that rises forwards" in str(exc.value) and "defect.box" in str(exc.value)
+
+
+def test_area_share_behind_a_plane():
+    from mandible_scaffold.defect import area_share_behind
+
+    # an L-shaped (non-convex) face in the plane z = 0, area 3; the line x = 0.5 leaves 1.5 behind it
+    loop = np.array([[0, 0, 0], [2, 0, 0], [2, 1, 0], [1, 1, 0], [1, 2, 0], [0, 2, 0]], float)
+    assert area_share_behind(loop, [0, 0, 1], [0.5, 0, 0], [1, 0, 0]) == pytest.approx(1 / 3)
+    assert area_share_behind(loop, [0, 0, 1], [1.5, 0, 0], [-1, 0, 0]) == pytest.approx(1 / 6)
+    assert area_share_behind(loop, [0, 0, 1], [-1, 0, 0], [1, 0, 0]) == 0.0
+    assert area_share_behind(loop, [0, 0, 1], [0, 0, 5], [0, 0, 1]) == 1.0
+
+
 def test_region_holds_the_whole_segment(mandible):
     d = _planes([20, -38, 0], [1, 0.5, 0], [38, -14, 0], [1, 0.3, 0])
     region = defect_region(mandible, d, MID)

@@ -114,6 +114,37 @@ def loop_area(loop3d, normal) -> float:
     return 0.5 * float(np.abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
 
 
+def area_share_behind(loop3d, normal, point, plane_normal) -> float:
+    """Share (0..1) of the area inside a planar loop (in the plane of ``normal``) that lies behind
+    another plane (through ``point``, ``plane_normal``): where ``(x - point) . plane_normal < 0``.
+
+    The polygon is clipped by the line where the two planes meet (one Sutherland-Hodgman pass, whose
+    area is exact for a non-convex polygon too: the extra edges it leaves run along the line).
+    """
+    loop3d = np.asarray(loop3d, float)
+    m = unit(plane_normal)
+    u, w = _plane_basis(normal)
+    xy = np.c_[loop3d @ u, loop3d @ w]
+    s = (loop3d - np.asarray(point, float)) @ m
+
+    def area(q):
+        return 0.5 * abs(float(np.dot(q[:, 0], np.roll(q[:, 1], -1)) - np.dot(q[:, 1], np.roll(q[:, 0], -1))))
+
+    total = area(xy)
+    if total <= 0:
+        return 0.0
+    kept = []
+    for k in range(len(xy)):
+        j = (k + 1) % len(xy)
+        if s[k] >= 0:
+            kept.append(xy[k])
+        if (s[k] >= 0) != (s[j] >= 0):
+            t = s[k] / (s[k] - s[j])
+            kept.append(xy[k] + t * (xy[j] - xy[k]))
+    front = area(np.asarray(kept)) if len(kept) >= 3 else 0.0
+    return float(np.clip(1.0 - front / total, 0.0, 1.0))
+
+
 def pick_loop(loops, point, normal, max_dist: float) -> Optional[np.ndarray]:
     """The loop containing ``point`` (projected; the outermost if nested), else the nearest within max_dist."""
     if not loops:
@@ -459,6 +490,30 @@ def _wedge_normals(defect):
     return pa, np.sign(sa) * na, pb, np.sign(sb) * nb
 
 
+def _check_cuts_apart(sa: StumpSection, sb: StumpSection) -> None:
+    """Refuse two resection planes that meet inside the bone.
+
+    The region is the wedge between the planes, so each cut face must lie on the region's side of
+    the other plane. Where a plane passes through the other cut face (a horizontal ramus cut whose
+    extension crosses the body's cut face of an angle resection, a body cut behind the ramus's
+    anterior border) the part of that face beyond it is neither region nor stump: the region becomes
+    a notch, or (when a plane's point lies beyond the other plane) the wedge on the wrong side of it,
+    e.g. the upper ramus instead of the angle.
+    """
+    for face, other in ((sa, sb), (sb, sa)):
+        share = area_share_behind(face.loop, face.normal, other.point, other.normal)
+        if share > tol.DEFECT_CUT_CROSSING_SHARE:
+            raise ConfigError(
+                f"defect.planes[{other.index}] (point {np.round(other.point, 1).tolist()}, normal "
+                f"{np.round(other.normal, 3).tolist()}) passes through the bone's cut face at "
+                f"defect.planes[{face.index}]: {100 * share:.0f} % of that face lies beyond it (at most "
+                f"{100 * tol.DEFECT_CUT_CROSSING_SHARE:.0f} %), so the two cuts meet inside the bone and bound no "
+                "segment between them. Move or turn a plane so that each cut face lies wholly on the defect's side "
+                "of the other: for an angle resection, a body cut in front of the ramus and a ramus cut that "
+                "rises forwards to pass above the body's cut face; for a part of the bone that is no segment, "
+                "defect.box.")
+
+
 def build_region(mesh: trimesh.Trimesh, defect, plane: Optional[dict] = None, extra: Sequence = (),
                  *, hole_fill=None) -> DefectRegion:
     """Region to rebuild; ``extra`` meshes (e.g. the mirror model) also contribute their segment."""
@@ -484,6 +539,7 @@ def build_region(mesh: trimesh.Trimesh, defect, plane: Optional[dict] = None, ex
         tl = 12.0 if hole_fill is None else hole_fill.tangent_length_mm
         sa = stump_section(mesh, pa, na, 0, defect, tangent_length=tl)
         sb = stump_section(mesh, pb, nb, 1, defect, tangent_length=tl)
+        _check_cuts_apart(sa, sb)
         ext = defect.envelope_margin_mm + 2 * max(sa.radius, sb.radius)
         sw = sweep_sections(sa, sb, n_sections=24, n_points=48, extend=(ext, ext),
                             scale=defect.envelope_scale, margin=defect.envelope_margin_mm)

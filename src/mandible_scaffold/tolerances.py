@@ -95,6 +95,11 @@ DEFECT_MIN_LENGTH_MM = 5.0
 #: Offset (mm) into the stump at which stump cross-sections are taken.
 DEFECT_SECTION_OFFSET_MM = 1.0
 
+#: Two resection planes may cross no more than this share of each other's cut face (the section
+#: of bone on the plane): beyond it the cuts meet inside the bone and bound no segment. Above
+#: zero so that planes meeting at the rim of a face (an oblique cut grazing the cortex) pass.
+DEFECT_CUT_CROSSING_SHARE = 0.10
+
 #: A region reaching less than this (mm) across the mid-sagittal plane still counts as one-sided.
 MIDLINE_TOLERANCE_MM = 1.0
 
