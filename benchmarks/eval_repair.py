@@ -8,7 +8,10 @@ arXiv:1809.04430 (JMIR 2021), CTs from TCIA (Head-Neck Cetuximab, TCGA-HNSC); CC
 For every mask: surface mesh, mid-sagittal plane of the intact mandible, an arch centreline,
 then three defects from the anatomy (resection planes placed automatically):
   lateral   a body segment 35 mm long along the arch (25..60 mm from the symphysis), sides alternate
-  angle     ramus and angle: a body cut 20 mm in front of the gonion and a ramus cut 22 mm above it
+  angle     ramus and angle, a segment with two stumps: a horizontal ramus cut 22 mm above the gonion and a
+            vertical body cut in front of it, the first of 20, 25, .. 40 mm in front of the gonion (then the
+            ramus cut tilted to rise forwards, 5 deg at a time) where the two cuts meet outside the bone and
+            leave the body and the upper ramus apart (angle_cuts)
   midline   the symphysis, 34 mm along the arch centred on the mid-sagittal plane
 The defect is cut out (original − region), repaired, and the rebuilt region is compared with the
 intact mandible inside the same region: symmetric mean surface distance, HD95 (max of the two
@@ -152,6 +155,49 @@ def section_centroid(mesh, origin, normal, near):
     return cents[k]
 
 
+def gonion(mesh, plane, side_sign):
+    """The most posterior-inferior point of the mandible on one side, LPS mm."""
+    e_lr, e_ap, e_si = frame(plane)
+    v = mesh.vertices - np.asarray(plane["point"])
+    side = side_sign * (v @ e_lr) > 15
+    score = (v @ e_ap) - (v @ e_si)
+    return mesh.vertices[np.flatnonzero(side)[np.argmax(score[side])]]
+
+
+def angle_cuts(mesh, plane, side_sign, g):
+    """Two resection planes (DefectSettings dict) that cut out the angle as a segment, and where they
+    lie (body_cut_mm, ramus_tilt_deg); (None, None) when no such pair is found.
+
+    A ramus cut 22 mm above the gonion ``g`` and a body cut 20 mm in front of it meet inside the bone
+    on most mandibles (the body's cut face reaches above the ramus cut, the ramus is wider than
+    20 mm): the library refuses them, and a notch is no segmental resection. The body cut moves
+    forwards in 5 mm steps to 40 mm, then the ramus cut tilts to rise forwards, until the region
+    leaves two stumps (the body and the upper ramus, each over 500 mm^3).
+    """
+    e_lr, e_ap, e_si = frame(plane)
+    ramus_o = g + 22.0 * e_si - 6.0 * e_ap
+    om = to_manifold(mesh, "intact")
+    for tilt in range(0, 46, 5):
+        n_ramus = unit(e_si + np.tan(np.radians(tilt)) * e_ap)
+        ramus_c = section_centroid(mesh, ramus_o, n_ramus, ramus_o)
+        for d_body in (20.0, 25.0, 30.0, 35.0, 40.0):
+            body_o = g - d_body * e_ap + 8.0 * e_si
+            body_c = section_centroid(mesh, body_o, e_ap, body_o)
+            if body_c is None or ramus_c is None:
+                continue
+            d = dict(planes=[dict(point=body_c.tolist(), normal=e_ap.tolist()),
+                             dict(point=ramus_c.tolist(), normal=n_ramus.tolist())],
+                     side="left" if side_sign > 0 else "right")
+            try:
+                region = defect_region(mesh, DefectSettings(**d))
+            except ScaffoldError:
+                continue   # the cuts meet inside the bone
+            stumps = [c.volume() for c in (om - region.manifold).decompose()]
+            if sum(v > 500.0 for v in stumps) >= 2:
+                return d, dict(body_cut_mm=d_body, ramus_tilt_deg=float(tilt))
+    return None, None
+
+
 def defects_for(mesh, plane, side_sign):
     """Three DefectSettings dicts: lateral, angle, midline.
 
@@ -172,20 +218,13 @@ def defects_for(mesh, plane, side_sign):
     pb, tb = at(s, cs, tan, 17.0)
     out["midline"] = dict(planes=[dict(point=pa.tolist(), normal=ta.tolist()),
                                   dict(point=pb.tolist(), normal=tb.tolist())], side="midline")
-    # angle: gonion = most posterior-inferior point on that side
     e_lr, e_ap, e_si = frame(plane)
-    v = mesh.vertices - np.asarray(plane["point"])
-    side = side_sign * (v @ e_lr) > 15
-    score = (v @ e_ap) - (v @ e_si)
-    g = mesh.vertices[np.flatnonzero(side)[np.argmax(score[side])]]
-    body_o = g - 20.0 * e_ap + 8.0 * e_si
-    body_c = section_centroid(mesh, body_o, e_ap, body_o)
+    g = gonion(mesh, plane, side_sign)
     ramus_o = g + 22.0 * e_si - 6.0 * e_ap
     ramus_c = section_centroid(mesh, ramus_o, e_si, ramus_o)
-    if body_c is not None and ramus_c is not None:
-        out["angle"] = dict(planes=[dict(point=body_c.tolist(), normal=e_ap.tolist()),
-                                    dict(point=ramus_c.tolist(), normal=e_si.tolist())],
-                            side="left" if side_sign > 0 else "right")
+    angle, where = angle_cuts(mesh, plane, side_sign, g)
+    if angle is not None:
+        out["angle"], out["angle_cut"] = angle, where
     # one stump: the whole half behind a vertical body cut 25 mm from the symphysis ...
     pa, ta = at(s, cs, tan, side_sign * 25.0)
     out["half"] = dict(planes=[dict(point=pa.tolist(), normal=ta.tolist())],
@@ -515,6 +554,8 @@ def main(argv=None):
                                "/given-plane" if label == "given-plane" else ""),
                                position=rpt["position"], plane_rms=rpt["plane"].get("rms_mm", float("nan")),
                                plane_dev_deg=float(ang), seconds=time.time() - t1, **met)
+                    if f"{kind}_cut" in defs:
+                        row["cut"] = defs[f"{kind}_cut"]
                     row.update(confidence=rpt["plane"].get("confidence"),
                                stump_misfit_mm=rpt.get("stump_misfit_mm") if rpt.get("stump_misfit_mm") is not None
                                else float("nan"),

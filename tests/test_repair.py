@@ -378,6 +378,31 @@ def test_real_half_defect_with_the_plane_given_has_no_seam_step_and_keeps_the_co
     assert met["mean_mm"] < 1.0                   # measured 0.82 mm with the intact mandible's plane
 
 
+def test_real_angle_segment_cuts_meet_outside_the_bone():
+    """eval_repair's angle cut on a real mask (Nikolov et al., CC BY 4.0): the old pair (body cut 20 mm
+    in front of the gonion, ramus cut 22 mm above it) meets inside the bone and is refused by name;
+    angle_cuts moves the body cut forwards until the region leaves the body and the upper ramus apart."""
+    from tests.conftest import shared_path
+
+    ev = _eval_module()
+    intact = ev.mask_mesh(shared_path("mandible_masks", "validation_radiographer_0522c0727a.nrrd"))
+    plane0 = ev.find_symmetry_plane(intact)
+    e_lr, e_ap, e_si = ev.frame(plane0)
+    g = ev.gonion(intact, plane0, 1)
+    body = ev.section_centroid(intact, g - 20 * e_ap + 8 * e_si, e_ap, g - 20 * e_ap + 8 * e_si)
+    ramus = ev.section_centroid(intact, g + 22 * e_si - 6 * e_ap, e_si, g + 22 * e_si - 6 * e_ap)
+    old = DefectSettings(planes=[dict(point=body.tolist(), normal=e_ap.tolist()),
+                                 dict(point=ramus.tolist(), normal=e_si.tolist())], side="left")
+    with pytest.raises(ConfigError, match="passes through the bone's cut face"):
+        defect_region(intact, old, plane0)
+    d, where = ev.angle_cuts(intact, plane0, 1, g)
+    assert d is not None and where["body_cut_mm"] > 20        # measured: 40 mm, no tilt
+    region = defect_region(intact, DefectSettings(**d), plane0)
+    stumps = sorted((c.volume() for c in (to_manifold(intact, "intact") - region.manifold).decompose()), reverse=True)
+    assert len(stumps) >= 2 and stumps[1] > 2000               # the upper ramus with condyle and coronoid
+    assert region.position == 1
+
+
 def test_real_half_defect_plane_is_found_and_flagged_as_weakly_fixed():
     # oncologist_0522c0576, left half: the ICP alone ended on a reflection turned 66 deg (the front of
     # the arch slid along the body) and the inlier check refused it (40 %)
