@@ -41,8 +41,11 @@ def to_manifold(mesh: trimesh.Trimesh, what: str):
         raise QAError(f"{what}: mesh is not a closed, consistently oriented volume "
                       f"(watertight={mesh.is_watertight}, winding={mesh.is_winding_consistent}); "
                       "cannot use it in a Boolean")
-    man = m3.Manifold(m3.Mesh(vert_properties=np.asarray(mesh.vertices, np.float32),
-                              tri_verts=np.asarray(mesh.faces, np.uint32)))
+    try:
+        man = m3.Manifold(m3.Mesh(vert_properties=np.asarray(mesh.vertices, np.float32),
+                                  tri_verts=np.asarray(mesh.faces, np.uint32)))
+    except Exception as exc:   # manifold3d 4 raises ManifoldError where 3.x set status()
+        raise QAError(f"{what}: manifold3d refuses the mesh ({exc}); it is not a valid solid") from None
     check_manifold(man, what)
     return man
 

@@ -93,7 +93,13 @@ def check_printable(mesh: trimesh.Trimesh, part: str) -> dict:
     if np.any((F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 0] == F[:, 2])):
         raise InputError(f"{where}: triangles with a repeated vertex index (3MF forbids them)")
     try:
-        return check_solid(V, F, f"part '{part}'", error=InputError, manifold=_to_manifold(V, F), use_trimesh=True)
+        try:
+            man = _to_manifold(V, F, error=InputError)
+        except InputError as refused:
+            # manifold3d 4 refuses in the constructor with a terse reason: name the defect first
+            check_solid(V, F, f"part '{part}'", error=InputError, use_trimesh=True)
+            raise InputError(f"part '{part}': {refused}") from None
+        return check_solid(V, F, f"part '{part}'", error=InputError, manifold=man, use_trimesh=True)
     except InputError as err:
         raise InputError(f"{err}: not printable, SLS needs a closed solid; repair it or re-run the stage that "
                          f"made it") from None

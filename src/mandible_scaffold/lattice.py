@@ -60,9 +60,14 @@ SettingsLike = Union[LatticeSettings, dict]
 # --------------------------------------------------------------------------- small mesh helpers
 
 
-def _to_manifold(vertices: np.ndarray, faces: np.ndarray) -> m3d.Manifold:
-    return m3d.Manifold(m3d.Mesh64(vert_properties=np.ascontiguousarray(vertices, dtype=np.float64),
-                                   tri_verts=np.ascontiguousarray(faces, dtype=np.uint64)))
+def _to_manifold(vertices: np.ndarray, faces: np.ndarray, error=QAError) -> m3d.Manifold:
+    """A Manifold from a float64 mesh; a mesh manifold3d refuses raises ``error`` (manifold3d 4
+    raises ManifoldError from the constructor where 3.x returned a Manifold whose status() says why)."""
+    try:
+        return m3d.Manifold(m3d.Mesh64(vert_properties=np.ascontiguousarray(vertices, dtype=np.float64),
+                                       tri_verts=np.ascontiguousarray(faces, dtype=np.uint64)))
+    except Exception as exc:
+        raise error(f"manifold3d refuses the mesh ({len(faces)} triangles): {exc}") from None
 
 
 def _from_manifold(man: m3d.Manifold) -> tuple[np.ndarray, np.ndarray]:
