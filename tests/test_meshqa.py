@@ -224,3 +224,18 @@ def test_pinched_vertex_of_a_closed_mesh_is_not_vertex_manifold():
         nxt, cv = corner_cycle(verts, np.asarray(faces, np.int64))
         assert _one_fan_per_vertex(nxt, cv, len(verts)) is want
         assert _one_fan_per_vertex(nxt, cv, len(verts), max_steps=1) is want
+
+
+def test_shells_split_a_cavity_off_its_solid():
+    # manifold3d 3.x decompose() did this, 4.0 keeps the void with the cube: shells() does it in both
+    import manifold3d as m3
+
+    from mandible_scaffold.meshqa import shells
+
+    hollow = m3.Manifold.cube([10, 10, 10]) - m3.Manifold.cube([2, 2, 2]).translate([4, 4, 4])
+    two = hollow + m3.Manifold.cube([3, 3, 3]).translate([20, 0, 0])
+    vols = sorted(round(s.volume(), 6) for s in shells(two))
+    assert vols == [-8.0, 27.0, 1000.0]
+    assert all(s.status() == m3.Error.NoError for s in shells(two))
+    solid = m3.Manifold.cube([1, 1, 1])
+    assert [round(s.volume(), 6) for s in shells(solid)] == [1.0]

@@ -18,6 +18,7 @@ from mandible_scaffold import phantom as P
 from mandible_scaffold.config import PhantomDefect, PhantomSettings
 from mandible_scaffold.defect import defect_region, to_manifold, to_trimesh
 from mandible_scaffold.errors import InputError, QAError
+from mandible_scaffold.meshqa import shells
 from mandible_scaffold.prosthesis import fit_crest_plane, make_prosthesis
 from mandible_scaffold.config import ProsthesisSettings
 from mandible_scaffold.config import DefectSettings
@@ -168,7 +169,7 @@ def test_internal_cavities_are_filled(case):
     rep_m = to_manifold(case["repair"], "repair")
     hollow = (rep_m - m3.Manifold.sphere(2.5, 48).translate(c)) + m3.Manifold.sphere(1.0, 24).translate(c)
     hollow_mesh = to_trimesh(hollow)
-    assert len(hollow.decompose()) == 3
+    assert sorted(np.sign([v.volume() for v in shells(hollow)])) == [-1, 1, 1]   # the void is a shell of its own
     # crowns cut by a level plane (touching crowns leave voxel-sized pockets in the raster check)
     s = ProsthesisSettings(teeth="plane", occlusal_plane={"point": (0, 0, -9.0), "normal": (0, 0, 1)})
     full_mesh, full_rep = make_prosthesis(case["repair"], case["region"], s)

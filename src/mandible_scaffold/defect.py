@@ -27,6 +27,7 @@ import trimesh
 
 from . import tolerances as tol
 from .errors import ConfigError, InputError, QAError
+from .meshqa import shells
 
 # --------------------------------------------------------------------------- manifold helpers
 
@@ -552,7 +553,7 @@ def build_region(mesh: trimesh.Trimesh, defect, plane: Optional[dict] = None, ex
         for k, other in enumerate([mesh, *extra]):
             om = to_manifold(other, "original mesh" if k == 0 else f"extra mesh {k}")
             wedge = om.trim_by_plane(na.tolist(), float(na @ pa)).trim_by_plane(nb.tolist(), float(nb @ pb))
-            for comp in wedge.decompose():
+            for comp in shells(wedge):
                 if comp.volume() < 1.0:
                     continue
                 touch = m3.Manifold.batch_boolean([comp, core], m3.OpType.Intersect).volume()

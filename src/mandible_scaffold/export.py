@@ -41,7 +41,7 @@ import trimesh
 from . import __version__
 from .config import CASE_ID_PATTERN
 from .errors import ConfigError, InputError, QAError
-from .lattice import _to_manifold, check_solid
+from .lattice import checked_solid
 
 #: Parts written first, in this order; other part names follow in the order given.
 PART_ORDER = ("scaffold", "prosthesis")
@@ -93,13 +93,7 @@ def check_printable(mesh: trimesh.Trimesh, part: str) -> dict:
     if np.any((F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 0] == F[:, 2])):
         raise InputError(f"{where}: triangles with a repeated vertex index (3MF forbids them)")
     try:
-        try:
-            man = _to_manifold(V, F, error=InputError)
-        except InputError as refused:
-            # manifold3d 4 refuses in the constructor with a terse reason: name the defect first
-            check_solid(V, F, f"part '{part}'", error=InputError, use_trimesh=True)
-            raise InputError(f"part '{part}': {refused}") from None
-        return check_solid(V, F, f"part '{part}'", error=InputError, manifold=man, use_trimesh=True)
+        return checked_solid(V, F, f"part '{part}'")[1]
     except InputError as err:
         raise InputError(f"{err}: not printable, SLS needs a closed solid; repair it or re-run the stage that "
                          f"made it") from None

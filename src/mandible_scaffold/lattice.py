@@ -52,7 +52,7 @@ from scipy.spatial.transform import Rotation
 
 from . import tolerances as tol
 from .errors import ConfigError, InputError, QAError
-from .meshqa import signed_volume
+from .meshqa import shells, signed_volume
 from .config import LatticeSettings, parse_lattice
 
 SettingsLike = Union[LatticeSettings, dict]
@@ -68,6 +68,18 @@ def _to_manifold(vertices: np.ndarray, faces: np.ndarray, error=QAError) -> m3d.
                                        tri_verts=np.ascontiguousarray(faces, dtype=np.uint64)))
     except Exception as exc:
         raise error(f"manifold3d refuses the mesh ({len(faces)} triangles): {exc}") from None
+
+
+def checked_solid(vertices: np.ndarray, faces: np.ndarray, name: str, *, error=InputError):
+    """``(Manifold, check_solid info)`` of an input solid; a mesh manifold3d refuses raises ``error``
+    naming what is wrong with it (open edges, winding: :func:`check_solid`'s words) before
+    manifold3d's own terse reason (4.0 refuses in the constructor)."""
+    try:
+        man = _to_manifold(vertices, faces, error=error)
+    except error as refused:
+        check_solid(vertices, faces, name, error=error, use_trimesh=True)
+        raise error(f"{name}: {refused}") from None
+    return man, check_solid(vertices, faces, name, error=error, manifold=man, use_trimesh=True)
 
 
 def _from_manifold(man: m3d.Manifold) -> tuple[np.ndarray, np.ndarray]:
@@ -971,7 +983,7 @@ def _sliver_voids(verts, faces, face_shell, shell_vol, cavity_ids) -> np.ndarray
 
 
 def _prosthesis_shells(pm: m3d.Manifold) -> tuple[int, int]:
-    parts = pm.decompose()
+    parts = shells(pm)
     vols = [p.volume() for p in parts]
     return sum(v > 0 for v in vols), sum(v <= 0 for v in vols)
 
@@ -1008,8 +1020,7 @@ def make_scaffold(prosthesis: trimesh.Trimesh, settings: SettingsLike, *, with_n
     Pv = np.asarray(prosthesis.vertices, np.float64)
     Pf = np.asarray(prosthesis.faces, np.int64)
     t0 = time.perf_counter()
-    pm = _to_manifold(Pv, Pf)
-    p_info = check_solid(Pv, Pf, name, error=InputError, manifold=pm, use_trimesh=True)
+    pm, p_info = checked_solid(Pv, Pf, name)
     t0 = lap("check_prosthesis", t0)
 
     R = lattice_rotation(s, prosthesis)

@@ -107,6 +107,39 @@ def first_use(index: np.ndarray, n: int) -> np.ndarray:
     return first
 
 
+def shells(man) -> list:
+    """The closed surfaces of a manifold3d Manifold, each as its own Manifold: a solid's outer surface
+    with positive volume, an internal cavity's with negative volume.
+
+    manifold3d up to 3.x returned this from ``decompose()``; 4.0 keeps a cavity with the solid around
+    it (a cube with a void decomposes into one part), and the cavity removal of the prosthesis, the
+    repair's largest-shell rule and the lattice's shell counts need them apart. Triangles sharing a
+    vertex belong to one surface (manifold3d meshes share no vertex between surfaces).
+    """
+    import manifold3d
+
+    mesh = man.to_mesh()
+    verts = np.asarray(mesh.vert_properties, np.float32)[:, :3]
+    tris = np.asarray(mesh.tri_verts, np.int64)
+    if len(tris) == 0:
+        return []
+    nt, nv = len(tris), len(verts)
+    graph = coo_matrix((np.ones(3 * nt, np.int8), (np.repeat(np.arange(nt), 3), nt + tris.ravel())),
+                       shape=(nt + nv, nt + nv))
+    _, label = connected_components(graph, directed=False)
+    tri_label = label[:nt]
+    ids = np.unique(tri_label)
+    if len(ids) == 1:
+        return [man]
+    out = []
+    for i in ids:
+        t = tris[tri_label == i]
+        used, local = np.unique(t, return_inverse=True)
+        out.append(manifold3d.Manifold(manifold3d.Mesh(vert_properties=np.ascontiguousarray(verts[used]),
+                                                       tri_verts=local.reshape(-1, 3).astype(np.uint32))))
+    return out
+
+
 def signed_volume(vertices: np.ndarray, faces: np.ndarray, chunk: int = 2_000_000) -> float:
     """Signed volume (mm^3) of a closed triangle mesh (divergence theorem), relative to its vertex
     centroid; ``faces`` in chunks so a scaffold of millions of triangles needs no full copy."""

@@ -40,7 +40,7 @@ from scipy import ndimage as ndi
 from . import tolerances as tol
 from .defect import DefectRegion, check_manifold, to_manifold, to_trimesh, unit
 from .errors import InputError, QAError
-from .meshqa import require_qa
+from .meshqa import require_qa, shells
 from .config import ProsthesisSettings
 from .volume import Volume
 
@@ -56,7 +56,7 @@ def _solid(man, min_fragment: float, what: str):
     """Drop internal cavities (negative shells) and small pieces; returns (manifold, info)."""
     import manifold3d as m3
 
-    comps = man.decompose()
+    comps = shells(man)
     cav = [c for c in comps if c.volume() < 0]
     pos = [c for c in comps if c.volume() > 0]
     info = {"cavities": len(cav), "cavities_mm3": float(-sum(c.volume() for c in cav)),
@@ -65,10 +65,10 @@ def _solid(man, min_fragment: float, what: str):
         return None, info
     filled = m3.Manifold.batch_boolean(pos, m3.OpType.Add) if len(pos) > 1 else pos[0]
     check_manifold(filled, f"{what} (cavities filled)")
-    shells = filled.decompose()
-    info["islands_in_cavities"] = len(pos) - len(shells)
-    keep = [s for s in shells if s.volume() >= min_fragment]
-    drop = [s for s in shells if s.volume() < min_fragment]
+    parts = shells(filled)
+    info["islands_in_cavities"] = len(pos) - len(parts)
+    keep = [s for s in parts if s.volume() >= min_fragment]
+    drop = [s for s in parts if s.volume() < min_fragment]
     info["fragments"] = len(drop)
     info["fragments_mm3"] = float(sum(s.volume() for s in drop))
     if not keep:

@@ -25,6 +25,7 @@ from . import tolerances as tol
 from .defect import (DefectRegion, build_region, check_manifold, classify_position, loft_mesh, mirror_margin,
                      stump_section, sweep_sections, to_manifold, to_trimesh, unit)
 from .errors import ConfigError, InputError, QAError
+from .meshqa import shells
 from .symmetry import find_symmetry_plane, jackknife_spread, plane_agreement, plane_dict, trimmed_icp
 
 
@@ -77,7 +78,7 @@ def _manifold_transform(man, M):
 
 
 def _largest_shell(man, what: str, substitute_volume: float, setting: str):
-    comps = sorted(man.decompose(), key=lambda c: -c.volume())
+    comps = sorted(shells(man), key=lambda c: -c.volume())
     if not comps:
         raise QAError(f"{what}: the result is empty")
     total = sum(c.volume() for c in comps)
