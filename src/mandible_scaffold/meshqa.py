@@ -118,8 +118,8 @@ def shells(man) -> list:
     """
     import manifold3d
 
-    mesh = man.to_mesh()
-    verts = np.asarray(mesh.vert_properties, np.float32)[:, :3]
+    mesh = man.to_mesh64()      # double precision: the pieces are used in further Booleans
+    verts = np.asarray(mesh.vert_properties, np.float64)[:, :3]
     tris = np.asarray(mesh.tri_verts, np.int64)
     if len(tris) == 0:
         return []
@@ -135,8 +135,8 @@ def shells(man) -> list:
     for i in ids:
         t = tris[tri_label == i]
         used, local = np.unique(t, return_inverse=True)
-        out.append(manifold3d.Manifold(manifold3d.Mesh(vert_properties=np.ascontiguousarray(verts[used]),
-                                                       tri_verts=local.reshape(-1, 3).astype(np.uint32))))
+        out.append(manifold3d.Manifold(manifold3d.Mesh64(vert_properties=np.ascontiguousarray(verts[used]),
+                                                         tri_verts=local.reshape(-1, 3).astype(np.uint64))))
     return out
 
 
