@@ -45,10 +45,9 @@ triangulation, ICP convergence) while catching real changes of method:
   the settings alone; 0.01 for the accuracy ratios (a ratio of two porosities);
 * mid-sagittal plane: 0.25 deg between normals (the phantom's plane is known to better than 0.01
   deg), 0.25 mm for its offset from the origin, 0.05 mm for the RMS asymmetry, 0.02 for confidence;
-* counts that follow the geometry, relative: 2 % for the genus, 5 % for the scaffold's triangles and
-  3 % for its lattice cells: manifold3d 4.0 triangulates the Booleans differently from 3.5 (the
-  phantom cases' scaffolds had 2.8-2.9 % fewer triangles and 193 instead of 197 interior cells, with
-  volumes and porosity within their tolerances);
+* counts that follow the geometry (triangles, lattice cells, genus), relative: 2 % (manifold3d 4.0,
+  not yet allowed by the pin, gives the phantom scaffolds 2.8-2.9 % fewer triangles, 191-193 interior
+  cells for 197 and up to 6 prosthesis fragments for 1: these files are made with 3.5);
 * small pieces dropped from the prosthesis (under ``prosthesis.min_fragment_mm3``), absolute: 1. They
   are slivers of the Booleans along the cuts: on the phantom midline case one machine left one and
   another none, with the same package versions (the CPU's floating point);
@@ -134,8 +133,8 @@ TOLERANCES: list[tuple[str, dict]] = [
     ("plane.rms_mm", {"abs": 0.05}),
     ("plane.confidence", {"abs": 0.02}),
     ("prosthesis.teeth.removed_mm3", {"rel": 0.05}),
-    ("scaffold.triangles", {"rel": 0.05}),
-    ("scaffold.cells.*", {"rel": 0.03}),
+    ("scaffold.triangles", {"rel": 0.02}),
+    ("scaffold.cells.*", {"rel": 0.02}),
     ("qa.*.genus", {"rel": 0.02}),
     ("prosthesis.fragments", {"abs": 1}),
     ("*", {"exact": True}),
