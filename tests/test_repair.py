@@ -10,7 +10,7 @@ from trimesh.proximity import closest_point
 from mandible_scaffold.defect import defect_region, to_manifold, to_trimesh
 from mandible_scaffold.errors import ConfigError, InputError, QAError
 from mandible_scaffold.repair import repair_model, synthetic_mandible
-from mandible_scaffold.config import DefectSettings, RepairSettings, SymmetrySettings
+from mandible_scaffold.config import DefectSettings, HoleFillSettings, RepairSettings, SymmetrySettings
 
 FAST = RepairSettings(symmetry=SymmetrySettings(n_samples=3000))
 MID = {"point": [0.0, 0.0, 0.0], "normal": [1.0, 0.0, 0.0]}
@@ -401,6 +401,24 @@ def test_real_angle_segment_cuts_meet_outside_the_bone():
     stumps = sorted((c.volume() for c in (to_manifold(intact, "intact") - region.manifold).decompose()), reverse=True)
     assert len(stumps) >= 2 and stumps[1] > 2000               # the upper ramus with condyle and coronoid
     assert region.position == 1
+
+
+def test_real_midline_gap_filled_by_poisson():
+    """repair.hole_fill.method = poisson on a real symphysis gap (Nikolov et al., CC BY 4.0): the
+    screened Poisson surface had 28 pinholes there, no closed piece but flecks, and the gap was refused
+    as "filled by 0 mm^3"; closed, it fills the gap (12.4 of the loft's 14.4 cm^3)."""
+    from tests.conftest import shared_path
+
+    ev = _eval_module()
+    intact = ev.mask_mesh(shared_path("mandible_masks", "validation_oncologist_0522c0519.nrrd"))
+    plane0 = ev.find_symmetry_plane(intact)
+    ds = DefectSettings(**ev.defects_for(intact, plane0, -1)["midline"])
+    region = defect_region(intact, ds, plane0)
+    cut = to_trimesh(to_manifold(intact, "intact") - region.manifold)
+    rep, _, info = repair_model(cut, ds, RepairSettings(hole_fill=HoleFillSettings(method="poisson")))
+    assert rep.is_volume and info["hole_fill_method"] == "poisson"
+    assert info["poisson_volume_mm3"] > 0.6 * info["loft"]["volume_mm3"]
+    assert ev.surface_metrics(rep, intact, region)["mean_mm"] < 2.0     # measured 1.57 mm (the loft: 1.25)
 
 
 def test_real_half_defect_plane_is_found_and_flagged_as_weakly_fixed():

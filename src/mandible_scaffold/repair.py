@@ -516,6 +516,11 @@ def _poisson_patch(base: trimesh.Trimesh, loft: trimesh.Trimesh, gap_region, set
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(vertex_matrix=P, v_normals_matrix=N))
     ms.generate_surface_reconstruction_screened_poisson(depth=settings.hole_fill.poisson_depth, preclean=True)
+    # the surface can come out with a few pinholes (28 boundary edges on a real symphysis gap) and
+    # then no closed piece but slivers: close them, or the gap is "filled" by a 0.002 mm^3 fleck
+    ms.meshing_repair_non_manifold_edges()
+    ms.meshing_repair_non_manifold_vertices()
+    ms.meshing_close_holes(maxholesize=tol.REPAIR_POISSON_MAX_HOLE_EDGES)
     m = ms.current_mesh()
     pm = trimesh.Trimesh(m.vertex_matrix(), m.face_matrix(), process=True)
     comps = pm.split(only_watertight=True)
