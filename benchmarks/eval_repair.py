@@ -199,7 +199,8 @@ def angle_cuts(mesh, plane, side_sign, g):
 
 
 def defects_for(mesh, plane, side_sign):
-    """Three DefectSettings dicts: lateral, angle, midline.
+    """DefectSettings dicts by kind (lateral, angle, midline, half, ramus), and ``angle_cut``: where
+    the angle's cuts came to lie (:func:`angle_cuts`).
 
     Lateral and midline cuts are vertical osteotomies: the plane normal is the arch tangent
     projected onto the axial plane of the mandible (a centreline rising into the ramus would
