@@ -177,12 +177,12 @@ def angle_cuts(mesh, plane, side_sign, g):
     e_lr, e_ap, e_si = frame(plane)
     ramus_o = g + 22.0 * e_si - 6.0 * e_ap
     om = to_manifold(mesh, "intact")
+    body = {d: section_centroid(mesh, g - d * e_ap + 8.0 * e_si, e_ap, g - d * e_ap + 8.0 * e_si)
+            for d in (20.0, 25.0, 30.0, 35.0, 40.0)}
     for tilt in range(0, 46, 5):
         n_ramus = unit(e_si + np.tan(np.radians(tilt)) * e_ap)
         ramus_c = section_centroid(mesh, ramus_o, n_ramus, ramus_o)
-        for d_body in (20.0, 25.0, 30.0, 35.0, 40.0):
-            body_o = g - d_body * e_ap + 8.0 * e_si
-            body_c = section_centroid(mesh, body_o, e_ap, body_o)
+        for d_body, body_c in body.items():
             if body_c is None or ramus_c is None:
                 continue
             d = dict(planes=[dict(point=body_c.tolist(), normal=e_ap.tolist()),

@@ -27,7 +27,7 @@ import trimesh
 
 from . import tolerances as tol
 from .errors import ConfigError, InputError, QAError
-from .meshqa import shells
+from .meshqa import manifold_refusals, shells
 
 # --------------------------------------------------------------------------- manifold helpers
 
@@ -45,7 +45,7 @@ def to_manifold(mesh: trimesh.Trimesh, what: str):
     try:
         man = m3.Manifold(m3.Mesh(vert_properties=np.asarray(mesh.vertices, np.float32),
                                   tri_verts=np.asarray(mesh.faces, np.uint32)))
-    except Exception as exc:   # manifold3d 4 raises ManifoldError where 3.x set status()
+    except manifold_refusals() as exc:   # manifold3d 4 raises where 3.x set status()
         raise QAError(f"{what}: manifold3d refuses the mesh ({exc}); it is not a valid solid") from None
     check_manifold(man, what)
     return man

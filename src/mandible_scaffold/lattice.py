@@ -52,7 +52,7 @@ from scipy.spatial.transform import Rotation
 
 from . import tolerances as tol
 from .errors import ConfigError, InputError, QAError
-from .meshqa import shells, signed_volume
+from .meshqa import manifold_refusals, shells, signed_volume
 from .config import LatticeSettings, parse_lattice
 
 SettingsLike = Union[LatticeSettings, dict]
@@ -66,7 +66,7 @@ def _to_manifold(vertices: np.ndarray, faces: np.ndarray, error=QAError) -> m3d.
     try:
         return m3d.Manifold(m3d.Mesh64(vert_properties=np.ascontiguousarray(vertices, dtype=np.float64),
                                        tri_verts=np.ascontiguousarray(faces, dtype=np.uint64)))
-    except Exception as exc:
+    except manifold_refusals() as exc:
         raise error(f"manifold3d refuses the mesh ({len(faces)} triangles): {exc}") from None
 
 

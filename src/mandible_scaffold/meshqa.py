@@ -107,6 +107,15 @@ def first_use(index: np.ndarray, n: int) -> np.ndarray:
     return first
 
 
+def manifold_refusals() -> tuple:
+    """The exceptions manifold3d's constructor raises for a mesh it refuses, for an ``except`` clause:
+    ``ManifoldError`` from 4.0 on; none up to 3.x, which reports the refusal in ``status()``."""
+    import manifold3d
+
+    err = getattr(manifold3d, "ManifoldError", None)
+    return (err,) if err is not None else ()
+
+
 def shells(man) -> list:
     """The closed surfaces of a manifold3d Manifold, each as its own Manifold: a solid's outer surface
     with positive volume, an internal cavity's with negative volume.

@@ -95,10 +95,6 @@ DEFECT_MIN_LENGTH_MM = 5.0
 #: Offset (mm) into the stump at which stump cross-sections are taken.
 DEFECT_SECTION_OFFSET_MM = 1.0
 
-#: Holes of the screened Poisson surface (repair.hole_fill.method = poisson) up to this many
-#: boundary edges are closed (pymeshlab meshing_close_holes): pinholes where the samples are sparse.
-REPAIR_POISSON_MAX_HOLE_EDGES = 100
-
 #: Two resection planes may cross no more than this share of each other's cut face (the section
 #: of bone on the plane): beyond it the cuts meet inside the bone and bound no segment. Above
 #: zero so that planes meeting at the rim of a face (an oblique cut grazing the cortex) pass.
@@ -460,6 +456,9 @@ REPAIR_SECTION_MORPH_MAX_SHARE = 0.8
 #: stump: a refused morph there is a difference of the sections, not of the plane (real masks with
 #: a good plane: 0.15-0.55 mm; the sample phantom 0.02 mm).
 REPAIR_STUMP_MATCH_MM = 1.0
+#: Holes of the screened Poisson surface (repair.hole_fill.method = poisson) up to this many
+#: boundary edges are closed (pymeshlab meshing_close_holes): pinholes where the samples are sparse.
+REPAIR_POISSON_MAX_HOLE_EDGES = 100
 #: Jackknife of the symmetry registration (the plane's uncertainty): blocks of matched bone left out.
 SYMMETRY_JACKKNIFE_BLOCKS = 4
 #: Surface samples of the original mesh whose mirror images (in the region) are the substitute.
