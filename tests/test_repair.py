@@ -567,3 +567,51 @@ def test_withheld_plane_of_a_symmetric_mandible_places_the_substitute_exactly(ma
     out = ev.withheld_plane(mandible, region, plane, turned)
     assert out["plane_withheld_deg"] < 0.5 and out["placement_withheld_mm"] < 0.3
     assert 1.0 < out["placement_mm"] < 5.0
+
+
+def test_section_morph_matches_along_normals_where_one_section_has_a_part_the_other_lacks():
+    """A stump whose section is 30 mm tall (an alveolus with teeth) against a mirror whose section
+    is 17 mm tall and reaches 2 mm lower (the other side toothless, its lower border lower): matched
+    by arc length every point is shifted by the missing part and the morph was refused, so the seam
+    kept the 2 mm step of the lower border. Matched along the mirror's normals, the lower border
+    and both sides meet the stump's; the missing top follows its neighbours."""
+    from types import SimpleNamespace
+
+    from mandible_scaffold.repair import _section_morph
+
+    def rect(z0, z1, n=200):
+        y, z = 5.0, np.linspace(z0, z1, n // 4, endpoint=False)
+        ys = np.linspace(-y, y, n // 4, endpoint=False)
+        return np.vstack([np.c_[np.zeros_like(ys), ys, np.full_like(ys, z0)],
+                          np.c_[np.zeros_like(z), np.full_like(z, y), z],
+                          np.c_[np.zeros_like(ys), ys[::-1], np.full_like(ys, z1)],
+                          np.c_[np.zeros_like(z), np.full_like(z, -y), z[::-1]]])
+
+    stump = rect(-15.0, 15.0)
+    c = stump.mean(axis=0)
+    section = SimpleNamespace(point=np.zeros(3), normal=np.array([1.0, 0.0, 0.0]), loop=stump, centroid=c,
+                              radius=float(np.sqrt(np.mean(np.sum((stump - c) ** 2, axis=1)))))
+    mirror = trimesh.creation.box(bounds=[[-20.0, -5.0, -17.0], [20.0, 5.0, 0.0]])
+    mirror = trimesh.Trimesh(*trimesh.remesh.subdivide_to_size(mirror.vertices, mirror.faces, 1.0))
+    v = np.asarray(mirror.vertices, float)
+    disp, info = _section_morph(v, mirror.faces, section)
+    assert info["applied"] and info["match"] == "along the normals"
+    assert info["arc_length_max_mm"] > 0.8 * section.radius        # the arc-length match is refused
+    near_cut = np.abs(v[:, 0]) < 2.0
+    bottom = near_cut & (v[:, 2] < -16.9) & (np.abs(v[:, 1]) < 3.0)
+    sides = near_cut & (np.abs(np.abs(v[:, 1]) - 5.0) < 1e-6) & (v[:, 2] > -12) & (v[:, 2] < 2)
+    # the lower border is lifted onto the stump's (2 mm), the sides stay where both sections agree
+    assert np.allclose(disp[bottom, 2], 2.0, atol=0.3)
+    assert np.abs(disp[sides, 1]).max() < 0.3
+    # a mirror section that misses the stump's over most of it is still refused
+    far = trimesh.creation.box(bounds=[[-20.0, 15.0, -17.0], [20.0, 40.0, 5.0]])
+    far = trimesh.Trimesh(*trimesh.remesh.subdivide_to_size(far.vertices, far.faces, 1.0))
+    _, info_far = _section_morph(np.asarray(far.vertices, float), far.faces, section)
+    assert not info_far["applied"] and "along its normals" in info_far["why"]
+    # so is one with a part the stump lacks (a tooth the healthy side keeps at the cut): the
+    # morph would squash it onto the stump's crest
+    tooth = to_trimesh(to_manifold(trimesh.creation.box(bounds=[[-20.0, -5.0, -15.0], [20.0, 5.0, 15.0]]), "jaw")
+                       + to_manifold(trimesh.creation.box(bounds=[[-20.0, -2.0, 14.0], [20.0, 2.0, 28.0]]), "tooth"))
+    tooth = trimesh.Trimesh(*trimesh.remesh.subdivide_to_size(tooth.vertices, tooth.faces, 1.0))
+    _, info_tooth = _section_morph(np.asarray(tooth.vertices, float), tooth.faces, section)
+    assert not info_tooth["applied"] and "a part the stump's lacks" in info_tooth["why"]

@@ -347,17 +347,97 @@ def _section_morph(v, faces, section):
     mag = np.linalg.norm(d, axis=1)
     info = {"applied": True, "max_mm": float(mag.max()), "mean_mm": float(mag.mean()),
             "centroid_shift_mm": float(np.linalg.norm(_across((ca - cb)[None], nrm)[0]))}
-    if mag.max() > tol.REPAIR_SECTION_MORPH_MAX_SHARE * section.radius:
-        info.update(applied=False, why=f"the sections differ by up to {mag.max():.1f} mm (more than "
-                    f"{tol.REPAIR_SECTION_MORPH_MAX_SHARE:g} x the stump's radius): too different to morph one "
-                    "onto the other")
-        return None, info
+    limit = tol.REPAIR_SECTION_MORPH_MAX_SHARE * section.radius
+    if mag.max() > limit:
+        # Matched by arc length, a part one section has and the other lacks (an alveolus with teeth
+        # against a toothless one) shifts every match around the loop. Matched along the mirror
+        # section's normals instead, the parts both have (the lower border) still meet.
+        d2, matched = _normal_match(a, b, across, nrm, limit)
+        share = float(matched.mean())
+        why = (f"the sections differ by up to {mag.max():.1f} mm (more than {tol.REPAIR_SECTION_MORPH_MAX_SHARE:g} x "
+               "the stump's radius)")
+        if share < tol.REPAIR_SECTION_NORMAL_MATCH_MIN_SHARE:
+            info.update(applied=False, why=f"{why}, and only {100 * share:.0f} % of the mirror's section lies within "
+                        f"{limit:.1f} mm of the stump's along its normals: too different to morph one onto the other")
+            return None, info
+        # Only a part the mirror lacks is left to its neighbours. A part it has and the stump lacks
+        # (a tooth the healthy side keeps at the cut) is bone the substitute may rightly carry: the
+        # morph would squash it onto the stump's crest, so the rigid stump fit alone closes the seam.
+        from matplotlib.path import Path as MPath
+
+        from .defect import _plane_basis
+
+        u, w = _plane_basis(nrm)
+        seg = np.roll(a, -1, axis=0) - a
+        rel = b[:, None, :] - a[None]
+        t = np.clip(np.einsum("nmk,mk->nm", rel, seg) / np.maximum(np.einsum("mk,mk->m", seg, seg), 1e-12), 0, 1)
+        gap = np.linalg.norm(rel - t[..., None] * seg[None], axis=2).min(axis=1)
+        outside = ~MPath(np.c_[a @ u, a @ w]).contains_points(np.c_[b @ u, b @ w]) & (gap > limit)
+        if np.any(outside):
+            info.update(applied=False, why=f"{why}: the mirror's section has a part the stump's lacks "
+                        f"({100 * float(np.mean(outside)):.0f} % of it lies over {limit:.1f} mm outside "
+                        "the stump's section)")
+            return None, info
+        d = d2
+        mag = np.linalg.norm(d, axis=1)
+        info.update(match="along the normals", arc_length_max_mm=info["max_mm"], matched_share=share,
+                    max_mm=float(mag.max()), mean_mm=float(mag.mean()),
+                    note=f"{why} by arc length: matched along the mirror section's normals instead, "
+                         f"{100 * share:.0f} % of it within {limit:.1f} mm of the stump's; the rest follows its "
+                         "neighbours (a part of the section one side lacks is not rebuilt)")
     # in-plane distances: a vertex beyond the cut takes the displacement of the section it continues
     vp = v - np.outer((v - p) @ nrm, nrm)
     dist, idx = cKDTree(b).query(vp, k=tol.REPAIR_SECTION_MORPH_NEIGHBOURS)
     wts = 1.0 / np.maximum(dist, 0.25) ** 2
     disp = np.einsum("ik,ikj->ij", wts, d[idx]) / wts.sum(axis=1, keepdims=True)
     return disp, info
+
+
+def _normal_match(a: np.ndarray, b: np.ndarray, normals: np.ndarray, plane_normal, limit: float):
+    """Displacements (n, 3) that take each point of loop ``b`` along its in-plane normal
+    (``normals``, (n, 3) unit) to the nearest crossing with loop ``a`` (both (n, 3) LPS mm, in the
+    plane of normal ``plane_normal``), and which points found one within
+    ``limit`` mm. The others take the displacement of their matched neighbours along the loop
+    (linear, cyclic), so the loop moves as one piece.
+    """
+    seg0, seg1 = a, np.roll(a, -1, axis=0)
+    e = seg1 - seg0                                            # (m, 3) stump segments
+    # b_i + t n_i = seg0_j + s e_j, solved in the plane by 2-D cross products
+    from .defect import _plane_basis
+
+    u, w = _plane_basis(plane_normal)
+    n2 = np.stack([normals @ u, normals @ w], axis=1)          # (n, 2)
+    e2 = np.stack([e @ u, e @ w], axis=1)                      # (m, 2)
+    r2 = np.stack([(seg0[None] - b[:, None]) @ u, (seg0[None] - b[:, None]) @ w], axis=2)   # (n, m, 2)
+
+    def cross(x, y):
+        return x[..., 0] * y[..., 1] - x[..., 1] * y[..., 0]
+
+    den = cross(n2[:, None, :], e2[None, :, :])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = cross(r2, e2[None]) / den
+        s = cross(r2, n2[:, None, :]) / den
+    t = np.where((np.abs(den) > 1e-9) & (s >= 0) & (s <= 1), t, np.inf)
+    k = np.argmin(np.abs(t), axis=1)
+    tb = t[np.arange(len(b)), k]
+    ok = np.abs(tb) <= limit
+    d = np.zeros_like(b)
+    if ok.any():
+        d[ok] = tb[ok, None] * normals[ok]
+        idx = np.arange(len(b))
+        for c in range(3):
+            d[~ok, c] = np.interp(idx[~ok], idx[ok], d[ok, c], period=len(b))
+        # normals fan out at a corner of the section (the lower border's edge): neighbours would
+        # move apart or cross, so the field is smoothed along the loop (Gaussian, cyclic)
+        step = float(np.mean(np.linalg.norm(np.roll(b, -1, axis=0) - b, axis=1)))
+        sigma = tol.REPAIR_SECTION_NORMAL_MATCH_SMOOTH_MM / max(step, 1e-6)
+        half = int(np.ceil(3 * sigma))
+        if half > 0:
+            k = np.exp(-0.5 * (np.arange(-half, half + 1) / sigma) ** 2)
+            k /= k.sum()
+            d = np.stack([np.convolve(np.r_[d[-half:, c], d[:, c], d[:half, c]], k, mode="valid")
+                          for c in range(3)], axis=1)
+    return d, ok
 
 
 def _morph_at_both_cuts(mirror, region: DefectRegion, rs):

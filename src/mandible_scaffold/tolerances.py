@@ -452,6 +452,13 @@ REPAIR_SECTION_MORPH_NEIGHBOURS = 6
 #: The two sections at the cut may differ by at most this share of the stump's RMS radius at any
 #: point; more means the mirror's section is not the same bone (a wrong plane), not a side difference.
 REPAIR_SECTION_MORPH_MAX_SHARE = 0.8
+#: Beyond that, the sections are matched along the mirror section's normals instead; at least this
+#: share of its points must then find the stump's section within the same distance (the rest, a part
+#: one side lacks, follows its neighbours). Less: the morph is refused.
+REPAIR_SECTION_NORMAL_MATCH_MIN_SHARE = 0.6
+#: ... and the displacements so matched are smoothed along the section (Gaussian sigma, mm): at a
+#: corner of the section the normals fan out, and unsmoothed neighbours would fold the surface.
+REPAIR_SECTION_NORMAL_MATCH_SMOOTH_MM = 2.0
 #: A placed mirror whose RMS misfit on the stump's bone beside a cut is within this (mm) sits on the
 #: stump: a refused morph there is a difference of the sections, not of the plane (real masks with
 #: a good plane: 0.15-0.55 mm; the sample phantom 0.02 mm).
