@@ -378,6 +378,44 @@ def test_real_half_defect_with_the_plane_given_has_no_seam_step_and_keeps_the_co
     assert met["mean_mm"] < 1.0                   # measured 0.82 mm with the intact mandible's plane
 
 
+def test_real_half_whose_sides_differ_at_the_cut_meets_the_stump_and_does_not_cross_itself():
+    # radiographer_0522c0576, right half, the intact mandible's plane given: the stump keeps a tall
+    # alveolus with teeth, the healthy side's is low and toothless. Matched by arc length the morph
+    # was refused and the lower border jumped 2.5 mm at the seam; along the normals 0.45 mm. The
+    # morph and the seam smoothing turned faces over: the repair crossed itself at 88 faces, now none.
+    ev, intact, plane0, ds, region, cut = _real_half("radiographer_0522c0576", -1)
+    rs = RepairSettings(plane={"point": plane0["point"], "normal": plane0["normal"]})
+    rep, _, report = repair_model(cut, ds, rs)
+    morph = report["warp"]["section_morph"]
+    assert morph["applied"] and morph["match"] == "along the normals"
+    assert ev.border_step(rep, intact, ds, plane0, "half", half_width=1.0) <= 1.0
+    assert report["self_intersecting_faces"] == 0
+    assert not any(w["code"] == "repair_self_intersecting" for w in report["plane"].get("warnings") or [])
+    met = ev.surface_metrics(rep, intact, region, n=2000)
+    assert met["mean_mm"] < 1.0 and met["hd95_mm"] < 2.5      # measured 0.73 / 2.08 mm
+
+
+def test_unfold_smooths_out_only_the_faces_a_displacement_turns_over():
+    from mandible_scaffold.repair import _face_normals, unfold
+
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=10.0)
+    v, f = np.asarray(sphere.vertices), np.asarray(sphere.faces)
+    disp = np.zeros_like(v)
+    k = int(np.argmax(v[:, 2]))                  # one vertex slid 3 mm along the surface past its neighbours
+    disp[k] = [3.0, 0.0, 0.0]
+    far = v[:, 2] < 0
+    disp[far] = 0.2 * v[far] / 10.0              # a smooth field elsewhere, which must stay as it is
+    turned = np.einsum("ij,ij->i", _face_normals(v, f), _face_normals(v + disp, f)) <= 0
+    assert turned.sum() >= 3
+    out, info = unfold(v, f, disp)
+    assert info["turned_over_before"] == int(turned.sum()) and info["turned_over_after"] == 0
+    assert np.all(np.einsum("ij,ij->i", _face_normals(v, f), _face_normals(v + out, f)) > 0)
+    assert np.array_equal(out[far], disp[far])
+    # a field that turns nothing over is returned unchanged
+    same, info0 = unfold(v, f, disp * np.c_[far])
+    assert info0["passes"] == 0 and np.array_equal(same, disp * np.c_[far])
+
+
 def test_real_angle_segment_cuts_meet_outside_the_bone():
     """eval_repair's angle cut on a real mask (Nikolov et al., CC BY 4.0): the old pair (body cut 20 mm
     in front of the gonion, ramus cut 22 mm above it) meets inside the bone and is refused by name;

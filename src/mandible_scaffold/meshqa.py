@@ -149,6 +149,19 @@ def shells(man) -> list:
     return out
 
 
+def self_intersecting_faces(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(m,) bool: the faces that cross another face of the mesh (pymeshlab's face-face test).
+
+    A closed, consistently oriented surface can still cross itself (a fold): ``is_volume`` does
+    not see it, manifold3d 3.x builds a Manifold from it, and a Boolean or a print carries it."""
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(np.asarray(vertices, float), np.asarray(faces, np.int32)))
+    ms.compute_selection_by_self_intersections_per_face()
+    return np.asarray(ms.current_mesh().face_selection_array(), bool)
+
+
 def signed_volume(vertices: np.ndarray, faces: np.ndarray, chunk: int = 2_000_000) -> float:
     """Signed volume (mm^3) of a closed triangle mesh (divergence theorem), relative to its vertex
     centroid; ``faces`` in chunks so a scaffold of millions of triangles needs no full copy."""

@@ -25,7 +25,7 @@ from . import tolerances as tol
 from .defect import (DefectRegion, build_region, check_manifold, classify_position, loft_mesh, mirror_margin,
                      stump_section, sweep_sections, to_manifold, to_trimesh, unit)
 from .errors import ConfigError, InputError, QAError
-from .meshqa import shells
+from .meshqa import self_intersecting_faces, shells
 from .symmetry import find_symmetry_plane, jackknife_spread, plane_agreement, plane_dict, trimmed_icp
 
 
@@ -115,6 +115,33 @@ def smooth_seams(mesh: trimesh.Trimesh, seams, width: float, iterations: int) ->
     keep = sp.diags((~mask).astype(float))
     L = (sp.diags(mask.astype(float)) @ L + keep).tocsr()   # pinned rows: identity
     trimesh.smoothing.filter_taubin(out, lamb=0.5, nu=0.53, iterations=iterations, laplacian_operator=L)
+    # The union leaves slivers where substitute and stump meet; smoothing turns some of them over
+    # and the surface crosses itself there (on real masks 20-90 faces per seam): not where it does.
+    # Where folds remain (faces still turned over, or crossing without turning), the smoothing is
+    # undone at those faces and the ring around them: the union itself does not cross itself.
+    # A vertex put back can meet another one within float32 resolution (the union's slivers), and
+    # the STL would weld them into a non-manifold edge: then the unfolded field alone is kept, or
+    # failing that the plain smoothing, whichever the STL holds as a closed volume.
+    from .meshqa import snap_to_stl_precision
+
+    v0 = np.asarray(v, float)
+    f = np.asarray(mesh.faces)
+    smoothed = np.asarray(out.vertices, float) - v0
+    unfolded, _ = unfold(v0, f, smoothed)
+    disp = unfolded.copy()
+    adj = adj.tocsr()
+    for _ in range(tol.REPAIR_SEAM_UNCROSS_ROUNDS):
+        bad = np.einsum("ij,ij->i", _face_normals(v0, f), _face_normals(v0 + disp, f)) <= 0
+        bad |= self_intersecting_faces(v0 + disp, f) & mask[f].any(axis=1)
+        if not bad.any():
+            break
+        ring = np.zeros(nv)
+        ring[np.unique(f[bad])] = 1.0
+        disp[(adj @ ring + ring) > 0] = 0.0
+    for d in (disp, unfolded, smoothed):
+        out.vertices = v0 + d
+        if snap_to_stl_precision(out).is_volume:
+            break
     return out, int(mask.sum())
 
 
@@ -247,6 +274,7 @@ def warp_to_stumps(mirror, original, region: DefectRegion, settings):
         disp = np.zeros_like(v)
         disp[near] = rbf(v[near])
         out["control_points"] = int(len(ctrl))
+    disp, out["folds"] = unfold(v, mirror.faces, disp)
     warped = mirror.copy()
     warped.vertices = v + disp
     mag = np.linalg.norm(disp, axis=1)
@@ -258,6 +286,49 @@ def warp_to_stumps(mirror, original, region: DefectRegion, settings):
     out["warp"] = "thin-plate spline between the stumps" if len(region.sections) == 2 else \
         f"stump fit and section morph faded out over {out['blend_mm']:.0f} mm beyond the cut"
     return warped, out
+
+
+def _face_normals(v: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    t = v[faces]
+    return np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+
+
+def unfold(v: np.ndarray, faces: np.ndarray, disp: np.ndarray,
+           iterations: int = tol.REPAIR_UNFOLD_ITERATIONS) -> tuple[np.ndarray, dict]:
+    """A displacement field (n, 3, mm) with its folds smoothed out.
+
+    A field that varies faster than the bone is thick (a thin alveolar crest whose two walls are
+    matched to different parts of the stump's section) turns faces over, and the displaced surface
+    crosses itself: valid for ``is_volume``, but a Boolean on it and the printed part carry the
+    fold. Where a face turns over (its normal against the undisplaced one), the field at its
+    vertices and their neighbours is replaced by its neighbourhood mean (one Laplacian pass),
+    until no face turns over or ``iterations`` passes are spent; elsewhere it is kept as it is.
+
+    Returns (disp, info): ``info`` counts the faces turned over before and after.
+    """
+    from trimesh.smoothing import laplacian_calculation
+
+    disp = np.array(disp, float)
+    n0 = _face_normals(v, faces)
+
+    def flipped(d):
+        return np.einsum("ij,ij->i", n0, _face_normals(v + d, faces)) <= 0
+
+    bad = flipped(disp)
+    before = int(bad.sum())
+    if before == 0:
+        return disp, {"turned_over_before": 0, "turned_over_after": 0, "passes": 0}
+    L = laplacian_calculation(trimesh.Trimesh(v, faces, process=False)).tocsr()
+    A = (L != 0).astype(float)
+    passes = 0
+    while bad.any() and passes < iterations:
+        sel = np.zeros(len(v))
+        sel[np.unique(faces[bad])] = 1.0
+        grow = (A @ sel + sel) > 0
+        disp[grow] = (L @ disp)[grow]
+        bad = flipped(disp)
+        passes += 1
+    return disp, {"turned_over_before": before, "turned_over_after": int(bad.sum()), "passes": passes}
 
 
 def _fade(h: np.ndarray) -> np.ndarray:
@@ -460,11 +531,12 @@ def _morph_at_both_cuts(mirror, region: DefectRegion, rs):
         disp += (_fade(h) * inside)[:, None] * morph
     if not any(i.get("applied") for i in infos):
         return mirror, {"sections": infos, "applied": False}
+    disp, folds = unfold(v, mirror.faces, disp)
     out = mirror.copy()
     out.vertices = v + disp
     if not out.is_volume or out.volume <= 0:
         return mirror, {"sections": infos, "applied": False, "why": "the morph would fold the surface"}
-    return out, {"sections": infos, "applied": True, "blend_mm": blend}
+    return out, {"sections": infos, "applied": True, "blend_mm": blend, "folds": folds}
 
 
 def section_difference(warp: dict) -> float | None:
@@ -812,6 +884,16 @@ def repair_model(original: trimesh.Trimesh, defect_settings, repair_settings=Non
     if not rep.is_volume:
         raise QAError("repair: the repaired model is not a closed volume after seam smoothing; "
                       "lower repair.seam_iterations or repair.seam_width_mm")
+    crossing = int(self_intersecting_faces(rep.vertices, rep.faces).sum())
+    report["self_intersecting_faces"] = crossing
+    if crossing:
+        from .checks import warning
+
+        report["plane"]["warnings"] = list(report["plane"].get("warnings") or []) + [warning(
+            "repair_self_intersecting", f"the repaired model crosses itself at {crossing} faces (a fold the warp, the "
+            "section morph or the seam smoothing left): it is closed, but a Boolean on it and the printed part carry "
+            "the fold; look at the repair at the seams, and lower repair.seam_iterations or use repair.fit: none",
+            serious=False)]
     report.update(repair_volume_mm3=float(rep.volume), original_volume_mm3=float(original.volume),
                   discarded_volume_mm3=lost, n_components_before_keep=ncomp, seam_vertices_smoothed=nsm,
                   watertight=bool(rep.is_watertight), mirror_transform=M.tolist())

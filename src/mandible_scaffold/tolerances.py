@@ -459,6 +459,11 @@ REPAIR_SECTION_NORMAL_MATCH_MIN_SHARE = 0.6
 #: ... and the displacements so matched are smoothed along the section (Gaussian sigma, mm): at a
 #: corner of the section the normals fan out, and unsmoothed neighbours would fold the surface.
 REPAIR_SECTION_NORMAL_MATCH_SMOOTH_MM = 2.0
+#: Most local smoothing passes over a warp or morph's displacement where it turns faces over
+#: (repair.unfold); each pass moves the fold's vertices and their neighbours to their neighbourhood mean.
+REPAIR_UNFOLD_ITERATIONS = 200
+#: Rounds in which the seam smoothing is undone around faces that still cross (repair.smooth_seams).
+REPAIR_SEAM_UNCROSS_ROUNDS = 4
 #: A placed mirror whose RMS misfit on the stump's bone beside a cut is within this (mm) sits on the
 #: stump: a refused morph there is a difference of the sections, not of the plane (real masks with
 #: a good plane: 0.15-0.55 mm; the sample phantom 0.02 mm).
