@@ -560,7 +560,8 @@ def main(argv=None):
                     row.update(confidence=rpt["plane"].get("confidence"),
                                stump_misfit_mm=rpt.get("stump_misfit_mm") if rpt.get("stump_misfit_mm") is not None
                                else float("nan"),
-                               branch_margin_mm=(rpt.get("branch") or {}).get("margin_mm"))
+                               branch_margin_mm=(rpt.get("branch") or {}).get("margin_mm"),
+                               self_intersecting_faces=rpt.get("self_intersecting_faces"))
                     unc = rpt["plane"].get("uncertainty") or {}
                     row["section_diff_mm"] = unc.get("section_difference_mm")
                     row.update(plane_spread_mm=unc.get("plane_spread_mm"), plane_spread_p95_mm=unc.get(
