@@ -22,8 +22,9 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from . import tolerances as tol
-from .defect import (DefectRegion, build_region, check_manifold, classify_position, loft_mesh, mirror_margin,
-                     stump_section, sweep_sections, to_manifold, to_trimesh, unit)
+from .defect import (DefectRegion, _plane_basis, _point_loop_distance, build_region, check_manifold,
+                     classify_position, loft_mesh, mirror_margin, stump_section, sweep_sections, to_manifold,
+                     to_trimesh, unit)
 from .errors import ConfigError, InputError, QAError
 from .meshqa import self_intersecting_faces, shells
 from .symmetry import find_symmetry_plane, jackknife_spread, plane_agreement, plane_dict, trimmed_icp
@@ -115,23 +116,23 @@ def smooth_seams(mesh: trimesh.Trimesh, seams, width: float, iterations: int) ->
     keep = sp.diags((~mask).astype(float))
     L = (sp.diags(mask.astype(float)) @ L + keep).tocsr()   # pinned rows: identity
     trimesh.smoothing.filter_taubin(out, lamb=0.5, nu=0.53, iterations=iterations, laplacian_operator=L)
-    # The union leaves slivers where substitute and stump meet; smoothing turns some of them over
-    # and the surface crosses itself there (on real masks 20-90 faces per seam): not where it does.
-    # Where folds remain (faces still turned over, or crossing without turning), the smoothing is
-    # undone at those faces and the ring around them: the union itself does not cross itself.
-    # A vertex put back can meet another one within float32 resolution (the union's slivers), and
-    # the STL would weld them into a non-manifold edge: then the unfolded field alone is kept, or
-    # failing that the plain smoothing, whichever the STL holds as a closed volume.
+    # The union leaves slivers where substitute and stump meet, and smoothing turns some of them
+    # over: on real masks the repair then crossed itself at 9-100 faces. So the smoothing is
+    # unfolded, then undone around faces that still cross (turned over, or crossing without
+    # turning). A vertex put back can meet another within float32 resolution, which the STL welds
+    # into a non-manifold edge: then the unfolded smoothing is kept, else the plain one, whichever
+    # the STL holds as a closed volume.
     from .meshqa import snap_to_stl_precision
 
     v0 = np.asarray(v, float)
     f = np.asarray(mesh.faces)
+    n0 = _face_normals(v0, f)
     smoothed = np.asarray(out.vertices, float) - v0
     unfolded, _ = unfold(v0, f, smoothed)
     disp = unfolded.copy()
     adj = adj.tocsr()
     for _ in range(tol.REPAIR_SEAM_UNCROSS_ROUNDS):
-        bad = np.einsum("ij,ij->i", _face_normals(v0, f), _face_normals(v0 + disp, f)) <= 0
+        bad = np.einsum("ij,ij->i", n0, _face_normals(v0 + disp, f)) <= 0
         bad |= self_intersecting_faces(v0 + disp, f) & mask[f].any(axis=1)
         if not bad.any():
             break
@@ -376,7 +377,7 @@ def _morph_warnings(warp: dict) -> list[dict]:
 
 def _oriented_loop(loop, normal, n: int) -> np.ndarray:
     """``loop`` resampled to ``n`` points by arc length, counter-clockwise about ``normal``."""
-    from .defect import _plane_basis, resample_loop
+    from .defect import resample_loop
 
     r = resample_loop(loop, n)
     u, w = _plane_basis(normal)
@@ -436,13 +437,8 @@ def _section_morph(v, faces, section):
         # morph would squash it onto the stump's crest, so the rigid stump fit alone closes the seam.
         from matplotlib.path import Path as MPath
 
-        from .defect import _plane_basis
-
         u, w = _plane_basis(nrm)
-        seg = np.roll(a, -1, axis=0) - a
-        rel = b[:, None, :] - a[None]
-        t = np.clip(np.einsum("nmk,mk->nm", rel, seg) / np.maximum(np.einsum("mk,mk->m", seg, seg), 1e-12), 0, 1)
-        gap = np.linalg.norm(rel - t[..., None] * seg[None], axis=2).min(axis=1)
+        gap = np.array([_point_loop_distance(a, q) for q in b])
         outside = ~MPath(np.c_[a @ u, a @ w]).contains_points(np.c_[b @ u, b @ w]) & (gap > limit)
         if np.any(outside):
             info.update(applied=False, why=f"{why}: the mirror's section has a part the stump's lacks "
@@ -474,8 +470,6 @@ def _normal_match(a: np.ndarray, b: np.ndarray, normals: np.ndarray, plane_norma
     seg0, seg1 = a, np.roll(a, -1, axis=0)
     e = seg1 - seg0                                            # (m, 3) stump segments
     # b_i + t n_i = seg0_j + s e_j, solved in the plane by 2-D cross products
-    from .defect import _plane_basis
-
     u, w = _plane_basis(plane_normal)
     n2 = np.stack([normals @ u, normals @ w], axis=1)          # (n, 2)
     e2 = np.stack([e @ u, e @ w], axis=1)                      # (m, 2)
