@@ -120,8 +120,9 @@ def smooth_seams(mesh: trimesh.Trimesh, seams, width: float, iterations: int) ->
     # over: on real masks the repair then crossed itself at 9-100 faces. So the smoothing is
     # unfolded, then undone around faces that still cross (turned over, or crossing without
     # turning). A vertex put back can meet another within float32 resolution, which the STL welds
-    # into a non-manifold edge: then the unfolded smoothing is kept, else the plain one, whichever
-    # the STL holds as a closed volume.
+    # into a non-manifold edge: of the three (undone, unfolded, plain smoothing) the STL holds as a
+    # closed volume, the one that crosses itself least is kept (unfolding alone can cross more than
+    # the plain smoothing: the phantom_midline sample, 62 faces against 32).
     from .meshqa import snap_to_stl_precision
 
     v0 = np.asarray(v, float)
@@ -139,10 +140,17 @@ def smooth_seams(mesh: trimesh.Trimesh, seams, width: float, iterations: int) ->
         ring = np.zeros(nv)
         ring[np.unique(f[bad])] = 1.0
         disp[(adj @ ring + ring) > 0] = 0.0
+    best = None
     for d in (disp, unfolded, smoothed):
         out.vertices = v0 + d
-        if snap_to_stl_precision(out).is_volume:
+        if not snap_to_stl_precision(out).is_volume:
+            continue
+        crossing = int(self_intersecting_faces(out.vertices, f).sum())
+        if best is None or crossing < best[0]:
+            best = (crossing, d)
+        if crossing == 0:
             break
+    out.vertices = v0 + (best[1] if best is not None else smoothed)
     return out, int(mask.sum())
 
 
