@@ -239,3 +239,64 @@ def test_shells_split_a_cavity_off_its_solid():
     assert all(s.status() == m3.Error.NoError for s in shells(two))
     solid = m3.Manifold.cube([1, 1, 1])
     assert [round(s.volume(), 6) for s in shells(solid)] == [1.0]
+
+
+def _tilted_prism():
+    """A 96-gon prism (flat caps triangulated as polygons) in a tilted frame, and its rotation."""
+    from mandible_scaffold.defect import Sweep, loft_mesh
+
+    t = np.linspace(0, 2 * np.pi, 96, endpoint=False)
+    r = 5 + 0.3 * np.sin(3 * t)
+    loop = np.c_[r * np.cos(t), 0.6 * r * np.sin(t)]
+    R = trimesh.transformations.rotation_matrix(0.7, [1.0, 2.0, 0.5])[:3, :3]
+    rings = np.array([np.c_[loop, np.full(96, z)] for z in np.linspace(0, 10, 6)]) @ R.T
+    return loft_mesh(Sweep(rings, rings.mean(axis=1), np.linspace(0, 1, 6)))
+
+
+def test_self_intersection_ignores_rounding_and_finds_real_crossings():
+    """pymeshlab's face-face test alone flags the coplanar triangles of a flat cap in a tilted frame
+    (dozens of faces on this prism) and contacts within float precision; those are not crossings.
+    Two interpenetrating spheres in one mesh and a vertex pushed out through the far side are."""
+    import pymeshlab
+
+    from mandible_scaffold.meshqa import self_intersecting_faces
+
+    prism = _tilted_prism()
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(prism.vertices, prism.faces))
+    ms.compute_selection_by_self_intersections_per_face()
+    assert ms.current_mesh().selected_face_number() > 0          # the raw test's false positives
+    assert self_intersecting_faces(prism.vertices, prism.faces).sum() == 0
+
+    a = trimesh.creation.icosphere(3, radius=5.0)
+    for shift, crossing in ((6.0, True), (10.0 - 5e-4, False)):  # 4 mm into each other; 0.5 µm
+        b = a.copy()
+        b.apply_translation([shift, 0, 0])
+        both = trimesh.util.concatenate([a, b])
+        n = int(self_intersecting_faces(both.vertices, both.faces).sum())
+        assert (n > 50) if crossing else (n == 0), (shift, n)
+
+    s = trimesh.creation.icosphere(3, radius=10.0)
+    v = s.vertices.copy()
+    v[0] *= -1.5                                  # through the sphere and out of its far side
+    assert self_intersecting_faces(v, s.faces).sum() >= 6
+    v = s.vertices.copy()
+    v[0] *= -0.5                                  # a deep dimple: inside, crossing nothing
+    assert self_intersecting_faces(v, s.faces).sum() == 0
+
+
+def test_loft_caps_triangulate_a_non_star_section_without_overlap():
+    """A crescent section's vertex mean lies outside it: a fan from there double-covers the cap.
+    The cap triangles must tile the polygon exactly (their areas sum to its area)."""
+    from mandible_scaffold.defect import Sweep, loft_mesh
+
+    a = np.linspace(-2.4, 2.4, 48)
+    loop = np.r_[np.c_[5 * np.cos(a), 5 * np.sin(a)], np.c_[3 * np.cos(a[::-1]), 3 * np.sin(a[::-1])]]
+    rings = np.array([np.c_[loop, np.full(len(loop), z)] for z in np.linspace(0, 10, 6)])
+    m = loft_mesh(Sweep(rings, rings.mean(axis=1), np.linspace(0, 1, 6)))
+    area = 0.5 * abs(np.dot(loop[:, 0], np.roll(loop[:, 1], -1)) - np.dot(loop[:, 1], np.roll(loop[:, 0], -1)))
+    assert m.is_volume
+    assert m.volume == pytest.approx(10 * area, rel=1e-9)
+    cap = np.abs(m.face_normals[:, 2]) > 0.999
+    assert m.area_faces[cap].sum() == pytest.approx(2 * area, rel=1e-9)
+    assert len(m.vertices) == rings.shape[0] * rings.shape[1]     # no centre vertex

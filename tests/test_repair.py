@@ -182,10 +182,12 @@ def test_phantom_lateral_defect_from_labels():
 
 
 def _condyle(mesh, sign):
-    """Centre of the top 6 mm of the condyle on one side (sign +1 left, -1 right), LPS mm."""
-    v = mesh.vertices[sign * mesh.vertices[:, 0] > 20]
-    top = v[np.argmax(v[:, 2])]
-    return v[np.linalg.norm(v - top, axis=1) < 6].mean(axis=0)
+    """Centre of the surface within 6 mm of the condyle's top on one side (sign +1 left, -1 right),
+    LPS mm; from area-weighted samples, so two triangulations of one surface agree."""
+    p, _ = trimesh.sample.sample_surface(mesh, 200_000, seed=0)
+    p = p[sign * p[:, 0] > 20]
+    top = p[np.argmax(p[:, 2])]
+    return p[np.linalg.norm(p - top, axis=1) < 6].mean(axis=0)
 
 
 def _lower_border_step(rep, ref, p, n):
@@ -207,7 +209,11 @@ def test_one_stump_defect_is_mirrored_with_condyle_in_its_joint(mandible, plane)
     d = DefectSettings(planes=[plane], side="left")
     cut, region = _cut(mandible, d)
     assert region.kind == "one_stump" and len(cut.split()) == 1
-    rep, _, report = repair_model(cut, d, FAST)
+    # With half the jaw gone the plane rests on the arch left, and 3000 samples (FAST) or the
+    # default 6000 leave it up to 1 deg off on some draws even on this exactly symmetric jaw
+    # (1 of 8 seeds at 6000; 0.008 deg at most over 4 seeds with 12000): 1.8 mm at the condyle.
+    rs = RepairSettings(symmetry=SymmetrySettings(n_samples=12000))
+    rep, _, report = repair_model(cut, d, rs)
     assert report["position"] == 1 and report["method"] == "mirror"
     assert report["local_registration"] == "not used (one stump)"
     assert rep.is_volume and len(rep.split(only_watertight=False)) == 1

@@ -366,8 +366,26 @@ def sweep_sections(sec_a: StumpSection, sec_b: StumpSection, n_sections=40, n_po
     return Sweep(np.asarray(rings), curve, s)
 
 
+def _cap_triangles(ring: np.ndarray) -> np.ndarray:
+    """(k, 3) indices into ``ring`` (n, 3) triangulating the polygon it bounds, in the ring's
+    best-fit plane. A bone section is not star-shaped (the lingual notch at the symphysis), so a
+    fan from its centroid folds over itself there: the ring is triangulated as the polygon it is."""
+    import manifold3d as m3
+
+    q = ring - ring.mean(axis=0)
+    _, _, vt = np.linalg.svd(q, full_matrices=False)
+    xy = np.c_[q @ vt[0], q @ vt[1]]
+    area = 0.5 * (np.dot(xy[:, 0], np.roll(xy[:, 1], -1)) - np.dot(xy[:, 1], np.roll(xy[:, 0], -1)))
+    if area >= 0:
+        return np.asarray(m3.triangulate([xy]), dtype=np.int64)
+    n = len(ring)
+    tri = np.asarray(m3.triangulate([xy[::-1]]), dtype=np.int64)
+    return (n - 1 - tri)[:, ::-1]      # back to the ring's order, same turning as the ring
+
+
 def loft_mesh(sweep: Sweep) -> trimesh.Trimesh:
-    """Closed triangle mesh of a sweep: quads between rings, fan caps at both ends."""
+    """Closed triangle mesh of a sweep: quads between rings, the end rings capped by polygon
+    triangulation (:func:`_cap_triangles`), outward normals."""
     rings = sweep.rings
     ns, npnt, _ = rings.shape
     verts = rings.reshape(-1, 3)
@@ -378,12 +396,13 @@ def loft_mesh(sweep: Sweep) -> trimesh.Trimesh:
         a1, b1 = np.roll(a, -1), np.roll(b, -1)
         faces.append(np.c_[a, a1, b1])
         faces.append(np.c_[a, b1, b])
-    c0 = len(verts)
-    c1 = c0 + 1
-    verts = np.vstack([verts, rings[0].mean(axis=0), rings[-1].mean(axis=0)])
-    faces.append(np.c_[np.full(npnt, c0), np.roll(idx[0], -1), idx[0]])
-    faces.append(np.c_[np.full(npnt, c1), idx[-1], np.roll(idx[-1], -1)])
+    # a cap must run against its ring's side faces: the first cap against the ring's order
+    # (the side faces hold edges a -> a1), the last one with it (they hold b1 -> b)
+    faces.append(idx[0][_cap_triangles(rings[0])][:, ::-1])
+    faces.append(idx[-1][_cap_triangles(rings[-1])])
     mesh = trimesh.Trimesh(verts, np.vstack(faces), process=True)
+    if not mesh.is_winding_consistent:
+        trimesh.repair.fix_winding(mesh)
     if mesh.volume < 0:
         mesh.invert()
     return mesh

@@ -19,6 +19,7 @@ import trimesh
 from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import connected_components
 
+from . import tolerances as tol
 from .errors import QAError
 
 
@@ -149,17 +150,79 @@ def shells(man) -> list:
     return out
 
 
-def self_intersecting_faces(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(m,) bool: the faces that cross another face of the mesh (pymeshlab's face-face test).
+def self_intersecting_faces(vertices: np.ndarray, faces: np.ndarray,
+                            depth: float = tol.SELF_INTERSECTION_DEPTH_MM) -> np.ndarray:
+    """(m,) bool: the faces that cross another face of the mesh by more than ``depth`` (mm).
 
     A closed, consistently oriented surface can still cross itself (a fold): ``is_volume`` does
-    not see it, manifold3d 3.x builds a Manifold from it, and a Boolean or a print carries it."""
+    not see it, manifold3d 3.x builds a Manifold from it, and a Boolean or a print carries it.
+    pymeshlab's face-face test picks the candidates; it also flags rounding (coplanar triangles
+    of a flat face, slivers touching within float precision), so each candidate pair is confirmed
+    by :func:`_crossing_pairs` at ``depth``."""
     import pymeshlab
 
+    vertices = np.asarray(vertices, float)
+    faces = np.asarray(faces, np.int64)
     ms = pymeshlab.MeshSet()
-    ms.add_mesh(pymeshlab.Mesh(np.asarray(vertices, float), np.asarray(faces, np.int32)))
+    ms.add_mesh(pymeshlab.Mesh(vertices, faces.astype(np.int32)))
     ms.compute_selection_by_self_intersections_per_face()
-    return np.asarray(ms.current_mesh().face_selection_array(), bool)
+    cand = np.flatnonzero(ms.current_mesh().face_selection_array())
+    out = np.zeros(len(faces), bool)
+    if len(cand) < 2:
+        return out
+    tri = vertices[faces[cand]]
+    lo, hi = tri.min(axis=1), tri.max(axis=1)
+    from scipy.spatial import cKDTree
+
+    centre, half = (lo + hi) / 2, (hi - lo) / 2
+    pairs = cKDTree(centre).query_pairs(2 * float(np.linalg.norm(half, axis=1).max()) + depth, output_type="ndarray")
+    if len(pairs) == 0:
+        return out
+    i, j = pairs[:, 0], pairs[:, 1]
+    keep = np.all((lo[i] <= hi[j] + depth) & (lo[j] <= hi[i] + depth), axis=1)
+    i, j = i[keep], j[keep]
+    hit = _crossing_pairs(tri[i], tri[j], depth)
+    out[cand[i[hit]]] = True
+    out[cand[j[hit]]] = True
+    return out
+
+
+def _crossing_pairs(A: np.ndarray, B: np.ndarray, depth: float) -> np.ndarray:
+    """(k,) bool for triangle pairs A, B (k, 3, 3): each triangle reaches more than ``depth`` to
+    both sides of the other's plane and their segments on the two planes' common line overlap by
+    more than ``depth`` (the interval test of Möller's triangle-triangle intersection, with a
+    margin instead of exact signs; a shared vertex or edge is not a crossing)."""
+    def plane(T):
+        n = np.cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 0])
+        ln = np.linalg.norm(n, axis=1, keepdims=True)
+        return np.divide(n, ln, out=np.zeros_like(n), where=ln > 0), ln[:, 0] > 0
+
+    nA, okA = plane(A)
+    nB, okB = plane(B)
+    dB = np.einsum("kij,kj->ki", B - A[:, :1], nA)   # B's corners off A's plane
+    dA = np.einsum("kij,kj->ki", A - B[:, :1], nB)
+    straddle = (dA.max(1) > depth) & (dA.min(1) < -depth) & (dB.max(1) > depth) & (dB.min(1) < -depth)
+    line = np.cross(nA, nB)
+    ll = np.linalg.norm(line, axis=1, keepdims=True)
+    ok = straddle & okA & okB & (ll[:, 0] > 1e-9)
+    line = np.divide(line, ll, out=np.zeros_like(line), where=ll > 0)
+
+    def interval(T, d):
+        lo = np.full(len(T), np.inf)
+        hi = np.full(len(T), -np.inf)
+        for a, b in ((0, 1), (1, 2), (2, 0)):
+            da, db = d[:, a], d[:, b]
+            cross = (da * db) <= 0
+            w = np.divide(da, da - db, out=np.zeros_like(da), where=(da - db) != 0)
+            p = T[:, a] + w[:, None] * (T[:, b] - T[:, a])
+            t = np.einsum("kj,kj->k", p, line)
+            lo = np.where(cross, np.minimum(lo, t), lo)
+            hi = np.where(cross, np.maximum(hi, t), hi)
+        return lo, hi
+
+    loA, hiA = interval(A, dA)
+    loB, hiB = interval(B, dB)
+    return ok & ((np.minimum(hiA, hiB) - np.maximum(loA, loB)) > depth)
 
 
 def signed_volume(vertices: np.ndarray, faces: np.ndarray, chunk: int = 2_000_000) -> float:

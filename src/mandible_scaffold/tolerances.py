@@ -23,6 +23,22 @@ BONE_HU_MAX = 3071.0
 #: Relative volume tolerance used when comparing a mesh to its voxel mask.
 MESH_VOLUME_REL_TOL = 0.02
 
+#: Self-intersection (meshqa.self_intersecting_faces): two faces cross when each reaches more
+#: than this far (mm) to both sides of the other's plane and their intersection segments overlap
+#: by more than it. Shallower contacts are rounding: pymeshlab's face-face test flags the
+#: coplanar triangles of a flat cap in a tilted frame (27-88 faces of a 96-gon prism's two caps)
+#: and ε-touching Boolean slivers; 1 µm is 30 times manifold3d's own tolerance on a mandible
+#: (3.4e-5 mm) and far below a printer's resolution.
+SELF_INTERSECTION_DEPTH_MM = 1e-3
+#: A Boolean's result is simplified (manifold3d ``simplify``) at this tolerance (mm) before it is
+#: written: edges it collapses move the surface by less, and vertices closer than float32
+#: resolution (6e-5 mm at 500-1000 mm from the origin), which a binary STL would weld into a
+#: non-manifold edge, are merged first.
+BOOLEAN_SIMPLIFY_MM = 1e-4
+#: Shells of a Boolean's result below this volume (mm³; a 0.1 mm cube) are dust where a cut plane
+#: grazes the surface, not pieces of bone: counted apart, never as cavities or fragments.
+BOOLEAN_DUST_MM3 = 1e-3
+
 #: In-plane offset between consecutive slice origins, as a fraction of a pixel, above
 #: which the slices are shifted in-plane onto a common orthogonal grid (gantry tilt).
 SLICE_INPLANE_OFFSET_TOL_PX = 0.1
