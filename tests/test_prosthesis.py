@@ -288,3 +288,19 @@ def test_midline_teeth_removed_at_the_stump_crest(midline):
     # without removal the crowns are there: the check can fail
     kept, _ = make_prosthesis(midline["repair"], midline["region"], ProsthesisSettings(teeth="none"))
     assert truth_crowns_left(kept, ph)[1] > 0.5 * truth
+
+
+def test_boolean_dust_is_not_a_fragment_or_a_cavity():
+    """A Boolean leaves shells of ~1e-9 mm³ where a cut plane grazes the surface (the phantom_midline
+    sample: three): they are counted as slivers, while a real small piece is still a fragment."""
+    from mandible_scaffold.prosthesis import _solid
+
+    body = m3.Manifold.cube([20.0, 20.0, 20.0])
+    dust = m3.Manifold.cube([1e-3, 1e-3, 1e-3]).translate([30.0, 0.0, 0.0])      # 1e-9 mm³
+    piece = m3.Manifold.cube([1.0, 1.0, 1.0]).translate([40.0, 0.0, 0.0])        # 1 mm³
+    hollow = m3.Manifold.cube([1e-3, 1e-3, 1e-3]).translate([10.0, 10.0, 10.0])  # dust cavity
+    out, info = _solid(m3.Manifold.batch_boolean([body, dust, piece], m3.OpType.Add) - hollow, 5.0, "test")
+    assert info["slivers"] == 2
+    assert info["fragments"] == 1 and info["fragments_mm3"] == pytest.approx(1.0)
+    assert info["cavities"] == 0
+    assert out.volume() == pytest.approx(8000.0, abs=1e-6)

@@ -53,14 +53,20 @@ STAGE = "prosthesis"
 
 
 def _solid(man, min_fragment: float, what: str):
-    """Drop internal cavities (negative shells) and small pieces; returns (manifold, info)."""
+    """Drop internal cavities (negative shells) and small pieces; returns (manifold, info).
+
+    Shells under ``tol.BOOLEAN_DUST_MM3`` are Boolean dust (where a cut plane grazes the surface:
+    1e-9 mm³ pieces on the phantom_midline sample), counted as ``slivers``, not as cavities or
+    fragments of bone."""
     import manifold3d as m3
 
     comps = shells(man)
+    dust = [c for c in comps if abs(c.volume()) < tol.BOOLEAN_DUST_MM3]
+    comps = [c for c in comps if abs(c.volume()) >= tol.BOOLEAN_DUST_MM3]
     cav = [c for c in comps if c.volume() < 0]
     pos = [c for c in comps if c.volume() > 0]
     info = {"cavities": len(cav), "cavities_mm3": float(-sum(c.volume() for c in cav)),
-            "fragments": 0, "fragments_mm3": 0.0, "islands_in_cavities": 0}
+            "fragments": 0, "fragments_mm3": 0.0, "islands_in_cavities": 0, "slivers": len(dust)}
     if not pos:
         return None, info
     filled = m3.Manifold.batch_boolean(pos, m3.OpType.Add) if len(pos) > 1 else pos[0]
@@ -522,6 +528,11 @@ def make_prosthesis(repair: trimesh.Trimesh, region: DefectRegion, settings: Pro
         raise QAError(f"{STAGE}: the result is empty after removing the teeth and pieces below "
                       f"prosthesis.min_fragment_mm3 = {s.min_fragment_mm3} mm³")
     info = _merge(info, info2)
+    # The Booleans leave vertices closer than float32 resolution (where the cut meets the seam's
+    # slivers): the STL rounds them into one and its solid opens (the phantom_midline sample: 16
+    # vertices, 26 faces). Collapsing what moves the surface less than that keeps the STL closed.
+    faces_before = int(part.num_tri())
+    part = check_manifold(part.simplify(tol.BOOLEAN_SIMPLIFY_MM), "prosthesis: simplified at STL precision")
     mesh = to_trimesh(part)
     mesh.fix_normals()
     qa = require_qa(mesh, STAGE, max_shells=s.max_shells)
@@ -535,7 +546,9 @@ def make_prosthesis(repair: trimesh.Trimesh, region: DefectRegion, settings: Pro
                      "islands_inside": info["islands_in_cavities"]},
         "fragments": {"count": info["fragments"], "volume_mm3": info["fragments_mm3"],
                       "min_fragment_mm3": s.min_fragment_mm3},
+        "boolean_slivers": info["slivers"],
         "shells": qa["shells"],
+        "simplified_faces": faces_before - int(part.num_tri()),
         "qa": qa,
     }
     log.info("prosthesis: %.0f mm³ (teeth %s: %.0f mm³ removed; %d cavities, %.0f mm³)", report["volume_mm3"],
