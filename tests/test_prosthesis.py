@@ -304,3 +304,21 @@ def test_boolean_dust_is_not_a_fragment_or_a_cavity():
     assert info["fragments"] == 1 and info["fragments_mm3"] == pytest.approx(1.0)
     assert info["cavities"] == 0
     assert out.volume() == pytest.approx(8000.0, abs=1e-6)
+
+
+def test_a_fold_in_the_repair_is_counted_and_warned_in_the_prosthesis(case):
+    """A repair that crosses itself inside the region (one vertex pushed out through the far side of
+    the bone) hands the fold on to the printed part: counted and said; the clean phantom has none."""
+    s = ProsthesisSettings(teeth="plane", occlusal_plane={"point": (0, 0, -9.0), "normal": (0, 0, 1)})
+    _, clean = make_prosthesis(case["repair"], case["region"], s)
+    assert clean["self_intersecting_faces"] == 0 and clean["warnings"] == []
+    folded = case["repair"].copy()
+    inside = case["region"].contains(folded.vertices)
+    centre = folded.vertices[inside].mean(axis=0)
+    k = np.flatnonzero(inside)[np.argmin(np.linalg.norm(folded.vertices[inside] - centre, axis=1))]
+    folded.vertices[k] -= 12.0 * folded.vertex_normals[k]
+    assert folded.is_volume                                     # closed and oriented: no other check sees it
+    _, rep = make_prosthesis(folded, case["region"], s)
+    assert rep["self_intersecting_faces"] >= 3
+    assert [w["code"] for w in rep["warnings"]] == ["prosthesis_self_intersecting"]
+    assert not rep["warnings"][0]["serious"]

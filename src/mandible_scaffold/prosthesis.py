@@ -40,7 +40,7 @@ from scipy import ndimage as ndi
 from . import tolerances as tol
 from .defect import DefectRegion, check_manifold, to_manifold, to_trimesh, unit
 from .errors import InputError, QAError
-from .meshqa import require_qa, shells
+from .meshqa import require_qa, self_intersecting_faces, shells
 from .config import ProsthesisSettings
 from .volume import Volume
 
@@ -536,6 +536,18 @@ def make_prosthesis(repair: trimesh.Trimesh, region: DefectRegion, settings: Pro
     mesh = to_trimesh(part)
     mesh.fix_normals()
     qa = require_qa(mesh, STAGE, max_shells=s.max_shells)
+    # the printed part: a fold the repair left inside the region survives every Boolean after it
+    crossing = int(self_intersecting_faces(mesh.vertices, mesh.faces).sum())
+    warns = []
+    if crossing:
+        from .checks import warning
+
+        warns.append(warning(
+            "prosthesis_self_intersecting", f"the prosthesis crosses itself at {crossing} faces (more than "
+            f"{tol.SELF_INTERSECTION_DEPTH_MM * 1000:.0f} µm deep): it is closed, but the scaffold and the print carry "
+            "the fold; see repair.qa.json (self_intersecting_faces) and look at the repair inside the region",
+            serious=False))
+        log.warning("%s", warns[-1]["message"])
     report = {
         "volume_mm3": float(mesh.volume),
         "cut_volume_mm3": cut_volume,
@@ -547,6 +559,8 @@ def make_prosthesis(repair: trimesh.Trimesh, region: DefectRegion, settings: Pro
         "fragments": {"count": info["fragments"], "volume_mm3": info["fragments_mm3"],
                       "min_fragment_mm3": s.min_fragment_mm3},
         "boolean_slivers": info["slivers"],
+        "self_intersecting_faces": crossing,
+        "warnings": warns,
         "shells": qa["shells"],
         "simplified_faces": faces_before - int(part.num_tri()),
         "qa": qa,
