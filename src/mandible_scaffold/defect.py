@@ -401,8 +401,6 @@ def loft_mesh(sweep: Sweep) -> trimesh.Trimesh:
     faces.append(idx[0][_cap_triangles(rings[0])][:, ::-1])
     faces.append(idx[-1][_cap_triangles(rings[-1])])
     mesh = trimesh.Trimesh(verts, np.vstack(faces), process=True)
-    if not mesh.is_winding_consistent:
-        trimesh.repair.fix_winding(mesh)
     if mesh.volume < 0:
         mesh.invert()
     return mesh

@@ -171,16 +171,17 @@ def self_intersecting_faces(vertices: np.ndarray, faces: np.ndarray,
     if len(cand) < 2:
         return out
     tri = vertices[faces[cand]]
-    lo, hi = tri.min(axis=1), tri.max(axis=1)
-    from scipy.spatial import cKDTree
+    lo, hi = tri.min(axis=1) - depth, tri.max(axis=1) + depth
+    # pairs of candidates whose boxes overlap (an R-tree: a few large flat faces among the
+    # candidates do not make every pair a neighbour)
+    from rtree import index
 
-    centre, half = (lo + hi) / 2, (hi - lo) / 2
-    pairs = cKDTree(centre).query_pairs(2 * float(np.linalg.norm(half, axis=1).max()) + depth, output_type="ndarray")
-    if len(pairs) == 0:
+    prop = index.Property(dimension=3)
+    tree = index.Index(((k, (*lo[k], *hi[k]), None) for k in range(len(cand))), properties=prop)
+    hits = [(k, m) for k in range(len(cand)) for m in tree.intersection((*lo[k], *hi[k])) if m > k]
+    if not hits:
         return out
-    i, j = pairs[:, 0], pairs[:, 1]
-    keep = np.all((lo[i] <= hi[j] + depth) & (lo[j] <= hi[i] + depth), axis=1)
-    i, j = i[keep], j[keep]
+    i, j = np.asarray(hits, np.int64).T
     hit = _crossing_pairs(tri[i], tri[j], depth)
     out[cand[i[hit]]] = True
     out[cand[j[hit]]] = True
