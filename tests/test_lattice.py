@@ -290,3 +290,66 @@ def test_sliver_voids_are_told_from_enclosed_pores():
     shell_vol = np.array([p.volume for p in parts])
     assert shell_vol[1] < 0 and shell_vol[2] < 0
     assert _sliver_voids(verts, faces, face_shell, shell_vol, np.array([1, 2])).tolist() == [1]
+
+
+# --------------------------------------------------------------------------- surface cells: exact test
+
+
+def _clip_meets(tri, centre, half):
+    """Reference for triangles_meet_boxes: clip the triangle by the box's six planes (Sutherland-
+    Hodgman); something is left iff the two meet."""
+    poly = [np.asarray(p, float) - centre for p in tri]
+    for axis in range(3):
+        for sign in (1.0, -1.0):
+            out = []
+            for i, a in enumerate(poly):
+                b = poly[(i + 1) % len(poly)]
+                da, db = half - sign * a[axis], half - sign * b[axis]
+                if da >= 0:
+                    out.append(a)
+                if (da >= 0) != (db >= 0):
+                    out.append(a + (b - a) * (da / (da - db)))
+            poly = out
+            if not poly:
+                return False
+    return True
+
+
+def test_triangle_box_test_agrees_with_clipping():
+    rng = np.random.default_rng(3)
+    tri = rng.uniform(-2.0, 2.0, (3000, 3, 3)) * rng.uniform(0.1, 1.5, (3000, 1, 1))
+    centre = rng.uniform(-1.0, 1.0, (3000, 3))
+    got = L.triangles_meet_boxes(tri, centre, 0.5)
+    # cases within 1e-6 of touching are either answer; all others must agree with the clip
+    grown = np.array([_clip_meets(t, c, 0.5 + 1e-6) for t, c in zip(tri, centre)])
+    shrunk = np.array([_clip_meets(t, c, 0.5 - 1e-6) for t, c in zip(tri, centre)])
+    sure = grown == shrunk
+    assert sure.sum() > 2900 and 0.1 < grown.mean() < 0.9
+    assert np.array_equal(got[sure], grown[sure])
+
+
+def test_surface_cells_follow_the_surface_not_its_triangulation():
+    # a box turned 45 deg about two axes: its big faces' bounding boxes span whole slabs of cells
+    box = trimesh.creation.box(extents=(12.0, 9.0, 7.0))
+    box.apply_transform(trimesh.transformations.euler_matrix(0.6, 0.7, 0.3))
+    t, origin = 1.0, np.array([0.1, 0.2, 0.3])
+    cls = L.classify_cells(box.vertices, box.faces, origin, t)
+    fine = box.subdivide().subdivide().subdivide()
+    cls_fine = L.classify_cells(fine.vertices, fine.faces, origin, t)
+    assert np.array_equal(cls["surface"], cls_fine["surface"])
+    assert np.array_equal(cls["interior"], cls_fine["interior"])
+    # every cell left out of the Boolean is farther from the surface than its grown box reaches,
+    # and every surface cell is close to it
+    half = 0.5 * t + L.tol.LATTICE_CELL_MARGIN_REL * t
+    q = np.argwhere(np.ones(tuple(cls["shape"]), bool))
+    centres = origin + (q + cls["offset"]) * t
+    dist = np.abs(trimesh.proximity.signed_distance(fine, centres))
+    s = cls["surface"].ravel()
+    assert dist[~s].min() > half and dist[s].max() <= np.sqrt(3) * half
+    inside = box.contains(centres)
+    assert np.array_equal(cls["interior"].ravel(), inside & ~s)
+    # the bounding-box rule would have sent far more cells through the Boolean
+    assert s.sum() < 0.7 * len(np.unique(np.concatenate([
+        np.argwhere(np.ones(np.floor((tr.max(0) + half - origin) / t + 0.5).astype(int)
+                            - np.floor((tr.min(0) - half - origin) / t + 0.5).astype(int) + 1, bool))
+        + np.floor((tr.min(0) - half - origin) / t + 0.5).astype(int) for tr in box.vertices[box.faces]]), axis=0))

@@ -17,8 +17,8 @@ global id, so the rings match exactly and no geometric tolerance is involved. Wa
 neighbour are closed by the disc (an n-gon fan), so any set of cells gives a closed, oriented
 2-manifold solid equal to the union of the channels restricted to those cells.
 
-Only cells that meet the prosthesis are tiled. Cells whose box (grown by a margin) touches a surface
-triangle's bounding box are *surface cells*; the other cells form regions that are wholly inside or
+Only cells that meet the prosthesis are tiled. Cells whose box (grown by a margin) meets a surface
+triangle are *surface cells*; the other cells form regions that are wholly inside or
 wholly outside (tested with a few probe points per region). Only the surface cells' negative goes
 through the single manifold3d subtraction; the *interior cells* are far from the prosthesis surface,
 so their part of the scaffold is just their channel walls, turned inside out: those are tiled
@@ -638,32 +638,72 @@ def _cell_range(lo: np.ndarray, hi: np.ndarray, origin: np.ndarray, t: float, ma
     return i0, i1
 
 
+def triangles_meet_boxes(tri: np.ndarray, centre: np.ndarray, half: float) -> np.ndarray:
+    """(m,) bool: does triangle ``tri[i]`` (m, 3, 3) meet the axis-aligned cube of half-width ``half``
+    centred on ``centre[i]`` (m, 3)? Separating-axis test (Akenine-Möller): the box's three axes,
+    the triangle's normal and the nine edge × axis cross products; touching counts as meeting.
+    A degenerate triangle is tested by its bounding box alone (conservative)."""
+    v = tri - centre[:, None, :]
+    meet = (v.min(axis=1) <= half).all(axis=1) & (v.max(axis=1) >= -half).all(axis=1)
+    e = (v[:, 1] - v[:, 0], v[:, 2] - v[:, 1], v[:, 0] - v[:, 2])
+    nrm = np.cross(e[0], e[1])
+    meet &= np.abs(np.einsum("ij,ij->i", nrm, v[:, 0])) <= half * np.abs(nrm).sum(axis=1)
+    for edge in e:
+        for axis in range(3):
+            a = np.zeros_like(edge)          # edge x unit(axis), written out
+            a[:, (axis + 1) % 3] = edge[:, (axis + 2) % 3]
+            a[:, (axis + 2) % 3] = -edge[:, (axis + 1) % 3]
+            proj = np.einsum("mkj,mj->mk", v, a)
+            reach = half * np.abs(a).sum(axis=1)
+            meet &= (proj.min(axis=1) <= reach) & (proj.max(axis=1) >= -reach)
+    return meet
+
+
+def _surface_cell_mask(tri: np.ndarray, origin: np.ndarray, t: float, margin: float, i0: np.ndarray,
+                       shape, pairs_per_chunk: int = 400_000) -> np.ndarray:
+    """Cells (grid ``shape`` from cell ``i0``) whose box grown by ``margin`` meets a triangle of ``tri``.
+
+    Candidates are the cells of each triangle's bounding box; each (triangle, cell) pair is then
+    decided by :func:`triangles_meet_boxes`. The result depends on the surface, not on how it is
+    triangulated: a long triangle across the lattice's diagonal marks only the cells it passes
+    through, not its whole bounding box."""
+    surf = np.zeros(tuple(shape), bool)
+    tlo = np.floor((tri.min(axis=1) - margin - origin) / t + 0.5).astype(np.int64) - i0
+    thi = np.floor((tri.max(axis=1) + margin - origin) / t + 0.5).astype(np.int64) - i0
+    span = thi - tlo + 1
+    count = span.prod(axis=1)
+    ends = np.cumsum(count)
+    start = 0
+    while start < len(tri):
+        stop = max(int(np.searchsorted(ends, ends[start] - count[start] + pairs_per_chunk, side="right")), start + 1)
+        idx = np.arange(start, stop)
+        c = count[idx]
+        which = np.repeat(idx, c)
+        k = np.arange(int(c.sum())) - np.repeat(np.cumsum(c) - c, c)
+        sy, sz = span[which, 1], span[which, 2]
+        q = tlo[which] + np.stack([k // (sy * sz), (k // sz) % sy, k % sz], axis=1)
+        hit = triangles_meet_boxes(tri[which], origin + (q + i0) * t, 0.5 * t + margin)
+        q = q[hit]
+        surf[q[:, 0], q[:, 1], q[:, 2]] = True
+        start = stop
+    return surf
+
+
 def classify_cells(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray, t: float) -> dict:
     """Surface and interior cells of a closed mesh given in the lattice frame.
 
-    Surface cells: box grown by ``LATTICE_CELL_MARGIN_REL * t`` meets a triangle's bounding box.
-    The remaining cells form 6-connected regions that are wholly inside or outside; a few probe
-    nodes per region decide (majority of winding number > 1/2; the nodes are at least t/2 from the
-    surface, so the winding number is far from 1/2).
+    Surface cells: the cell's box grown by ``LATTICE_CELL_MARGIN_REL * t`` meets a surface triangle
+    (:func:`_surface_cell_mask`). The remaining cells form 6-connected regions that are wholly inside
+    or outside (two face-adjacent cells whose grown boxes the surface misses lie on one side of it);
+    a few probe nodes per region decide (majority of winding number > 1/2; the nodes are more than
+    t/2 from the surface, so the winding number is far from 1/2).
     """
     margin = tol.LATTICE_CELL_MARGIN_REL * t
     lo, hi = vertices.min(axis=0), vertices.max(axis=0)
     i0, i1 = _cell_range(lo, hi, origin, t, margin)
     i0, i1 = i0 - 1, i1 + 1                       # one layer of outside cells all round
     shape = i1 - i0 + 1
-    surf = np.zeros(tuple(shape), bool)
-    tri = vertices[faces]
-    tlo = np.floor((tri.min(axis=1) - margin - origin) / t + 0.5).astype(np.int64) - i0
-    thi = np.floor((tri.max(axis=1) + margin - origin) / t + 0.5).astype(np.int64) - i0
-    span = thi - tlo
-    code = (span[:, 0] * 1_000_003 + span[:, 1]) * 1_000_003 + span[:, 2]
-    for cd in np.unique(code):
-        sel = code == cd
-        d = span[np.argmax(sel)]
-        base = tlo[sel]
-        for off in np.ndindex(*(d + 1)):
-            qq = base + np.asarray(off)
-            surf[qq[:, 0], qq[:, 1], qq[:, 2]] = True
+    surf = _surface_cell_mask(vertices[faces], origin, t, margin, i0, shape)
     lab, nlab = ndi.label(~surf)
     inside = np.zeros(nlab + 1, bool)
     border = np.unique(np.concatenate([lab[0].ravel(), lab[-1].ravel(), lab[:, 0].ravel(), lab[:, -1].ravel(),
