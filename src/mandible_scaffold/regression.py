@@ -45,9 +45,14 @@ triangulation, ICP convergence) while catching real changes of method:
   the settings alone; 0.01 for the accuracy ratios (a ratio of two porosities);
 * mid-sagittal plane: 0.25 deg between normals (the phantom's plane is known to better than 0.01
   deg), 0.25 mm for its offset from the origin, 0.05 mm for the RMS asymmetry, 0.02 for confidence;
-* counts that follow the geometry (triangles, lattice cells, genus), relative: 2 % (manifold3d 4.0,
-  not yet allowed by the pin, gives the phantom scaffolds 2.8-2.9 % fewer triangles, 191-193 interior
-  cells for 197 and up to 6 prosthesis fragments for 1: these files are made with 3.5);
+* counts that follow the geometry (lattice cells, genus), relative: 2 %; the scaffold's triangles,
+  relative: 5 %. manifold3d versions triangulate the same surface differently: on the phantom
+  midline prosthesis 3.5 builds 8142 triangles from the 8148 it is given and ``simplify(1e-4)``
+  leaves 8006, where 4.0 keeps 8148 and leaves 7938; the lattice's walls cut every prosthesis
+  triangle they cross, so the phantom scaffolds have 0.7-2.4 % fewer triangles under 4.0 (volumes
+  and porosity within their tolerances). The cells follow the surface, not its triangles
+  (``lattice.classify_cells``): under 4.0 they differ by under 1 % (644 / 232 surface / interior
+  cells for 648 / 230 on phantom_left). These files are made with 3.5;
 * small pieces dropped from the prosthesis (under ``prosthesis.min_fragment_mm3``), absolute: 1. They
   are slivers of the Booleans along the cuts: on the phantom midline case one machine left one and
   another none, with the same package versions (the CPU's floating point);
@@ -133,7 +138,7 @@ TOLERANCES: list[tuple[str, dict]] = [
     ("plane.rms_mm", {"abs": 0.05}),
     ("plane.confidence", {"abs": 0.02}),
     ("prosthesis.teeth.removed_mm3", {"rel": 0.05}),
-    ("scaffold.triangles", {"rel": 0.02}),
+    ("scaffold.triangles", {"rel": 0.05}),
     ("scaffold.cells.*", {"rel": 0.02}),
     ("qa.*.genus", {"rel": 0.02}),
     ("prosthesis.fragments", {"abs": 1}),
