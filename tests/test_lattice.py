@@ -353,3 +353,33 @@ def test_surface_cells_follow_the_surface_not_its_triangulation():
         np.argwhere(np.ones(np.floor((tr.max(0) + half - origin) / t + 0.5).astype(int)
                             - np.floor((tr.min(0) - half - origin) / t + 0.5).astype(int) + 1, bool))
         + np.floor((tr.min(0) - half - origin) / t + 0.5).astype(int) for tr in box.vertices[box.faces]]), axis=0))
+
+
+def test_vertices_an_stl_would_weld_are_moved_apart():
+    from mandible_scaffold.meshqa import snap_to_stl_precision
+
+    # two cubes touching along an edge (each with its own vertices there: closed in float64, a
+    # non-manifold edge once an STL welds them), and two more whose shared edge is 0.1 nm off, below
+    # float32 resolution there
+    a = trimesh.creation.box(extents=(1, 1, 1))
+    b = a.copy()
+    b.apply_translation((1, 1, 0))
+    c = a.copy()
+    c.apply_translation((3, 3 + 1e-7, 0))
+    d = a.copy()
+    d.apply_translation((4, 4, 0))
+    mesh = trimesh.util.concatenate([a, b, c, d])
+    V, F = np.asarray(mesh.vertices, float), np.asarray(mesh.faces)
+    assert L.edges_paired(F, len(V))
+    assert not L.edges_paired(np.asarray(snap_to_stl_precision(trimesh.Trimesh(V, F, process=False)).faces),
+                              len(V))
+    V2, moved = L._stl_safe(V, F)
+    assert moved == 4
+    step = np.linalg.norm(V2 - V, axis=1)
+    assert np.count_nonzero(step) == 4 and np.allclose(step[step > 0], L.tol.BOOLEAN_SIMPLIFY_MM)
+    snapped = snap_to_stl_precision(trimesh.Trimesh(V2, F, process=False))
+    assert len(snapped.vertices) == len(V) and snapped.is_volume
+    assert abs(snapped.volume - 4.0) < 1e-3
+    # nothing to weld: the same array back
+    V3, moved = L._stl_safe(np.asarray(a.vertices), np.asarray(a.faces))
+    assert moved == 0 and np.array_equal(V3, a.vertices)
