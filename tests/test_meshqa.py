@@ -300,3 +300,35 @@ def test_loft_caps_triangulate_a_non_star_section_without_overlap():
     cap = np.abs(m.face_normals[:, 2]) > 0.999
     assert m.area_faces[cap].sum() == pytest.approx(2 * area, rel=1e-9)
     assert len(m.vertices) == rings.shape[0] * rings.shape[1]     # no centre vertex
+
+
+def test_vertices_an_stl_would_weld_are_moved_apart():
+    from mandible_scaffold.lattice import edges_paired
+    from mandible_scaffold.meshqa import separate_float32_coincident, snap_to_stl_precision
+    from mandible_scaffold.tolerances import BOOLEAN_SIMPLIFY_MM
+
+    # two cubes touching along an edge (each with its own vertices there: closed in float64, a
+    # non-manifold edge once an STL welds them), and two more whose shared edge is 0.1 nm off, below
+    # float32 resolution there
+    a = trimesh.creation.box(extents=(1, 1, 1))
+    b = a.copy()
+    b.apply_translation((1, 1, 0))
+    c = a.copy()
+    c.apply_translation((3, 3 + 1e-7, 0))
+    d = a.copy()
+    d.apply_translation((4, 4, 0))
+    mesh = trimesh.util.concatenate([a, b, c, d])
+    V, F = np.asarray(mesh.vertices, float), np.asarray(mesh.faces)
+    assert edges_paired(F, len(V))
+    assert not edges_paired(np.asarray(snap_to_stl_precision(trimesh.Trimesh(V, F, process=False)).faces),
+                          len(V))
+    V2, moved = separate_float32_coincident(V, F)
+    assert moved == 4
+    step = np.linalg.norm(V2 - V, axis=1)
+    assert np.count_nonzero(step) == 4 and np.allclose(step[step > 0], BOOLEAN_SIMPLIFY_MM)
+    snapped = snap_to_stl_precision(trimesh.Trimesh(V2, F, process=False))
+    assert len(snapped.vertices) == len(V) and snapped.is_volume
+    assert abs(snapped.volume - 4.0) < 1e-3
+    # nothing to weld: the same array back
+    V3, moved = separate_float32_coincident(np.asarray(a.vertices), np.asarray(a.faces))
+    assert moved == 0 and np.array_equal(V3, a.vertices)

@@ -52,7 +52,7 @@ from scipy.spatial.transform import Rotation
 
 from . import tolerances as tol
 from .errors import ConfigError, InputError, QAError
-from .meshqa import manifold_refusals, shells, signed_volume, weld_float32
+from .meshqa import manifold_refusals, separate_float32_coincident, shells, signed_volume
 from .config import LatticeSettings, parse_lattice
 
 SettingsLike = Union[LatticeSettings, dict]
@@ -937,36 +937,6 @@ def match_rows(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     return np.where(ok, cand, -1)
 
 
-def _stl_safe(S_v: np.ndarray, S_f: np.ndarray) -> tuple[np.ndarray, int]:
-    """The Boolean result's vertices (V, 3), with those that share a float32 position moved apart;
-    returns (vertices, number moved).
-
-    Where a channel grazes the prosthesis surface manifold3d can leave distinct vertices a few
-    nanometres apart, or at one position where two sheets of the surface touch (phantom_left at
-    r 0.25, t 0.8: three pairs 0.9-3.5 nm apart in 3 M triangles). The float64 mesh is closed, but a
-    binary STL welds each pair and two edges then share four faces. All but the first vertex of each
-    such group move by ``tol.BOOLEAN_SIMPLIFY_MM`` towards the centroid of their own faces (into their
-    own sheet), so the STL keeps them apart; far below any print resolution. Only the surface-cell
-    result can hold such groups (the interior tiling's vertices sit on the lattice)."""
-    uniq, inverse = weld_float32(S_v)
-    if len(uniq) == len(S_v):
-        return S_v, 0
-    _, first = np.unique(inverse, return_index=True)
-    move = np.bincount(inverse)[inverse] > 1
-    move[first] = False
-    faces = S_f[move[S_f].any(axis=1)]
-    toward = np.zeros((len(S_v), 3))
-    for k in range(3):
-        np.add.at(toward, faces[:, k], 0.5 * (S_v[faces[:, (k + 1) % 3]] + S_v[faces[:, (k + 2) % 3]]) - S_v[faces[:, k]])
-    idx = np.flatnonzero(move)
-    d = toward[idx]
-    norm = np.linalg.norm(d, axis=1)
-    ok = norm > 0
-    out = S_v.copy()
-    out[idx[ok]] += tol.BOOLEAN_SIMPLIFY_MM * d[ok] / norm[ok, None]
-    return out, int(ok.sum())
-
-
 def _glue_interior(S_v, S_f, inner: Tiling, n: int):
     """Weld the inside-out interior tiling onto the Boolean result along the interface discs.
 
@@ -1123,7 +1093,10 @@ def make_scaffold(prosthesis: trimesh.Trimesh, settings: SettingsLike, *, with_n
         raise QAError(f"{name} − lattice negative: manifold3d subtraction failed ({res.status().name})")
     t0 = lap("boolean", t0)
     S_v, S_f = _from_manifold(res)
-    S_v, moved = _stl_safe(S_v, S_f)
+    # where a channel grazes the surface manifold3d can leave vertices nanometres apart (phantom_left
+    # at r 0.25, t 0.8: three pairs 0.9-3.5 nm apart), which the STL would weld; only the Boolean
+    # result holds such vertices (the interior tiling's sit on the lattice)
+    S_v, moved = separate_float32_coincident(S_v, S_f)
     r_info = {"triangles": int(res.num_tri()), "manifold_status": res.status().name,
               "vertices_moved_apart": moved}
     del res, nm
@@ -1143,7 +1116,7 @@ def make_scaffold(prosthesis: trimesh.Trimesh, settings: SettingsLike, *, with_n
             if res.status() != m3d.Error.NoError:
                 raise QAError(f"{name} − lattice negative: manifold3d subtraction failed ({res.status().name})")
             S_v, S_f = _from_manifold(res)
-            S_v, moved = _stl_safe(S_v, S_f)
+            S_v, moved = separate_float32_coincident(S_v, S_f)
             r_info = {"triangles": int(res.num_tri()), "manifold_status": res.status().name,
                       "vertices_moved_apart": moved}
             inner = None

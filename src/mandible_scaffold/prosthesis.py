@@ -40,7 +40,7 @@ from scipy import ndimage as ndi
 from . import tolerances as tol
 from .defect import DefectRegion, check_manifold, to_manifold, to_trimesh, unit
 from .errors import InputError, QAError
-from .meshqa import require_qa, self_intersecting_faces, shells
+from .meshqa import require_qa, self_intersecting_faces, separate_float32_coincident, shells
 from .config import ProsthesisSettings
 from .volume import Volume
 
@@ -534,6 +534,10 @@ def make_prosthesis(repair: trimesh.Trimesh, region: DefectRegion, settings: Pro
     faces_before = int(part.num_tri())
     part = check_manifold(part.simplify(tol.BOOLEAN_SIMPLIFY_MM), "prosthesis: simplified at STL precision")
     mesh = to_trimesh(part)
+    # simplify can leave two vertices at one position where sheets touch: kept apart for the STL
+    V, moved = separate_float32_coincident(mesh.vertices, mesh.faces)
+    if moved:
+        mesh = trimesh.Trimesh(V, mesh.faces, process=False)
     mesh.fix_normals()
     qa = require_qa(mesh, STAGE, max_shells=s.max_shells)
     # the printed part: a fold the repair left inside the region survives every Boolean after it
@@ -563,6 +567,7 @@ def make_prosthesis(repair: trimesh.Trimesh, region: DefectRegion, settings: Pro
         "warnings": warns,
         "shells": qa["shells"],
         "simplified_faces": faces_before - int(part.num_tri()),
+        "vertices_moved_apart": moved,
         "qa": qa,
     }
     log.info("prosthesis: %.0f mm³ (teeth %s: %.0f mm³ removed; %d cavities, %.0f mm³)", report["volume_mm3"],

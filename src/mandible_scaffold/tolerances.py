@@ -33,7 +33,8 @@ SELF_INTERSECTION_DEPTH_MM = 1e-3
 #: A Boolean's result is simplified (manifold3d ``simplify``) at this tolerance (mm) before it is
 #: written: edges it collapses move the surface by less, and vertices closer than float32
 #: resolution (6e-5 mm at 500-1000 mm from the origin), which a binary STL would weld into a
-#: non-manifold edge, are merged first.
+#: non-manifold edge, are merged first. Vertices still at one float32 position after that are moved
+#: this far apart (meshqa.separate_float32_coincident).
 BOOLEAN_SIMPLIFY_MM = 1e-4
 #: Shells of a Boolean's result below this volume (mm³; a 0.1 mm cube) are dust where a cut plane
 #: grazes the surface, not pieces of bone: counted apart, never as cavities or fragments.
