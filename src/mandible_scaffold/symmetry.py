@@ -74,20 +74,52 @@ def _exclusion(exclude, margin: float) -> Optional[Callable[[np.ndarray], np.nda
     raise InputError(f"find_symmetry_plane: cannot use exclude of type {type(exclude).__name__}")
 
 
-def trimmed_icp(src, tgt_tree, tgt_pts, tgt_nrm, T0=np.eye(4), trim=0.85, iters=60, keep=None):
-    """Rigid trimmed point-to-plane ICP of ``src`` onto a target; returns (T, residuals, kept mask).
+def surface_tree(points) -> cKDTree:
+    """k-d tree of surface samples (n, 3) for registration queries.
 
-    ``keep`` (bool per source point) removes source points from the fit entirely.
+    Sliding-midpoint splits without shrunk node boxes: queries from points far off the surface
+    (the mirror image of a jaw with a half missing) ran 5x faster than on scipy's default
+    balanced, compact tree, queries on the surface about as fast.
+    """
+    return cKDTree(points, balanced_tree=False, compact_nodes=False)
+
+
+def nearest_within_trim(tree, x, k: int, bound: float):
+    """Nearest target point of each ``x`` (n, 3), exact where it matters to a trimmed fit.
+
+    Returns (d, idx) as ``cKDTree.query`` does, except that points farther than the ``k``-th
+    smallest distance may get ``d = inf`` (``idx = tree.n``). The query starts with a distance
+    bound of ``bound`` mm and widens it (x4) for the points not found until at least ``k + 1``
+    are (unbounded past ``tol.SYMMETRY_QUERY_MAX_BOUND_MM``); the rest stay unfound. The trimmed set and its threshold are therefore those of the
+    unbounded query. Why: a k-d tree is slow for a point far from all data (its search ball meets
+    most cells), and a reflection of a mandible with a half missing puts half its samples 20-40 mm
+    from any bone: unbounded, those queries were 100x the cost of the near ones.
+    """
+    d, idx = tree.query(x, workers=1, distance_upper_bound=bound)
+    while np.isfinite(bound) and np.count_nonzero(np.isfinite(d)) <= k:
+        far = ~np.isfinite(d)
+        bound = 4.0 * bound if bound < tol.SYMMETRY_QUERY_MAX_BOUND_MM else np.inf
+        d[far], idx[far] = tree.query(x[far], workers=1, distance_upper_bound=bound)
+    return d, idx
+
+
+def trimmed_icp(src, tgt_tree, tgt_pts, tgt_nrm, T0=np.eye(4), trim=0.85, iters=60, keep=None):
+    """Rigid trimmed point-to-plane ICP of ``src`` onto a target; returns (T, residuals).
+
+    ``keep`` (bool per source point) removes source points from the fit entirely. Residuals are
+    per point of ``src`` (mm).
     """
     T = T0.copy()
     src_all = src
     if keep is not None:
         src = src[keep]
+    bound = tol.SYMMETRY_QUERY_BOUND_MM
     for _ in range(iters):
         x = src @ T[:3, :3].T + T[:3, 3]
-        d, idx = tgt_tree.query(x, workers=1)
-        k = max(10, int(trim * len(d)) - 1)
+        k = max(10, int(trim * len(x)) - 1)
+        d, idx = nearest_within_trim(tgt_tree, x, k, bound)
         thr = np.partition(d, k)[k]
+        bound = max(tol.SYMMETRY_QUERY_BOUND_MM, 2.0 * thr)
         sel = d <= thr
         q, n, xs = tgt_pts[idx[sel]], tgt_nrm[idx[sel]], x[sel]
         J = np.c_[np.cross(xs, n), n]
@@ -103,7 +135,7 @@ def trimmed_icp(src, tgt_tree, tgt_pts, tgt_nrm, T0=np.eye(4), trim=0.85, iters=
         if np.linalg.norm(delta[:3]) < 1e-5 and np.linalg.norm(delta[3:]) < 1e-4:
             break
     x = src_all @ T[:3, :3].T + T[:3, 3]
-    d, idx = tgt_tree.query(x, workers=1)
+    d, idx = nearest_within_trim(tgt_tree, x, len(x) - 1, bound)
     pp = np.abs(np.einsum("ij,ij->i", tgt_pts[idx] - x, tgt_nrm[idx]))
     # point-to-plane only where the nearest point is a fair match, else Euclidean
     res = np.where(d < 3.0, np.minimum(pp, d), d)
@@ -157,7 +189,7 @@ def find_symmetry_plane(mesh: trimesh.Trimesh, exclude=None, settings=None) -> d
     if share < 0.2:
         raise InputError("find_symmetry_plane: the exclude region covers most of the mandible; "
                          "nothing is left to register")
-    tree = cKDTree(tp)
+    tree = surface_tree(tp)
 
     c = src.mean(axis=0)
     _, _, vt = np.linalg.svd(src - c, full_matrices=False)

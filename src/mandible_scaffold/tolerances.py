@@ -354,6 +354,11 @@ PRIOR_SEED_MIN_P = 0.3
 #: Symmetry fit with a defect: refits after re-selecting the samples whose mirror image lands
 #: outside the defect (the selection moves with the mirror).
 SYMMETRY_EXCLUSION_ROUNDS = 3
+#: Nearest-neighbour queries of the symmetry ICP start with this distance bound (mm) and widen it
+#: (x4) until the trimmed set is found; past the maximum they are unbounded. Only speed depends on
+#: these: the trimmed set is that of an unbounded query.
+SYMMETRY_QUERY_BOUND_MM = 4.0
+SYMMETRY_QUERY_MAX_BOUND_MM = 300.0
 
 # --------------------------------------------------------------------------- segmentation quality
 # Adult mandible volume (cm^3): clinical segmentations hold 32-94 cm^3 (shared masks); the score
