@@ -11,7 +11,8 @@ from mandible_scaffold.defect import defect_region, to_manifold, to_trimesh
 from mandible_scaffold.errors import QAError
 from mandible_scaffold.repair import synthetic_mandible
 from mandible_scaffold.config import DefectSettings, SymmetrySettings
-from mandible_scaffold.symmetry import find_symmetry_plane, plane_from_transform, reflection_matrix
+from mandible_scaffold.symmetry import (find_symmetry_plane, nearest_within_trim, plane_from_transform,
+                                        reflection_matrix, surface_tree)
 
 from conftest import shared_path
 
@@ -41,6 +42,23 @@ def test_plane_of_a_pure_reflection_is_exact():
     q, m = plane_from_transform(reflection_matrix(p, n), pts)
     assert _angle(m, n) < 1e-6
     assert abs((q - p) @ n) < 1e-9
+
+
+def test_bounded_queries_find_the_trimmed_set_of_an_unbounded_query(mandible):
+    # a half jaw and the mirror image of the whole: most images lie 10-60 mm from any bone
+    tp = mandible.sample(40000, seed=0)
+    tp = tp[tp[:, 0] < 0]
+    x = mandible.sample(3000, seed=1) @ reflection_matrix([5.0, 0, 0], [1.0, 0.2, 0.1])[:3, :3].T
+    tree = surface_tree(tp)
+    d0, i0 = tree.query(x)
+    assert np.mean(d0 > 10.0) > 0.3
+    for k in (10, 1500, 2549, 2999):
+        d, idx = nearest_within_trim(tree, x, k, 4.0)
+        thr = np.partition(d0, k)[k]
+        assert np.partition(d, k)[k] == thr
+        sel = d0 <= thr
+        assert np.array_equal(d <= thr, sel) and np.array_equal(idx[sel], i0[sel])
+    assert np.isfinite(d).all()           # k = n - 1: every point found
 
 
 def test_rotated_head_plane_within_one_degree(mandible):
