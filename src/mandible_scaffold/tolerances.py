@@ -431,19 +431,6 @@ REPAIR_WARP_ACROSS = 1.6
 # The defect region is grown by this margin (mm) before it is excluded from the quality checks.
 QUALITY_DEFECT_MARGIN_MM = 5.0
 
-# --------------------------------------------------------------------------- (restored after an editing race)
-#: The scaffold's porosity from mesh volumes (practical) may differ from the design's (exact union
-#: of the n-gonal channels) by this fraction of the design value before it is a serious warning:
-#: boundary cells move it by a few percent (phantom sample: +0.2 %); more means the lattice or
-#: the Boolean went wrong.
-POROSITY_DESIGN_MAX_REL_DIFF = 0.15
-#: Defect across the midline (teeth: hu): the crest is read on the stumps up to this far (mm) beyond
-#: the defect's bounding box along each axis, so at least one tooth beside each cut is in view
-#: (a premolar is 7 mm wide) ...
-TEETH_MIDLINE_STUMP_REACH_MM = 8.0
-#: ... from repair-surface points more than this (mm) outside the region: the lofted repair over the
-#: defect carries the stumps' crowns, not the crest.
-TEETH_MIDLINE_REGION_MARGIN_MM = 1.0
 # Refinement of a scan's fit onto the finished mask (quality account), evaluations.
 PRIOR_RECHECK_MAX_EVAL = 300
 # Streak sheets: in the slices of a metal slab (and this many either side), bone whose run across
