@@ -222,3 +222,21 @@ def test_knife_edge_lateral_defect_is_mirrored(mandible):
     mid = _planes([15, -41.6, 0], [1, 0.35, 0], [-15, -41.6, 0], [-1, 0.35, 0])
     position, margin = mirror_margin(defect_region(mandible, mid, MID), MID)
     assert position == 3 and margin < -10
+
+
+def test_contains_in_blocks_agrees_with_the_region_solid(mandible, monkeypatch):
+    # DefectRegion.contains evaluates the convex pieces' faces in blocks (a CT sub-grid of 0.6 M
+    # points against a 1228-face piece was one 5 GB matrix); the blocks must not change the answer
+    import mandible_scaffold.defect as defect_mod
+
+    region = defect_region(mandible, _planes([40.5, -8, 0.5], [0.15, 1, 0], [34, -24, 0], [0.25, 1, 0]), MID)
+    lo, hi = region.mesh.bounds
+    pts = np.random.default_rng(4).uniform(lo - 3, hi + 3, (20000, 3))
+    whole = region.contains(pts, margin=0.5)
+    monkeypatch.setattr(defect_mod, "_CONTAINS_BLOCK_ELEMENTS", 777)   # blocks of a few points
+    assert np.array_equal(region.contains(pts, margin=0.5), whole)
+    exact = region.contains(pts)
+    from trimesh.proximity import signed_distance
+    clear = np.abs(signed_distance(region.mesh, pts)) > 1e-6
+    assert 0.05 < exact.mean() < 0.95
+    assert np.array_equal(exact[clear], region.mesh.contains(pts[clear]))

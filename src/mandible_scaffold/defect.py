@@ -485,12 +485,20 @@ class DefectRegion:
             inside &= (points - p) @ n >= -margin
         anyp = np.zeros(len(points), bool)
         for eq in self.pieces:
-            todo = inside & ~anyp
-            if not todo.any():
+            todo = np.flatnonzero(inside & ~anyp)
+            if not len(todo):
                 break
-            q = points[todo]
-            anyp[np.flatnonzero(todo)] = np.all(q @ eq[:, :3].T + eq[:, 3] <= margin, axis=1)
+            # a piece may have a thousand faces: (points x faces) in blocks of about 32 MB, not one
+            # matrix (a CT sub-grid of 0.6 M voxels took 5 GB)
+            step = max(1, _CONTAINS_BLOCK_ELEMENTS // len(eq))
+            for s in range(0, len(todo), step):
+                t = todo[s:s + step]
+                anyp[t] = np.all(points[t] @ eq[:, :3].T + eq[:, 3] <= margin, axis=1)
         return inside & anyp
+
+
+#: DefectRegion.contains evaluates the hull equations on blocks of at most this many (point, face) pairs.
+_CONTAINS_BLOCK_ELEMENTS = 1 << 22
 
 
 def _hull_equations(points) -> np.ndarray:
