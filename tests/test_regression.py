@@ -94,6 +94,43 @@ def test_same_case_twice_gives_identical_outputs(runs):
     assert reg.key_figures(a) == reg.key_figures(b)
 
 
+def _declared_mem_mb(case_config: dict) -> dict[str, int]:
+    """resources.mem_mb of every rule (what a cluster job is given, and killed above)."""
+    import re
+
+    from mandible_scaffold.config import load_study
+    from mandible_scaffold.workflow import Study
+
+    out = {}
+    for smk in sorted((ROOT / "rules").glob("*.smk")):
+        for rule, body in re.findall(r"^rule (\w+):\n(.*?)(?=^rule |\Z)", smk.read_text(), re.M | re.S):
+            m = re.search(r"mem_mb=(\d+)", body)
+            if m:
+                out[rule] = int(m.group(1))
+    out["scaffold"] = Study(load_study(case_config)).scaffold_mem_mb(case_config["case"]["id"])
+    return out
+
+
+@pytest.mark.workflow
+def test_every_stage_stays_within_its_declared_memory(runs):
+    # a stage over its resources.mem_mb is killed on a cluster (the CI midline prosthesis once took
+    # 5.4 GB of its 4000 MB); the benchmark TSV holds the peak RSS of each stage run
+    from mandible_scaffold.provenance import read_benchmark
+
+    over, seen = [], 0
+    for name, case_dir in runs["first"].items():
+        declared = _declared_mem_mb(reg.ci_case(name, ROOT))
+        for tsv in sorted((case_dir.parents[1] / "logs" / case_dir.name).glob("*.benchmark.tsv")):
+            stage = tsv.name.split(".")[0]
+            peak = read_benchmark(tsv)["max_rss_mb"]
+            if stage in declared and peak is not None:
+                seen += 1
+                if peak > declared[stage]:
+                    over.append(f"{case_dir.name}/{stage}: {peak:.0f} MB > mem_mb {declared[stage]}")
+    assert seen >= 3 * 8, f"only {seen} stage benchmarks found"
+    assert not over, "stages over their rule's resources.mem_mb: " + "; ".join(over)
+
+
 @pytest.mark.workflow
 def test_nrrd_outputs_carry_no_write_time(runs):
     case_dir = finished(runs["first"][REPRO_CASE])
