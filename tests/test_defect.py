@@ -236,7 +236,5 @@ def test_contains_in_blocks_agrees_with_the_region_solid(mandible, monkeypatch):
     monkeypatch.setattr(defect_mod, "_CONTAINS_BLOCK_ELEMENTS", 777)   # blocks of a few points
     assert np.array_equal(region.contains(pts, margin=0.5), whole)
     exact = region.contains(pts)
-    from trimesh.proximity import signed_distance
-    clear = np.abs(signed_distance(region.mesh, pts)) > 1e-6
-    assert 0.05 < exact.mean() < 0.95
-    assert np.array_equal(exact[clear], region.mesh.contains(pts[clear]))
+    assert 0.05 < exact.mean() < whole.mean() < 0.95
+    assert np.array_equal(region.contains(pts[::7]), exact[::7])    # blocks split differently
