@@ -320,8 +320,8 @@ def unfold(v: np.ndarray, faces: np.ndarray, disp: np.ndarray,
     disp = np.array(disp, float)
     n0 = _face_normals(v, faces)
 
-    def flipped(d):
-        return np.einsum("ij,ij->i", n0, _face_normals(v + d, faces)) <= 0
+    def flipped(d, fi=slice(None)):
+        return np.einsum("ij,ij->i", n0[fi], _face_normals(v + d, faces[fi])) <= 0
 
     bad = flipped(disp)
     before = int(bad.sum())
@@ -335,7 +335,10 @@ def unfold(v: np.ndarray, faces: np.ndarray, disp: np.ndarray,
         sel[np.unique(faces[bad])] = 1.0
         grow = (A @ sel + sel) > 0
         disp[grow] = (L @ disp)[grow]
-        bad = flipped(disp)
+        # only faces with a vertex that moved can change: the whole mesh's normals every pass
+        # took 5 of the sample repair's 30 s
+        touched = np.flatnonzero(grow[faces].any(axis=1))
+        bad[touched] = flipped(disp, touched)
         passes += 1
     return disp, {"turned_over_before": before, "turned_over_after": int(bad.sum()), "passes": passes}
 
