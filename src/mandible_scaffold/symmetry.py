@@ -90,10 +90,11 @@ def nearest_within_trim(tree, x, k: int, bound: float):
     Returns (d, idx) as ``cKDTree.query`` does, except that points farther than the ``k``-th
     smallest distance may get ``d = inf`` (``idx = tree.n``). The query starts with a distance
     bound of ``bound`` mm and widens it (x4) for the points not found until at least ``k + 1``
-    are (unbounded past ``tol.SYMMETRY_QUERY_MAX_BOUND_MM``); the rest stay unfound. The trimmed set and its threshold are therefore those of the
-    unbounded query. Why: a k-d tree is slow for a point far from all data (its search ball meets
-    most cells), and a reflection of a mandible with a half missing puts half its samples 20-40 mm
-    from any bone: unbounded, those queries were 100x the cost of the near ones.
+    are (unbounded past ``tol.SYMMETRY_QUERY_MAX_BOUND_MM``); the rest stay unfound. The trimmed
+    set and its threshold are therefore those of the unbounded query. Why: a k-d tree is slow for
+    a point far from all data (its search ball meets most cells), and a reflection of a mandible
+    with a half missing puts half its samples 20-40 mm from any bone: unbounded, those queries
+    were 100x the cost of the near ones.
     """
     d, idx = tree.query(x, workers=1, distance_upper_bound=bound)
     while np.isfinite(bound) and np.count_nonzero(np.isfinite(d)) <= k:
