@@ -6,6 +6,7 @@ Nothing here computes anything about bone; it keeps the Snakefile and rules free
 from __future__ import annotations
 
 import contextlib
+import functools
 import glob
 import hashlib
 import importlib.util
@@ -154,9 +155,24 @@ def _is_module(name: str) -> bool:
 
 
 def _module_imports(name: str) -> set[str]:
+    return set(_imports_of_source(module_file(name).read_text(), name))
+
+
+@functools.lru_cache(maxsize=512)
+def _imports_of_source(text: str, current: str) -> frozenset[str]:
+    """:func:`_imports_of_tree` of a module's source, remembered by its text: every stage's hash
+    walks the same modules, and parsing them again for each of the 11 stages took 3.7 of the 5 s
+    every ``snakemake`` call (a dry run, or each job on a cluster) spends reading the Snakefile."""
     import ast
 
-    return _imports_of_tree(ast.parse(module_file(name).read_text()), name)
+    return frozenset(_imports_of_tree(ast.parse(text), current))
+
+
+@functools.lru_cache(maxsize=8)
+def _parsed(text: str):
+    import ast
+
+    return ast.parse(text)
 
 
 def _entry_imports(pipeline, entry: str) -> set[str]:
@@ -167,7 +183,7 @@ def _entry_imports(pipeline, entry: str) -> set[str]:
     func = ast.parse(inspect.getsource(getattr(pipeline, entry)).lstrip())
     out = _imports_of_tree(func, "pipeline")
     used = {n.id for n in ast.walk(func) if isinstance(n, ast.Name)}
-    top = ast.parse(Path(pipeline.__file__).read_text())
+    top = _parsed(Path(pipeline.__file__).read_text())
     for node in top.body:
         if isinstance(node, ast.ImportFrom):
             base = _package_name(node.module, node.level, "pipeline")
