@@ -54,6 +54,8 @@ from pathlib import Path
 
 import yaml
 
+from mandible_scaffold.workflow import stage_log_peak_mb
+
 STAGES = ("scaffold", "metrics", "export", "report_case")
 DEFAULT_LATTICES = ("1,3,32", "0.2,0.6,16", "0.25,0.8,16")
 
@@ -120,16 +122,6 @@ def read_tsv(path: Path) -> dict:
     return {"s": float(row["s"]), "cpu_s": num("cpu_time"), "max_rss_mb": num("max_rss")}
 
 
-def log_peak_mb(path: Path):
-    """The stage's own peak memory (ru_maxrss) from its log's "done in ... peak memory N MB" line:
-    Snakemake's max_rss samples the process and can miss a short peak."""
-    import re
-
-    text = path.read_text() if path.is_file() else ""
-    found = re.findall(r"done in [0-9.]+ s, peak memory ([0-9.]+) MB", text)
-    return float(found[-1]) if found else None
-
-
 def child(code: str, *args) -> dict:
     proc = subprocess.run([sys.executable, "-c", code, *map(str, args)], capture_output=True, text=True)
     if proc.returncode != 0:
@@ -170,7 +162,7 @@ def run_chain(project: Path, case: str, cfg: Path) -> dict:
         p = logs / f"{st}.benchmark.tsv"
         out[st] = read_tsv(p) if p.is_file() else None
         if out[st] is not None:
-            out[st]["peak_mb"] = log_peak_mb(logs / f"{st}.log")
+            out[st]["peak_mb"] = stage_log_peak_mb(logs / f"{st}.log")
     if proc.returncode != 0:
         log = logs / "scaffold.log"
         lines = [l for l in (log.read_text().splitlines() if log.is_file() else []) if "Error" in l or "memory" in l]

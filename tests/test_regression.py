@@ -114,20 +114,28 @@ def _declared_mem_mb(case_config: dict) -> dict[str, int]:
 @pytest.mark.workflow
 def test_every_stage_stays_within_its_declared_memory(runs):
     # a stage over its resources.mem_mb is killed on a cluster (the CI midline prosthesis once took
-    # 5.4 GB of its 4000 MB); the benchmark TSV holds the peak RSS of each stage run
+    # 5.4 GB of its 4000 MB). The peak is the larger of Snakemake's sampled max_rss (benchmark TSV)
+    # and the stage's own ru_maxrss (its log), which a short peak cannot slip past.
     from mandible_scaffold.provenance import read_benchmark
+    from mandible_scaffold.workflow import stage_log_peak_mb
 
-    over, seen = [], 0
+    over, unknown, seen = [], [], 0
     for name, case_dir in runs["first"].items():
         declared = _declared_mem_mb(reg.ci_case(name, ROOT))
-        for tsv in sorted((case_dir.parents[1] / "logs" / case_dir.name).glob("*.benchmark.tsv")):
+        logs = case_dir.parents[1] / "logs" / case_dir.name
+        for tsv in sorted(logs.glob("*.benchmark.tsv")):
             stage = tsv.name.split(".")[0]
-            peak = read_benchmark(tsv)["max_rss_mb"]
-            if stage in declared and peak is not None:
+            if stage not in declared:
+                unknown.append(stage)
+                continue
+            peaks = [read_benchmark(tsv)["max_rss_mb"], stage_log_peak_mb(logs / f"{stage}.log")]
+            peaks = [p for p in peaks if p is not None]
+            if peaks:
                 seen += 1
-                if peak > declared[stage]:
-                    over.append(f"{case_dir.name}/{stage}: {peak:.0f} MB > mem_mb {declared[stage]}")
-    assert seen >= 3 * 8, f"only {seen} stage benchmarks found"
+                if max(peaks) > declared[stage]:
+                    over.append(f"{case_dir.name}/{stage}: {max(peaks):.0f} MB > mem_mb {declared[stage]}")
+    assert not unknown, f"no literal resources.mem_mb found in rules/*.smk for {sorted(set(unknown))}"
+    assert seen >= 3 * 8, f"only {seen} stage peaks found"
     assert not over, "stages over their rule's resources.mem_mb: " + "; ".join(over)
 
 

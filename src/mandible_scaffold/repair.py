@@ -336,7 +336,7 @@ def unfold(v: np.ndarray, faces: np.ndarray, disp: np.ndarray,
         grow = (A @ sel + sel) > 0
         disp[grow] = (L @ disp)[grow]
         # only faces with a vertex that moved can change: the whole mesh's normals every pass
-        # took 5 of the sample repair's 30 s
+        # took 8 of the sample repair's 31 s
         touched = np.flatnonzero(grow[faces].any(axis=1))
         bad[touched] = flipped(disp, touched)
         passes += 1

@@ -161,8 +161,8 @@ def _module_imports(name: str) -> set[str]:
 @functools.lru_cache(maxsize=512)
 def _imports_of_source(text: str, current: str) -> frozenset[str]:
     """:func:`_imports_of_tree` of a module's source, remembered by its text: every stage's hash
-    walks the same modules, and parsing them again for each of the 11 stages took 3.7 of the 5 s
-    every ``snakemake`` call (a dry run, or each job on a cluster) spends reading the Snakefile."""
+    walks the same modules; parsed again for each of the 11 stages, the hashes took 1.2 s of every
+    ``snakemake`` call (a dry run, or each job on a cluster), parsed once 0.8 s."""
     import ast
 
     return frozenset(_imports_of_tree(ast.parse(text), current))
@@ -436,6 +436,19 @@ def tune_allocator() -> bool:
                 and libc.mallopt(m_trim_threshold, ctypes.c_int(tol.ALLOC_TRIM_THRESHOLD_BYTES)) == 1)
 
 
+def stage_log_peak_mb(log_path: str | Path) -> float | None:
+    """A finished stage's own peak memory (MB, ``ru_maxrss``) from the last "done in ... peak memory
+    N MB" line :func:`stage_logging` wrote to its log; None when the log has none (missing, or the
+    stage failed). Snakemake's benchmark ``max_rss`` samples the process and can miss a short peak
+    (the full-resolution midline prosthesis once: 9786 MB sampled, 17,779 MB true)."""
+    import re
+
+    path = Path(log_path)
+    text = path.read_text() if path.is_file() else ""
+    found = re.findall(r"done in [0-9.]+ s, peak memory ([0-9.]+) MB", text)
+    return float(found[-1]) if found else None
+
+
 def peak_rss_mb() -> float:
     """Peak resident memory of this process so far (``ru_maxrss``), MB (10^6 bytes)."""
     import resource
@@ -492,7 +505,8 @@ def stage_logging(log_path: str | Path, stage: str, case_id: str, outputs=None, 
         log.error("unexpected failure:\n%s", traceback.format_exc())
         raise
     else:
-        # the process's true peak (Snakemake's benchmark max_rss samples and can miss a short one)
+        # the process's true peak (Snakemake's benchmark max_rss samples and can miss a short one);
+        # read back by stage_log_peak_mb
         log.info("case %s: stage %s done in %.2f s, peak memory %.0f MB", case_id, stage,
                  time.perf_counter() - start, peak_rss_mb())
     finally:
