@@ -15,6 +15,8 @@ from mandible_scaffold.config import parse_case, parse_fabrication, parse_lattic
 from mandible_scaffold.report import study_summary, write_case_report, write_study_summary
 from mandible_scaffold.workflow import stage_logging
 
+BENCH_HEADER = "s\th:m:s\tmax_rss\tmax_vms\tmax_uss\tmax_pss\tio_in\tio_out\tmean_load\tcpu_time\n"
+
 
 def write(path: Path, data) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -182,3 +184,53 @@ def test_porosity_far_from_design_is_serious():
     (w,) = checks.porosity_design_warnings(far)
     assert w["serious"] and w["code"] == "porosity_far_from_design" and "30.0 %" in w["message"]
     assert checks.porosity_design_warnings({}) == []
+
+
+def test_a_stage_over_its_mem_mb_warns_on_console_report_and_summary(tmp_path, monkeypatch, capsys):
+    """A stage that peaks over its job's resources.mem_mb (a cluster kills it) says so when it
+    ends, in the case report's box and in the study summary, with the --set-resources to give."""
+    import sys
+    import types
+
+    from mandible_scaffold.provenance import case_provenance, memory_warnings, stage_benchmarks
+    from mandible_scaffold.workflow import memory_overrun_warning, stage_log_memory
+
+    logs, case_dir = tmp_path / "logs" / "c1", tmp_path / "results" / "c1"
+    fake = types.SimpleNamespace(resources={"mem_mb": 1}, output=[], config={})
+    monkeypatch.setattr(sys.modules["__main__"], "snakemake", fake, raising=False)
+    with stage_logging(logs / "repair.log", "repair", "c1", outputs=[], accept=()):
+        pass  # this test process alone holds far more than 1 MB
+    err = capsys.readouterr().err
+    assert "[c1/repair] WARNING stage_memory_over_limit: stage repair peaked at" in err
+    assert "over its resources.mem_mb of 1 MB" in err and "--set-resources repair:mem_mb=" in err
+    mem = stage_log_memory(logs / "repair.log")
+    assert mem["mem_mb"] == 1 and mem["peak_mb"] > 1
+    # within its limit: nothing said
+    fake.resources = {"mem_mb": 10 ** 7}
+    with stage_logging(logs / "segment.log", "segment", "c1", outputs=[], accept=()):
+        pass
+    assert "stage_memory_over_limit" not in capsys.readouterr().err
+    assert stage_log_memory(logs / "segment.log")["mem_mb"] == 10 ** 7
+
+    # Snakemake's sampled max_rss counts too (a child process the log's ru_maxrss does not see)
+    (logs / "repair.benchmark.tsv").write_text(BENCH_HEADER + "2\t0:00:02\t5000.0\t1\t1\t1\t0\t0\t90\t2\n")
+    (logs / "segment.benchmark.tsv").write_text(BENCH_HEADER + "1\t0:00:01\t20.0\t1\t1\t1\t0\t0\t90\t1\n")
+    bench = stage_benchmarks(sorted(logs.glob("*.benchmark.tsv")))
+    assert bench["stages"]["repair"]["mem_mb"] == 1 and bench["total"]["max_rss_mb"] == pytest.approx(5000.0)
+    (w,) = memory_warnings(bench)
+    assert w["stage"] == "repair" and "5,000 MB" in w["message"] and "repair:mem_mb=6500" in w["message"]
+    assert memory_overrun_warning("x", 3999.0, 4000) is None and memory_overrun_warning("x", 5.0, None) is None
+
+    _case(tmp_path, "c1")
+    record = case_provenance({"case": {"id": "c1"}, "accept_warnings": ["segmentation_quality_low"]},
+                             benchmark_files=sorted(logs.glob("*.benchmark.tsv")))
+    assert [x["code"] for x in record["warnings"]] == ["stage_memory_over_limit"]
+    page = write_case_report("c1", {"segmentation": case_dir / "segmentation.json"}, case_dir / "report",
+                             provenance=record).read_text()
+    box = page[page.index("Check before printing"):]
+    assert "stage_memory_over_limit" in box and "repair:mem_mb=6500" in box
+    assert "of mem_mb 1 MB" in page  # the provenance table: peak beside the limit
+    write_study_summary(["c1"], results=tmp_path / "results", logs=tmp_path / "logs", expected=())
+    assert "3 warning(s) in 1 case(s)" in capsys.readouterr().out
+    (row,) = csv.DictReader(open(tmp_path / "results" / "_study" / "summary.csv"))
+    assert "stage_memory_over_limit" in row["warning_codes"] and float(row["max_rss_repair_mb"]) == 5000.0

@@ -117,9 +117,9 @@ def test_every_stage_stays_within_its_declared_memory(runs):
     # 5.4 GB of its 4000 MB). The peak is the larger of Snakemake's sampled max_rss (benchmark TSV)
     # and the stage's own ru_maxrss (its log), which a short peak cannot slip past.
     from mandible_scaffold.provenance import read_benchmark
-    from mandible_scaffold.workflow import stage_log_peak_mb
+    from mandible_scaffold.workflow import stage_log_memory
 
-    over, unknown, seen = [], [], 0
+    over, unknown, unlogged, seen = [], [], [], 0
     for name, case_dir in runs["first"].items():
         declared = _declared_mem_mb(reg.ci_case(name, ROOT))
         logs = case_dir.parents[1] / "logs" / case_dir.name
@@ -128,7 +128,10 @@ def test_every_stage_stays_within_its_declared_memory(runs):
             if stage not in declared:
                 unknown.append(stage)
                 continue
-            peaks = [read_benchmark(tsv)["max_rss_mb"], stage_log_peak_mb(logs / f"{stage}.log")]
+            logged = stage_log_memory(logs / f"{stage}.log")
+            if logged["mem_mb"] != declared[stage]:  # what the stage checks its own peak against
+                unlogged.append(f"{case_dir.name}/{stage}: {logged['mem_mb']} != {declared[stage]}")
+            peaks = [read_benchmark(tsv)["max_rss_mb"], logged["peak_mb"]]
             peaks = [p for p in peaks if p is not None]
             if peaks:
                 seen += 1
@@ -136,6 +139,7 @@ def test_every_stage_stays_within_its_declared_memory(runs):
                     over.append(f"{case_dir.name}/{stage}: {max(peaks):.0f} MB > mem_mb {declared[stage]}")
     assert not unknown, f"no literal resources.mem_mb found in rules/*.smk for {sorted(set(unknown))}"
     assert seen >= 3 * 8, f"only {seen} stage peaks found"
+    assert not unlogged, "a stage log's mem_mb is not its rule's: " + "; ".join(unlogged)
     assert not over, "stages over their rule's resources.mem_mb: " + "; ".join(over)
 
 

@@ -14,7 +14,9 @@ to ``results/{case}/provenance.json``); the pieces are plain functions:
   hash independent of where the data sits; 124 slices of 512 KB hash in about 0.1 s.
 * :func:`read_benchmark` / :func:`stage_benchmarks`: Snakemake benchmark TSVs
   (``s, h:m:s, max_rss, max_vms, max_uss, max_pss, io_in, io_out, mean_load, cpu_time``;
-  memory in MB, ``NA`` where nothing was measured).
+  memory in MB, ``NA`` where nothing was measured), with each stage's own peak and its job's
+  ``resources.mem_mb`` from the log beside the TSV; :func:`memory_warnings` names the stages
+  that went over their ``mem_mb`` (the report's check box and the study summary show them).
 """
 
 from __future__ import annotations
@@ -207,24 +209,46 @@ def benchmark_files(logs_dir: str | os.PathLike, exclude: Iterable[str] = ("repo
 
 
 def stage_benchmarks(benchmark_files: Iterable[str | os.PathLike]) -> dict:
-    """``{stage: read_benchmark(file)}`` plus ``"total": {"s", "cpu_time_s", "max_rss_mb"}``
-    (sums of times, the largest peak memory). Unreadable files are reported under
-    ``"errors"`` instead of stopping the report."""
+    """``{stage: read_benchmark(file) + {"log_peak_mb", "mem_mb"}}`` plus ``"total": {"s",
+    "cpu_time_s", "max_rss_mb"}`` (sums of times, the largest :func:`stage_peak_mb`). Unreadable
+    files are reported under ``"errors"`` instead of stopping the report."""
+    from .workflow import stage_log_memory
+
     stages: dict = {}
     errors = []
     for f in sorted(benchmark_files, key=lambda p: stage_name(p)):
         try:
-            stages[stage_name(f)] = read_benchmark(f)
+            bench = read_benchmark(f)
         except InputError as exc:
             errors.append(str(exc))
+            continue
+        # the stage's own peak and its job's limit, from the log beside the benchmark file
+        mem = stage_log_memory(Path(f).with_name(f"{stage_name(f)}.log"))
+        bench["log_peak_mb"], bench["mem_mb"] = mem["peak_mb"], mem["mem_mb"]
+        stages[stage_name(f)] = bench
     total = {"s": sum(b["s"] or 0.0 for b in stages.values()),
              "cpu_time_s": sum(b["cpu_time_s"] or 0.0 for b in stages.values()),
-             "max_rss_mb": max((b["max_rss_mb"] for b in stages.values() if b["max_rss_mb"] is not None),
-                               default=None)}
+             "max_rss_mb": max((m for m in map(stage_peak_mb, stages.values()) if m is not None), default=None)}
     out = {"stages": stages, "total": total}
     if errors:
         out["errors"] = errors
     return out
+
+
+def stage_peak_mb(bench: dict) -> float | None:
+    """The larger of a stage's sampled (benchmark ``max_rss``) and own (log) peak memory, MB."""
+    found = [v for v in (bench.get("max_rss_mb"), bench.get("log_peak_mb")) if v is not None]
+    return max(found) if found else None
+
+
+def memory_warnings(benchmarks: dict) -> list[dict]:
+    """Warnings (``stage_memory_over_limit``) for the stages of :func:`stage_benchmarks` whose peak
+    memory went over their job's ``resources.mem_mb``."""
+    from .workflow import memory_overrun_warning
+
+    found = (memory_overrun_warning(stage, stage_peak_mb(b), b.get("mem_mb"))
+             for stage, b in ((benchmarks or {}).get("stages") or {}).items())
+    return [w for w in found if w is not None]
 
 
 def _number(text) -> float | None:
@@ -324,13 +348,16 @@ def case_provenance(case_config_json, input_files: Iterable[str | os.PathLike] =
     stage_runs: dict = {}
     for folder in sorted({f.parent for f in benchmark_files}):
         stage_runs.update(run_metadata(folder))
+    benchmarks = stage_benchmarks(benchmark_files)
     return {
         "case": cid,
         "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "config_sha256": config_hash(data),
         "input": input_hash(input_files),
         "software": software_versions(),
-        "benchmarks": stage_benchmarks(benchmark_files),
+        "benchmarks": benchmarks,
+        # run-specific like the benchmarks: a stage's peak memory varies between runs
+        "warnings": memory_warnings(benchmarks),
         "stage_run_metadata": stage_runs,
         "config": data,
     }

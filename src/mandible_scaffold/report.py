@@ -519,6 +519,8 @@ def case_tables(artefacts: Mapping[str, str | os.PathLike], provenance: Mapping 
 
 
 def _provenance_table(prov: Mapping) -> dict:
+    from .provenance import stage_peak_mb
+
     rows = [["config SHA-256", str(prov.get("config_sha256", "–"))]]
     inp = prov.get("input") or {}
     rows.append(["input SHA-256", f"{inp.get('sha256', '–')} ({inp.get('files', 0)} files, "
@@ -530,7 +532,8 @@ def _provenance_table(prov: Mapping) -> dict:
         rows.append([k, _fmt(v)])
     bench = (prov.get("benchmarks") or {}).get("stages") or {}
     for stage, b in bench.items():
-        rows.append([f"stage {stage}", f"{_fmt(number(b.get('s')), 1)} s, peak RSS {_mb(b.get('max_rss_mb'))}"])
+        limit = f" of mem_mb {_mb(b.get('mem_mb'))}" if number(b.get("mem_mb")) is not None else ""
+        rows.append([f"stage {stage}", f"{_fmt(number(b.get('s')), 1)} s, peak RSS {_mb(stage_peak_mb(b))}{limit}"])
     total = (prov.get("benchmarks") or {}).get("total") or {}
     if bench:
         rows.append(["all stages", f"{_fmt(number(total.get('s')), 1)} s, peak RSS {_mb(total.get('max_rss_mb'))}"])
@@ -538,7 +541,8 @@ def _provenance_table(prov: Mapping) -> dict:
         rows.append(["recorded (UTC)", str(prov["created_utc"])])
     return {"title": "Provenance", "columns": ["item", "value"], "rows": rows,
             "note": "Software versions, hashes of the case settings and input data, stage times and peak "
-                    "memory from Snakemake's benchmark files."}
+                    "memory (the larger of Snakemake's benchmark max_rss and the stage's own ru_maxrss) "
+                    "beside each job's resources.mem_mb."}
 
 
 def _mb(value) -> str:
@@ -701,11 +705,13 @@ def case_checks(artefacts: Mapping[str, str | os.PathLike], provenance: Mapping 
     """``(warnings, accepted codes, segmentation quality)`` of a case, for :func:`check_box_html`:
     the warnings of every stage JSON beside the artefacts, the case's ``accept_warnings`` from
     the provenance record's config."""
-    from .checks import case_warnings, segmentation_quality
+    from .checks import case_warnings, normalize, segmentation_quality
 
     dirs = {Path(p).parent for p in artefacts.values() if p is not None}
     case_dir = min(dirs, key=lambda d: len(d.parts)) if dirs else None
     warnings = case_warnings(case_dir) if case_dir is not None else []
+    # run-specific warnings (a stage over its mem_mb) live in the provenance record, not the results
+    warnings += [normalize(w, w.get("stage")) for w in (provenance or {}).get("warnings") or ()]
     accept = ((provenance or {}).get("config") or {}).get("accept_warnings") or ()
     seg = read_json(artefacts.get("segmentation")) if artefacts.get("segmentation") else None
     return warnings, list(accept), segmentation_quality(seg)
@@ -856,7 +862,7 @@ def case_summary(case_dir: str | os.PathLike, logs_dir: str | os.PathLike | None
     ``incomplete`` (no error, but a file of ``expected`` is missing: not run yet, or upstream of
     it failed without a log), ``ok``. Porosities are percent; volumes mm³; times s; memory MB.
     """
-    from .provenance import stage_benchmarks
+    from .provenance import stage_benchmarks, stage_peak_mb
 
     case_dir = Path(case_dir)
     cid = case_dir.name
@@ -885,12 +891,12 @@ def case_summary(case_dir: str | os.PathLike, logs_dir: str | os.PathLike | None
     if seg is not None:
         row["segmentation_voxels"] = number(seg.get("voxels"))
         row["segmentation_volume_mm3"] = number(seg.get("volume_mm3"))
-    _case_warnings_row(case_dir, row, problems)
     bench = stage_benchmarks(sorted(logs_dir.glob("*.benchmark.tsv"))) if logs_dir.is_dir() else None
+    _case_warnings_row(case_dir, row, problems, bench)
     if bench and bench["stages"]:
         for stage, b in bench["stages"].items():
             row[f"time_{stage}_s"] = b["s"]
-            row[f"max_rss_{stage}_mb"] = b["max_rss_mb"]
+            row[f"max_rss_{stage}_mb"] = stage_peak_mb(b)
         row["time_total_s"] = bench["total"]["s"]
         row["cpu_time_total_s"] = bench["total"]["cpu_time_s"]
         row["max_rss_mb"] = bench["total"]["max_rss_mb"]
@@ -911,12 +917,15 @@ def case_summary(case_dir: str | os.PathLike, logs_dir: str | os.PathLike | None
     return row
 
 
-def _case_warnings_row(case_dir: Path, row: dict, problems: list[str]) -> None:
+def _case_warnings_row(case_dir: Path, row: dict, problems: list[str], bench: Mapping | None = None) -> None:
     """Warning counts and codes of a case into its summary row; the warnings themselves under
-    ``_warnings`` (not a CSV column) for the study page."""
-    from .checks import case_warnings, summary_counts
+    ``_warnings`` (not a CSV column) for the study page. ``bench``: the case's
+    :func:`~mandible_scaffold.provenance.stage_benchmarks` (all stages, the report's too), whose
+    stages over their mem_mb are warnings of this run."""
+    from .checks import case_warnings, normalize, summary_counts
+    from .provenance import memory_warnings
 
-    found = case_warnings(case_dir)
+    found = case_warnings(case_dir) + [normalize(w, w.get("stage")) for w in memory_warnings(bench or {})]
     prov = read_json(case_dir / "provenance.json", problems) or {}
     accept = (prov.get("config") or {}).get("accept_warnings") or ()
     counts = summary_counts(found, accept)

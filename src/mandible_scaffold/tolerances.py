@@ -161,6 +161,9 @@ LATTICE_MEM_NEGATIVE_BYTES = 120.0
 #: the heap keeps up to this much freed memory at its top instead of trimming it.
 ALLOC_MMAP_THRESHOLD_BYTES = 2**31 - 1
 ALLOC_TRIM_THRESHOLD_BYTES = 2**31 - 1
+#: A stage over its job's resources.mem_mb is told to ask for this much more than its peak (the
+#: peak of the same stage varies between runs: heap reuse, Snakemake's sampling, other inputs).
+MEM_MB_SUGGEST_FACTOR = 1.25
 #: Mesh QA runs manifold3d's own check (about 2 µs per triangle) on meshes up to this many
 #: triangles; bigger ones (fine-lattice scaffolds) rest on the equivalent edge-pairing and
 #: vertex-fan checks of meshqa.mesh_qa_arrays.

@@ -13,6 +13,7 @@ import importlib.util
 import inspect
 import json
 import logging
+import math
 import sys
 import time
 import traceback
@@ -436,17 +437,58 @@ def tune_allocator() -> bool:
                 and libc.mallopt(m_trim_threshold, ctypes.c_int(tol.ALLOC_TRIM_THRESHOLD_BYTES)) == 1)
 
 
-def stage_log_peak_mb(log_path: str | Path) -> float | None:
-    """A finished stage's own peak memory (MB, ``ru_maxrss``) from the last "done in ... peak memory
-    N MB" line :func:`stage_logging` wrote to its log; None when the log has none (missing, or the
-    stage failed). Snakemake's benchmark ``max_rss`` samples the process and can miss a short peak
-    (the full-resolution midline prosthesis once: 9786 MB sampled, 17,779 MB true)."""
+def stage_log_memory(log_path: str | Path) -> dict:
+    """``{"peak_mb", "mem_mb"}`` of a finished stage from the last "done in ... peak memory N MB
+    [of mem_mb M]" line :func:`stage_logging` wrote to its log: its own peak memory (MB,
+    ``ru_maxrss``) and the job's ``resources.mem_mb``; None for what the log does not say (missing,
+    the stage failed, or it ran outside Snakemake). Snakemake's benchmark ``max_rss`` samples the
+    process and can miss a short peak (the full-resolution midline prosthesis once: 9786 MB
+    sampled, 17,779 MB true)."""
     import re
 
     path = Path(log_path)
     text = path.read_text() if path.is_file() else ""
-    found = re.findall(r"done in [0-9.]+ s, peak memory ([0-9.]+) MB", text)
-    return float(found[-1]) if found else None
+    found = re.findall(r"done in [0-9.]+ s, peak memory ([0-9.]+) MB(?: of mem_mb ([0-9.]+))?", text)
+    if not found:
+        return {"peak_mb": None, "mem_mb": None}
+    peak, limit = found[-1]
+    return {"peak_mb": float(peak), "mem_mb": float(limit) if limit else None}
+
+
+def stage_log_peak_mb(log_path: str | Path) -> float | None:
+    """A finished stage's own peak memory (MB), see :func:`stage_log_memory`."""
+    return stage_log_memory(log_path)["peak_mb"]
+
+
+def memory_overrun_warning(stage: str, peak_mb: float | None, mem_mb: float | None) -> dict | None:
+    """The warning (``checks.warning``, code ``stage_memory_over_limit``, with ``stage``) for a
+    stage whose peak memory (MB) went over its job's ``resources.mem_mb``; None when it did not or
+    either is unknown. Not serious: the results are right, but a cluster that enforces the limit
+    kills the job, and a laptop running jobs side by side by their mem_mb can run out."""
+    from . import tolerances as tol
+    from .checks import warning
+
+    if peak_mb is None or not mem_mb or peak_mb <= mem_mb:
+        return None
+    # a margin over the peak seen, rounded up to 500 MB: the peak varies from run to run
+    suggest = int(math.ceil(peak_mb * tol.MEM_MB_SUGGEST_FACTOR / 500.0) * 500)
+    out = warning("stage_memory_over_limit",
+                  f"stage {stage} peaked at {peak_mb:,.0f} MB, over its resources.mem_mb of {mem_mb:,.0f} MB: "
+                  f"a cluster job with that limit is killed, and jobs run side by side by their mem_mb can "
+                  f"run out of memory. Give it more: snakemake --set-resources {stage}:mem_mb={suggest} "
+                  f"(or in a profile's set-resources)")
+    out["stage"] = stage
+    return out
+
+
+def _job_mem_mb() -> float | None:
+    """``resources.mem_mb`` of the running Snakemake job (None outside one or when not set)."""
+    sm = _snakemake_job()
+    try:
+        value = sm.resources.get("mem_mb") if sm is not None else None
+        return float(value) if value is not None else None
+    except (AttributeError, TypeError, ValueError):
+        return None
 
 
 def peak_rss_mb() -> float:
@@ -505,10 +547,18 @@ def stage_logging(log_path: str | Path, stage: str, case_id: str, outputs=None, 
         log.error("unexpected failure:\n%s", traceback.format_exc())
         raise
     else:
-        # the process's true peak (Snakemake's benchmark max_rss samples and can miss a short one);
-        # read back by stage_log_peak_mb
-        log.info("case %s: stage %s done in %.2f s, peak memory %.0f MB", case_id, stage,
-                 time.perf_counter() - start, peak_rss_mb())
+        # the process's true peak (Snakemake's benchmark max_rss samples and can miss a short one)
+        # and the job's memory limit; read back by stage_log_memory
+        peak, limit = peak_rss_mb(), _job_mem_mb()
+        log.info("case %s: stage %s done in %.2f s, peak memory %.0f MB%s", case_id, stage,
+                 time.perf_counter() - start, peak, "" if limit is None else f" of mem_mb {limit:.0f}")
+        over = memory_overrun_warning(stage, peak, limit)
+        if over is not None:
+            from .checks import console_line
+
+            line = console_line(case_id, over)
+            print(line, file=sys.stderr)
+            log.warning("%s", line)
     finally:
         root.removeHandler(handler)
         handler.close()
