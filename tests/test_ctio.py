@@ -488,6 +488,13 @@ def test_hu_sanity():
     swapped = (air_and_bone + 1024).astype("<i2").view(">i2").astype(np.int32)
     assert "input.dtype" in hu_sanity(Volume(swapped, np.eye(4)))
     assert hu_sanity(Volume(np.ones((4, 4, 4), bool), np.eye(4))) is None
+    # metal on an extended HU scale (fillings up to ~27,000 HU in 5 of the 112 OpenKBP CTs) is HU:
+    # no byte-order or scaling alarm for a few voxels, however bright
+    metal = air_and_bone.astype(np.int32)
+    metal[10, 10, 10:12] = 27000
+    assert hu_sanity(Volume(metal, np.eye(4))) is None
+    metal[:, :3] = 27000  # 15 % of the volume off scale: not metal
+    assert "input.dtype" in hu_sanity(Volume(metal, np.eye(4)))
 
 
 # --------------------------------------------------------------------------- real data

@@ -850,9 +850,13 @@ def hu_sanity(volume: Volume) -> str | None:
     lo, hi = float(sample.min()), float(sample.max())
     if hi == lo:
         return f"the volume is constant ({lo:g}): no image content"
-    if hi > 20000 or lo < -10000:
-        return (f"values from {lo:g} to {hi:g} are not plausible HU: wrong byte order or type (input.dtype, e.g. '>i2' "
-                f"versus '<i2') or wrong scaling (input.hu_slope / input.hu_offset)?")
+    # Extended-scale CTs store metal (fillings, crowns, implants) up to about 30,000 HU in a few
+    # voxels; a wrong byte order or scaling puts most of the volume out of range
+    off_scale = float(np.mean((sample > tol.HU_OFF_SCALE_ABOVE) | (sample < -10000)))
+    if (hi > 20000 or lo < -10000) and off_scale > tol.HU_OFF_SCALE_MAX_FRACTION:
+        return (f"values from {lo:g} to {hi:g} are not plausible HU ({off_scale:.0%} of the voxels beyond "
+                f"-10000..{tol.HU_OFF_SCALE_ABOVE:g}; metal alone fills far less): wrong byte order or type "
+                f"(input.dtype, e.g. '>i2' versus '<i2') or wrong scaling (input.hu_slope / input.hu_offset)?")
     air = float(np.mean(sample < -500))
     if air >= 1e-3:
         return None

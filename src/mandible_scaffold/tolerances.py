@@ -19,6 +19,12 @@ GANTRY_TILT_TOL_DEG = 0.1
 #: Default HU window of the paper for bone.
 BONE_HU_MIN = 516.0
 BONE_HU_MAX = 3071.0
+#: The HU check (ctio.hu_sanity) takes values above this as off the HU scale of tissue and bone
+#: (metal on an extended scale reaches ~30,000 HU), and calls the values implausible only when more
+#: than this share of the volume is off scale: dental metal fills 0.002-0.007 % of the OpenKBP CTs
+#: with an extended range; a byte-swapped int16 CT puts most voxels off scale.
+HU_OFF_SCALE_ABOVE = 4000.0
+HU_OFF_SCALE_MAX_FRACTION = 0.01
 
 #: Relative volume tolerance used when comparing a mesh to its voxel mask.
 MESH_VOLUME_REL_TOL = 0.02
