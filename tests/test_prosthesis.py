@@ -322,3 +322,42 @@ def test_a_fold_in_the_repair_is_counted_and_warned_in_the_prosthesis(case):
     assert rep["self_intersecting_faces"] >= 3
     assert [w["code"] for w in rep["warnings"]] == ["prosthesis_self_intersecting"]
     assert not rep["warnings"][0]["serious"]
+
+
+def _without_enamel(ct, keep=None):
+    """The CT with every value at or above the enamel threshold lowered to 1800 HU (as a coarse
+    grid averages enamel away, or an edentulous jaw has none), except where ``keep`` (bool)."""
+    from mandible_scaffold.volume import Volume
+
+    data = np.asarray(ct.data).copy()
+    low = data >= ProsthesisSettings().teeth_hu.enamel_min_hu
+    if keep is not None:
+        low &= ~keep
+    data[low] = 1800
+    return Volume(data, ct.affine, dict(ct.meta))
+
+
+def test_teeth_hu_that_finds_no_teeth_says_so(case, midline):
+    """teeth: hu finding no enamel (or, across the midline, none beside the cuts) builds the
+    prosthesis with the teeth it has and warns (prosthesis_teeth_not_found): edentulous, or enamel
+    averaged below the threshold on a coarse grid, which only a look at the render can tell."""
+    s = ProsthesisSettings(teeth="hu")
+    _, rep = make_prosthesis(case["repair"], case["region"], s, ct=_without_enamel(case["ph"].ct), plane=case["plane"])
+    (w,) = [w for w in rep["warnings"] if w["code"] == "prosthesis_teeth_not_found"]
+    import re
+
+    brightest = float(re.search(r"brightest (-?\d+) HU", w["message"]).group(1))
+    assert not w["serious"] and brightest < 2500 and "enamel_min_hu" in w["message"]
+    assert rep["teeth"]["removed_mm3"] == 0.0
+    assert not [w for w in make_prosthesis(case["repair"], case["region"], s, ct=case["ph"].ct,
+                                           plane=case["plane"])[1]["warnings"] if w["code"] == "prosthesis_teeth_not_found"]
+
+    # across the midline, enamel only far from both cuts (molars, metal): was an InputError
+    ct = midline["ph"].ct
+    ijk = np.stack(np.meshgrid(*[np.arange(n) for n in ct.shape], indexing="ij"), -1).reshape(-1, 3)
+    world = ct.index_to_world(ijk)
+    far = np.min([np.linalg.norm(world - sec.centroid, axis=1) for sec in midline["region"].sections], axis=0) > 40
+    _, rep = make_prosthesis(midline["repair"], midline["region"], s, ct=_without_enamel(ct, far.reshape(ct.shape)),
+                             plane=midline["plane"])
+    (w,) = [w for w in rep["warnings"] if w["code"] == "prosthesis_teeth_not_found"]
+    assert "none beside either cut" in w["message"] and rep["shells"] == 1

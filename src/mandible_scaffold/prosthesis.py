@@ -176,7 +176,8 @@ def find_crowns(repair: trimesh.Trimesh, part_mesh: trimesh.Trimesh, region_box,
     else:
         hu = np.asarray(ct.data[sl], np.float32)
     out = {"removal": None, "up": None, "crest_points": np.zeros((0, 3)), "enamel_mm3": 0.0, "teeth_mask_mm3": 0.0,
-           "crown_mask_mm3": 0.0, "n_crest_points": 0, "grid": [int(v) for v in shape]}
+           "crown_mask_mm3": 0.0, "n_crest_points": 0, "grid": [int(v) for v in shape],
+           "hu_max": float(hu.max()) if hu.size else None, "no_teeth": "no enamel"}
     vv = float(np.prod(sp))
     seeds = hu >= th.enamel_min_hu
     out["enamel_mm3"] = float(seeds.sum() * vv)
@@ -246,7 +247,9 @@ def find_crowns(repair: trimesh.Trimesh, part_mesh: trimesh.Trimesh, region_box,
     crown = teeth & above
     out["crown_mask_mm3"] = float(crown.sum() * vv)
     if not crown.any():
+        out["no_teeth"] = "no crown above the crest"
         return out
+    out["no_teeth"] = None
     # the crown as a height field over the crest: every column holding crown is removed from the
     # local crest up to the crown's top (+ clearance), so the pulp chamber and undercuts go too;
     # the footprint is grown sideways by the clearance
@@ -264,6 +267,33 @@ def find_crowns(repair: trimesh.Trimesh, part_mesh: trimesh.Trimesh, region_box,
     cu_, cv_ = u0 + cols[:, 0] * cell, v0 + cols[:, 1] * cell
     out["crest_points"] = cu_[:, None] * e1 + cv_[:, None] * e2 + cval[:, None] * up
     return out
+
+
+def teeth_not_found_warning(found: dict, settings: ProsthesisSettings, ct: Volume, midline: bool) -> dict:
+    """The warning (``prosthesis_teeth_not_found``) for teeth: hu that removed nothing: what was
+    found (``found``: :func:`find_crowns` or :func:`find_crest_cut`) and what to do. Not serious:
+    most often the patient has no teeth there, but on a coarse grid enamel averages with what
+    surrounds it and can fall below ``teeth_hu.enamel_min_hu``, leaving the teeth in the print."""
+    from .checks import warning
+
+    th = settings.teeth_hu
+    voxel = float(np.cbrt(np.prod(ct.spacing)))
+    brightest = found.get("hu_max")
+    seen = {
+        "no enamel": f"no enamel (at or above prosthesis.teeth_hu.enamel_min_hu = {th.enamel_min_hu:g} HU) in the "
+                     f"CT near the region" + ("" if brightest is None else f" (brightest {brightest:.0f} HU)"),
+        "no enamel beside the cuts": f"enamel in the CT near the region ({found.get('enamel_mm3', 0.0):.0f} mm³) but "
+                                     f"none beside either cut, where a defect across the midline reads the crest",
+        "no crown above the crest": "enamel near the region but no tooth crown above the alveolar crest",
+    }.get(found.get("no_teeth"), "no teeth found")
+    coarse = (f"; voxels of {voxel:.1f} mm average enamel with what surrounds it and can bring it below "
+              f"{th.enamel_min_hu:g} HU" if voxel > tol.TEETH_COARSE_VOXEL_MM else "")
+    return warning(
+        "prosthesis_teeth_not_found",
+        f"teeth: hu removed no teeth: {seen}, so the prosthesis keeps any teeth the "
+        f"{'stumps carry into the fill' if midline else 'mirror brings'} (edentulous: nothing to remove{coarse}). "
+        f"Look at the prosthesis render: if it carries teeth, lower prosthesis.teeth_hu.enamel_min_hu, or give "
+        f"teeth: plane with prosthesis.occlusal_plane", serious=False)
 
 
 def crosses_midline(region: DefectRegion, plane: Optional[dict]) -> bool:
@@ -308,6 +338,7 @@ def find_crest_cut(repair: trimesh.Trimesh, region: DefectRegion, region_box, ct
     sp = np.linalg.norm(aff[:3, :3], axis=0)
     vv = float(np.prod(sp))
     hu = np.asarray(ct.data[sl], np.float32)
+    out["hu_max"], out["no_teeth"] = (float(hu.max()) if hu.size else None), "no enamel"
     P = _grid_points(shape, aff).reshape(shape + (3,))
     seeds = hu >= th.enamel_min_hu
     out["enamel_mm3"] = float(seeds.sum() * vv)
@@ -329,12 +360,11 @@ def find_crest_cut(repair: trimesh.Trimesh, region: DefectRegion, region_box, ct
                 v = v - (v @ sec.tangent) * sec.tangent
                 if np.linalg.norm(v) > 1.0:
                     ups.append(unit(v))
-        if not ups:
-            raise InputError("prosthesis.teeth = hu: a defect across the midline needs teeth on the stumps to find "
-                             "the alveolar crest, and none were found beside the cuts; give "
-                             "prosthesis.occlusal_plane (teeth: plane) or use teeth: none")
+        if not ups:  # enamel elsewhere in the box (molars, metal), none beside either cut
+            out["no_teeth"] = "no enamel beside the cuts"
+            return out
         up = unit(np.mean(ups, axis=0))
-    out["up"] = up
+    out["up"], out["no_teeth"] = up, None
     e1, e2 = _basis(up)
 
     d_teeth = ndi.distance_transform_edt(~teeth, sampling=sp).astype(np.float32)
@@ -486,11 +516,14 @@ def make_prosthesis(repair: trimesh.Trimesh, region: DefectRegion, settings: Pro
         teeth_rep.update(enamel_mm3=cr["enamel_mm3"], teeth_mask_mm3=cr["teeth_mask_mm3"],
                          crown_mask_mm3=cr["crown_mask_mm3"], n_crest_points=cr["n_crest_points"],
                          occlusal_direction=None if cr["up"] is None else cr["up"].tolist(), ct_grid=cr["grid"])
+    warns = []
     if s.teeth == "hu":
         if cr["removal"] is None:
             teeth_rep["note"] = ("no teeth on the stumps: the alveolar crest across the midline is unknown "
                                  "(edentulous?)" if midline else
                                  "no tooth crown found above the alveolar crest near the region (edentulous?)")
+            warns.append(teeth_not_found_warning(cr, s, ct, midline))
+            log.warning("%s", warns[-1]["message"])
         else:
             from .surface import mask_to_mesh
 
@@ -542,7 +575,6 @@ def make_prosthesis(repair: trimesh.Trimesh, region: DefectRegion, settings: Pro
     qa = require_qa(mesh, STAGE, max_shells=s.max_shells)
     # the printed part: a fold the repair left inside the region survives every Boolean after it
     crossing = int(self_intersecting_faces(mesh.vertices, mesh.faces).sum())
-    warns = []
     if crossing:
         from .checks import warning
 

@@ -199,6 +199,10 @@ MANDIBLE_RAMUS_RISE_MM = 15.0
 #: Teeth by HU (mirrored CT): enamel seeds at or above this (real enamel ~2500-3000+ HU, the phantom's
 #: 2850; cortical bone stays below ~2000 HU).
 TEETH_ENAMEL_MIN_HU = 2500.0
+#: Above this voxel size (mm, geometric mean) the warning of teeth: hu finding no teeth adds that
+#: enamel, a shell 1-2.5 mm thick, may be averaged below the enamel threshold (radiotherapy CTs such
+#: as OpenKBP's: 2.7-5 mm in the plane).
+TEETH_COARSE_VOXEL_MM = 1.5
 #: Tooth voxels (dentine) at or above this, connected to enamel seeds (phantom: dentine 1800, cortex 1700).
 TEETH_DENTINE_MIN_HU = 1750.0
 #: Tooth voxels lie at most this far (mm) from the enamel: the crown and the neck, not the root.
