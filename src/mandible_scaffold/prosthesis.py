@@ -286,14 +286,14 @@ def teeth_not_found_warning(found: dict, settings: ProsthesisSettings, ct: Volum
                                      f"none beside either cut, where a defect across the midline reads the crest",
         "no crown above the crest": "enamel near the region but no tooth crown above the alveolar crest",
     }.get(found.get("no_teeth"), "no teeth found")
-    coarse = (f"; voxels of {voxel:.1f} mm average enamel with what surrounds it and can bring it below "
+    coarse = (f"; but voxels of {voxel:.1f} mm average enamel with what surrounds it and can bring it below "
               f"{th.enamel_min_hu:g} HU" if voxel > tol.TEETH_COARSE_VOXEL_MM else "")
     return warning(
         "prosthesis_teeth_not_found",
-        f"teeth: hu removed no teeth: {seen}, so the prosthesis keeps any teeth the "
-        f"{'stumps carry into the fill' if midline else 'mirror brings'} (edentulous: nothing to remove{coarse}). "
-        f"Look at the prosthesis render: if it carries teeth, lower prosthesis.teeth_hu.enamel_min_hu, or give "
-        f"teeth: plane with prosthesis.occlusal_plane", serious=False)
+        f"teeth: hu removed no teeth: {seen}. The prosthesis keeps any teeth the "
+        f"{'stumps carry into the fill' if midline else 'mirror brings'} (none if the patient has no teeth "
+        f"there{coarse}). Look at the prosthesis render: if it carries teeth, lower "
+        f"prosthesis.teeth_hu.enamel_min_hu, or give teeth: plane with prosthesis.occlusal_plane", serious=False)
 
 
 def crosses_midline(region: DefectRegion, plane: Optional[dict]) -> bool:
