@@ -337,7 +337,7 @@ def _without_enamel(ct, keep=None):
     return Volume(data, ct.affine, dict(ct.meta))
 
 
-def test_teeth_hu_that_finds_no_teeth_says_so(case, midline):
+def test_teeth_hu_that_finds_no_teeth_says_so(case, hu_result, midline):
     """teeth: hu finding no enamel (or, across the midline, none beside the cuts) builds the
     prosthesis with the teeth it has and warns (prosthesis_teeth_not_found): edentulous, or enamel
     averaged below the threshold on a coarse grid, which only a look at the render can tell."""
@@ -349,8 +349,7 @@ def test_teeth_hu_that_finds_no_teeth_says_so(case, midline):
     brightest = float(re.search(r"brightest (-?\d+) HU", w["message"]).group(1))
     assert not w["serious"] and brightest < 2500 and "enamel_min_hu" in w["message"]
     assert rep["teeth"]["removed_mm3"] == 0.0
-    assert not [w for w in make_prosthesis(case["repair"], case["region"], s, ct=case["ph"].ct,
-                                           plane=case["plane"])[1]["warnings"] if w["code"] == "prosthesis_teeth_not_found"]
+    assert not [w for w in hu_result[1]["warnings"] if w["code"] == "prosthesis_teeth_not_found"]
 
     # across the midline, enamel only far from both cuts (molars, metal): was an InputError
     ct = midline["ph"].ct
