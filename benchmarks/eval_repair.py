@@ -36,7 +36,7 @@ places the substitute where the repair's plane does, the plane error is what the
 (the patient's arch in front of the cut is not symmetric about the whole mandible's plane), not the
 fit.
 
-Usage:  python benchmarks/eval_repair.py [--cases N] [--png DIR] [--json OUT] [--phantom full|coarse|none]
+Usage:  python benchmarks/eval_repair.py [--cases N | --case NAMES] [--png DIR] [--json OUT] [--phantom full|coarse|none]
                                          [--only KINDS] [--given-plane] [--floor | --floor-only] [--withheld]
 """
 
@@ -476,6 +476,8 @@ def eval_phantom(grid: str, png: str):
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--cases", type=int, default=0, help="only the first N masks (0: all)")
+    ap.add_argument("--case", default="", help="comma list: only masks whose name contains one of these "
+                                               "(each keeps its side: sides alternate over the sorted masks)")
     ap.add_argument("--only", default="", help="comma list of defect kinds")
     ap.add_argument("--png", default="/tmp/repair_png")
     ap.add_argument("--json", default="")
@@ -506,8 +508,11 @@ def main(argv=None):
     kinds = args.only.split(",") if args.only else ["lateral", "angle", "midline", "half", "ramus"]
     Path(args.png).mkdir(parents=True, exist_ok=True)
     rows = eval_phantom(args.phantom, args.png) if args.phantom != "none" else []
+    wanted = [w for w in args.case.split(",") if w]
     for ci, f in enumerate(files):
         name = Path(f).stem.replace("validation_", "")
+        if wanted and not any(w in name for w in wanted):
+            continue
         t0 = time.time()
         intact = mask_mesh(f)
         plane0 = find_symmetry_plane(intact)

@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 
 from mandible_scaffold import analysis as A
@@ -97,3 +98,26 @@ def test_lattice_report_counts():
         assert any(w.startswith("lattice: removed") for w in m["warnings"])
     with pytest.raises(ConfigError, match="another build"):
         A.scaffold_metrics(dict(s, segments=32), None, solid.volume, scaffold.volume, rep)
+
+
+def test_volumes_of_the_written_mesh_in_patient_coordinates_match_the_lattice_report():
+    """The QA measures the scaffold as written (float32 STL); 250 mm from the origin, as in a CT
+    frame, rounding moves its volume by 1.6e-6 of itself, which once warned that the porosity
+    came from another mesh. The slack covers the rounding; a real mismatch still warns."""
+    import trimesh
+
+    from mandible_scaffold.meshqa import mesh_qa
+
+    solid = L.bone_like_solid(size_mm=(20.0, 12.0, 10.0), subdivisions=4)
+    solid.apply_translation([250.0, 180.0, -160.0])
+    s = {"radius_mm": 1.0, "spacing_mm": 3.0, "segments": 16}
+    scaffold, _, rep = L.make_scaffold(solid, s, with_negative=False)
+    written = trimesh.Trimesh(scaffold.vertices.astype(np.float32).astype(float), scaffold.faces, process=False)
+    qa_p, qa_s = mesh_qa(solid), mesh_qa(written)
+    slack = (A.float32_volume_slack_mm3(qa_p), A.float32_volume_slack_mm3(qa_s))
+    assert abs(written.volume - rep["volume_scaffold_mm3"]) <= slack[1]
+    m = A.scaffold_metrics(s, None, qa_p["volume_mm3"], qa_s["volume_mm3"], rep, slack)
+    assert not any("differs from the lattice report" in w for w in m["warnings"])
+    off = A.scaffold_metrics(s, None, qa_p["volume_mm3"], qa_s["volume_mm3"] * 1.001, rep, slack)
+    assert any("volume_scaffold passed in" in w for w in off["warnings"])
+    assert A.float32_volume_slack_mm3(None) == 0.0

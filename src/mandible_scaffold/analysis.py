@@ -23,6 +23,8 @@ from __future__ import annotations
 
 from typing import Any, Optional, Union
 
+import numpy as np
+
 from . import porosity as po
 from . import tolerances as tol
 from .errors import ConfigError
@@ -50,8 +52,22 @@ DEFINITIONS = {
 }
 
 #: Relative difference between the volumes passed in and the lattice report's above which a warning
-#: says they come from different meshes.
+#: says they come from different meshes (beyond the float32 rounding of the written mesh,
+#: :func:`float32_volume_slack_mm3`).
 _VOLUME_MISMATCH_REL = 1e-6
+
+
+def float32_volume_slack_mm3(qa: Optional[dict]) -> float:
+    """How far (mm³) rounding a mesh's vertices to float32, as its STL does, can move its volume:
+    area x the largest |coordinate| x 2^-24 (a half ulp at that magnitude is |x| 2^-24 at most).
+    ``qa``: the mesh's QA dict (``area_mm2``, ``bbox_min_mm``, ``bbox_max_mm``); 0 without them.
+    Patient coordinates lie 100-300 mm from the origin in CT frames, where a lattice of 23,000 mm²
+    moved by 0.03 mm³ (the QA measures the mesh as written, the lattice report before writing)."""
+    try:
+        reach = float(np.max(np.abs([qa["bbox_min_mm"], qa["bbox_max_mm"]])))
+        return float(qa["area_mm2"]) * reach * 2.0 ** -24
+    except (KeyError, TypeError, ValueError):
+        return 0.0
 
 
 def _entry(key: str, value: Optional[float], **extra) -> dict:
@@ -59,7 +75,7 @@ def _entry(key: str, value: Optional[float], **extra) -> dict:
 
 
 def _lattice_section(s: LatticeSettings, report: Optional[dict], v_prosthesis: float, v_scaffold: float,
-                     warnings: list[str]) -> dict:
+                     warnings: list[str], slack_mm3: tuple[float, float] = (0.0, 0.0)) -> dict:
     out: dict[str, Any] = {"settings": s.model_dump(mode="json")}
     if report is None:
         return out
@@ -76,9 +92,10 @@ def _lattice_section(s: LatticeSettings, report: Optional[dict], v_prosthesis: f
                 "fragments_volume_mm3": report.get("fragments_volume_mm3"),
                 "enclosed_pores": report.get("enclosed_pores"),
                 "all_pores_open": report.get("all_pores_open")})
-    for key, given in (("volume_prosthesis_mm3", v_prosthesis), ("volume_scaffold_mm3", v_scaffold)):
+    for key, given, slack in (("volume_prosthesis_mm3", v_prosthesis, slack_mm3[0]),
+                              ("volume_scaffold_mm3", v_scaffold, slack_mm3[1])):
         rv = report.get(key)
-        if rv is not None and abs(rv - given) > _VOLUME_MISMATCH_REL * max(abs(rv), abs(given)):
+        if rv is not None and abs(rv - given) > _VOLUME_MISMATCH_REL * max(abs(rv), abs(given)) + slack:
             warnings.append(f"{key.replace('_mm3', '')} passed in ({given:.6g} mm^3) differs from the lattice "
                             f"report's ({rv:.6g} mm^3): the porosity and the lattice counts describe different meshes")
     warnings.extend(f"lattice: {w}" for w in report.get("warnings", []))
@@ -87,8 +104,11 @@ def _lattice_section(s: LatticeSettings, report: Optional[dict], v_prosthesis: f
 
 def scaffold_metrics(lattice: Union[LatticeSettings, dict], fabrication: Union[FabricationSettings, dict, None],
                      prosthesis_volume_mm3: float, scaffold_volume_mm3: float,
-                     lattice_report: Optional[dict] = None) -> dict:
+                     lattice_report: Optional[dict] = None, volume_slack_mm3: tuple[float, float] = (0.0, 0.0)) -> dict:
     """The ``metrics.json`` section of one scaffold (paper §4.2), JSON-ready.
+
+    ``volume_slack_mm3``: (prosthesis, scaffold) differences from the lattice report's volumes that
+    the meshes as written can show (:func:`float32_volume_slack_mm3` of their QA).
 
     Keys: ``porosity`` (each value with its ``definition``; ``physical`` is null without masses),
     ``pores``, ``facet_error``, ``printability`` (SLS), ``compensation`` (null without physical
@@ -163,7 +183,7 @@ def scaffold_metrics(lattice: Union[LatticeSettings, dict], fabrication: Union[F
     elif fab.target_physical_porosity is not None:
         warnings.append("compensation not computed: target_physical_porosity needs the weighed masses")
 
-    lat = _lattice_section(s, lattice_report, vp, vs, warnings)
+    lat = _lattice_section(s, lattice_report, vp, vs, warnings, volume_slack_mm3)
     return {"porosity": porosity, "pores": pores, "facet_error": po.facet_error(r, n),
             "printability": {k: v for k, v in sls.items() if k != "warnings"}, "compensation": comp,
             "lattice": lat, "warnings": warnings}

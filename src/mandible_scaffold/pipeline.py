@@ -304,7 +304,7 @@ def _add_properties(metrics: dict, lattice, fabrication, scaffold_stl, prosthesi
 def run_metrics(case_id: str, lattice, fabrication, paths: dict, out_metrics: str | Path) -> dict:
     """``metrics.json``: porosities (paper, exact, polygonal, mesh, print), pores, SLS checks,
     and the key figures of every earlier stage, read from their QA and report files."""
-    from .analysis import scaffold_metrics
+    from .analysis import float32_volume_slack_mm3, scaffold_metrics
     from .meshqa import write_json
 
     def read(name):
@@ -313,7 +313,8 @@ def run_metrics(case_id: str, lattice, fabrication, paths: dict, out_metrics: st
     prosthesis_qa, scaffold_qa = read("prosthesis_qa"), read("scaffold_qa")
     metrics = {"case": case_id, "frame": "LPS", "units": {"length": "mm", "volume": "mm^3", "porosity": "fraction"}}
     metrics.update(scaffold_metrics(lattice, fabrication, prosthesis_qa["volume_mm3"],
-                                    scaffold_qa["volume_mm3"], scaffold_qa.get("report")))
+                                    scaffold_qa["volume_mm3"], scaffold_qa.get("report"),
+                                    (float32_volume_slack_mm3(prosthesis_qa), float32_volume_slack_mm3(scaffold_qa))))
     volumes = {"prosthesis": prosthesis_qa["volume_mm3"], "scaffold": scaffold_qa["volume_mm3"]}
     for name in ("original", "repair"):
         qa = read(f"{name}_qa")
