@@ -360,3 +360,26 @@ def test_teeth_hu_that_finds_no_teeth_says_so(case, hu_result, midline):
                              plane=midline["plane"])
     (w,) = [w for w in rep["warnings"] if w["code"] == "prosthesis_teeth_not_found"]
     assert "none beside either cut" in w["message"] and rep["shells"] == 1
+
+
+def test_a_crumb_hanging_on_the_prosthesis_by_a_vertex_is_a_fragment():
+    """Manifold counts a closed crumb that shares one vertex with the part as part of its shell;
+    once the STL splits the vertex it is a shell of its own, and failed max_shells (a midline fill
+    of an OpenKBP contour: crumbs of 0.1 and 0.02 mm³). It goes as a fragment; real pieces stay."""
+    import trimesh
+
+    from mandible_scaffold.prosthesis import _drop_pinched_fragments
+
+    big = trimesh.creation.box(extents=(10, 10, 10))
+    crumb = trimesh.creation.box(extents=(0.5, 0.5, 0.5))
+    crumb.apply_translation(np.asarray(big.bounds[1]) + 0.25)   # corner on the big box's corner
+    joined = trimesh.util.concatenate([big, crumb])
+    joined.merge_vertices()                                        # one shared vertex, as Manifold has it
+    assert len(joined.vertices) == 15 and len(joined.split(only_watertight=False)) == 2
+    kept, dropped = _drop_pinched_fragments(joined, 5.0)
+    assert len(kept.split(only_watertight=False)) == 1 and kept.volume == pytest.approx(1000.0)
+    assert dropped == [pytest.approx(0.125)]
+    second = big.copy()
+    second.apply_translation((20, 0, 0))
+    two = trimesh.util.concatenate([big, second])   # two real pieces: left for max_shells to judge
+    assert _drop_pinched_fragments(two, 5.0)[1] == [] and len(_drop_pinched_fragments(two, 5.0)[0].faces) == 24

@@ -83,6 +83,21 @@ def _solid(man, min_fragment: float, what: str):
     return check_manifold(out, what), info
 
 
+def _drop_pinched_fragments(mesh: trimesh.Trimesh, min_fragment: float) -> tuple[trimesh.Trimesh, list[float]]:
+    """``mesh`` without the closed pieces under ``min_fragment`` mm³ that hang on it by a vertex, and
+    their volumes. Manifold counts such a piece as part of its shell (they share the vertex), so
+    :func:`_solid` keeps it; once the vertex is split for the STL it is a shell of its own (an
+    OpenKBP contour, midline fill: two of 0.1 and 0.02 mm³ beside 11,826 mm³ failed max_shells)."""
+    pieces = mesh.split(only_watertight=False)
+    if len(pieces) < 2:
+        return mesh, []
+    small = [abs(float(p.volume)) for p in pieces if abs(p.volume) < min_fragment]
+    if not small or len(small) == len(pieces):
+        return mesh, []
+    kept = [p for p in pieces if abs(p.volume) >= min_fragment]
+    return (kept[0] if len(kept) == 1 else trimesh.util.concatenate(kept)), small
+
+
 def _merge(a: dict, b: dict) -> dict:
     return {k: a[k] + b[k] for k in a}
 
@@ -572,6 +587,9 @@ def make_prosthesis(repair: trimesh.Trimesh, region: DefectRegion, settings: Pro
     if moved:
         mesh = trimesh.Trimesh(V, mesh.faces, process=False)
     mesh.fix_normals()
+    mesh, pinched = _drop_pinched_fragments(mesh, s.min_fragment_mm3)
+    info["fragments"] += len(pinched)
+    info["fragments_mm3"] += float(sum(pinched))
     qa = require_qa(mesh, STAGE, max_shells=s.max_shells)
     # the printed part: a fold the repair left inside the region survives every Boolean after it
     crossing = int(self_intersecting_faces(mesh.vertices, mesh.faces).sum())
