@@ -351,6 +351,23 @@ def test_teeth_hu_that_finds_no_teeth_says_so(case, hu_result, midline):
     assert rep["teeth"]["removed_mm3"] == 0.0
     assert not [w for w in hu_result[1]["warnings"] if w["code"] == "prosthesis_teeth_not_found"]
 
+    # enamel in the box but 8-13 mm above the crowns (an upper tooth, metal): not this mandible's
+    # teeth; was a QAError blaming the frame (OpenKBP pt 16, one-stump half: 25 mm away)
+    from mandible_scaffold.symmetry import reflection_matrix
+
+    ct = _without_enamel(case["ph"].ct)
+    V = np.asarray(case["repair"].vertices)
+    inside = V[case["region"].contains(V)]
+    top = inside[np.argmax(inside[:, 2])]       # the highest crown in the region (LPS: +z superior)
+    above = top + (0.0, 0.0, 10.5)
+    M = reflection_matrix(case["plane"]["point"], case["plane"]["normal"])
+    src = M[:3, :3] @ above + M[:3, 3]          # where the mirrored CT samples it
+    ijk = np.round(np.linalg.solve(ct.affine[:3, :3], src - ct.affine[:3, 3])).astype(int)
+    ct.data[tuple(slice(i - 1, i + 2) for i in ijk)] = 3000
+    _, rep = make_prosthesis(case["repair"], case["region"], s, ct=ct, plane=case["plane"])
+    (w,) = [w for w in rep["warnings"] if w["code"] == "prosthesis_teeth_not_found"]
+    assert "from the bone at the nearest: not teeth of this mandible" in w["message"], w["message"]
+
     # across the midline, enamel only far from both cuts (molars, metal): was an InputError
     ct = midline["ph"].ct
     ijk = np.stack(np.meshgrid(*[np.arange(n) for n in ct.shape], indexing="ij"), -1).reshape(-1, 3)

@@ -227,6 +227,12 @@ def find_crowns(repair: trimesh.Trimesh, part_mesh: trimesh.Trimesh, region_box,
     # the mask is the tooth's dense core, the surface lies up to about half a voxel diagonal outside it
     half_diag = 0.5 * float(np.linalg.norm(sp))
     excl, shell = th.crest_exclusion_mm + half_diag, th.crest_shell_mm + half_diag
+    if not len(dv) or dv.min() >= shell:
+        # no bone of the repair next to any of it: not this mandible's teeth (upper teeth, metal
+        # elsewhere in the box; OpenKBP pt 16: 13 voxels at 3071 HU, 25 mm from the bone)
+        out.update(up=None, no_teeth="enamel away from the bone",
+                   enamel_gap_mm=float(dv.min()) if len(dv) else None)
+        return out
     cp = V[(dv > excl) & (dv < shell)]
     out["n_crest_points"] = int(len(cp))
 
@@ -300,6 +306,8 @@ def teeth_not_found_warning(found: dict, settings: ProsthesisSettings, ct: Volum
         "no enamel beside the cuts": f"enamel in the CT near the region ({found.get('enamel_mm3', 0.0):.0f} mm³) but "
                                      f"none beside either cut, where a defect across the midline reads the crest",
         "no crown above the crest": "enamel near the region but no tooth crown above the alveolar crest",
+        "enamel away from the bone": f"the enamel in the CT near the region lies {found.get('enamel_gap_mm') or 0:.0f} mm "
+                                     f"from the bone at the nearest: not teeth of this mandible (upper teeth, metal)",
     }.get(found.get("no_teeth"), "no teeth found")
     coarse = (f"; but voxels of {voxel:.1f} mm average enamel with what surrounds it and can bring it below "
               f"{th.enamel_min_hu:g} HU" if voxel > tol.TEETH_COARSE_VOXEL_MM else "")
@@ -389,6 +397,10 @@ def find_crest_cut(repair: trimesh.Trimesh, region: DefectRegion, region_box, ct
     ijk = (V - aff[:3, 3]) @ np.linalg.inv(aff[:3, :3]).T
     dv = ndi.map_coordinates(d_teeth, ijk.T, order=1, mode="nearest")
     half_diag = 0.5 * float(np.linalg.norm(sp))
+    if not len(dv) or dv.min() >= th.crest_shell_mm + half_diag:  # as in find_crowns
+        out.update(up=None, no_teeth="enamel away from the bone",
+                   enamel_gap_mm=float(dv.min()) if len(dv) else None)
+        return out
     cp = V[(dv > th.crest_exclusion_mm + half_diag) & (dv < th.crest_shell_mm + half_diag)]
     out["n_crest_points"] = int(len(cp))
     if len(cp) < 3:
