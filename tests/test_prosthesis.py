@@ -400,3 +400,35 @@ def test_a_crumb_hanging_on_the_prosthesis_by_a_vertex_is_a_fragment():
     second.apply_translation((20, 0, 0))
     two = trimesh.util.concatenate([big, second])   # two real pieces: left for max_shells to judge
     assert _drop_pinched_fragments(two, 5.0)[1] == [] and len(_drop_pinched_fragments(two, 5.0)[0].faces) == 24
+
+
+def test_bone_the_region_takes_in_apart_from_the_part_is_dropped_or_named(case):
+    """A piece of the cut part beyond max_shells and under 5 % of the largest (a one-plane ramus cut
+    also takes in the alveolar crest that rises above it in front: OpenKBP pt 189, 88 mm³ beside a
+    5008 mm³ ramus) is left out with its volume and place; pieces of a size stop the stage with
+    every piece listed and what to set (was: '2 shells, at most 1 allowed')."""
+    import trimesh
+
+    from mandible_scaffold.prosthesis import _drop_minor_pieces
+
+    big = trimesh.creation.box(extents=(10, 10, 10))
+    crumb = trimesh.creation.box(extents=(3, 3, 3))
+    crumb.apply_translation((20, 0, 0))
+    kept, dropped = _drop_minor_pieces(trimesh.util.concatenate([big, crumb]), 1)
+    assert kept.volume == pytest.approx(1000.0) and len(dropped) == 1
+    assert dropped[0]["volume_mm3"] == pytest.approx(27.0) and dropped[0]["centroid_mm"] == pytest.approx([20, 0, 0])
+    assert _drop_minor_pieces(trimesh.util.concatenate([big, crumb]), 2)[1] == []   # allowed: kept
+    half = trimesh.creation.box(extents=(8, 8, 8))
+    half.apply_translation((-20, 0, 0))
+    assert _drop_minor_pieces(trimesh.util.concatenate([big, half]), 1)[1] == []    # 51 %: not ours to drop
+
+    # the tops of both rami in one box: condyles and coronoid processes, four pieces of a size
+    V = np.asarray(case["repair"].vertices)
+    lo, hi = V.min(axis=0), V.max(axis=0)
+    box = DefectSettings(box={"min_mm": (lo[0] - 1, lo[1] - 1, hi[2] - 12), "max_mm": (hi[0] + 1, hi[1] + 1, hi[2] + 1)})
+    region = defect_region(case["repair"], box, case["plane"])
+    with pytest.raises(QAError, match="falls apart into 4 pieces, more than prosthesis.max_shells = 1: .* mm³ at") as err:
+        make_prosthesis(case["repair"], region, ProsthesisSettings(teeth="none"))
+    assert "prosthesis.max_shells: 4" in str(err.value)
+    mesh, rep = make_prosthesis(case["repair"], region, ProsthesisSettings(teeth="none", max_shells=4))
+    assert rep["shells"] == 4 and rep["pieces_dropped"] == []

@@ -98,6 +98,26 @@ def _drop_pinched_fragments(mesh: trimesh.Trimesh, min_fragment: float) -> tuple
     return (kept[0] if len(kept) == 1 else trimesh.util.concatenate(kept)), small
 
 
+def _drop_minor_pieces(mesh: trimesh.Trimesh, max_shells: int) -> tuple[trimesh.Trimesh, list[dict]]:
+    """When ``mesh`` has more pieces than ``max_shells``: without the pieces beyond the largest
+    ``max_shells`` that are each under ``tol.PROSTHESIS_MINOR_PIECE_FRACTION`` of the largest, and
+    those pieces (``volume_mm3``, ``centroid_mm``). Bone the region takes in apart from the part to
+    rebuild (OpenKBP pt 189, a ramus cut: 88 mm³ of alveolar crest 40 mm in front of the 5008 mm³
+    ramus) is not part of the prosthesis; pieces of a size with the part are left for the caller."""
+    pieces = mesh.split(only_watertight=False)
+    if len(pieces) <= max_shells:
+        return mesh, []
+    pieces = sorted(pieces, key=lambda p: -abs(float(p.volume)))
+    largest = abs(float(pieces[0].volume))
+    rest = pieces[max_shells:]
+    if any(abs(float(p.volume)) >= tol.PROSTHESIS_MINOR_PIECE_FRACTION * largest for p in rest):
+        return mesh, []
+    kept = pieces[:max_shells]
+    out = kept[0] if len(kept) == 1 else trimesh.util.concatenate(kept)
+    return out, [{"volume_mm3": abs(float(p.volume)), "centroid_mm": np.asarray(p.center_mass, float).tolist()}
+                 for p in rest]
+
+
 def _merge(a: dict, b: dict) -> dict:
     return {k: a[k] + b[k] for k in a}
 
@@ -305,7 +325,6 @@ def teeth_not_found_warning(found: dict, settings: ProsthesisSettings, ct: Volum
                      f"CT near the region" + ("" if brightest is None else f" (brightest {brightest:.0f} HU)"),
         "no enamel beside the cuts": f"enamel in the CT near the region ({found.get('enamel_mm3', 0.0):.0f} mm³) but "
                                      f"none beside either cut, where a defect across the midline reads the crest",
-        "no crown above the crest": "enamel near the region but no tooth crown above the alveolar crest",
         "enamel away from the bone": f"the enamel in the CT near the region lies {found.get('enamel_gap_mm') or 0:.0f} mm "
                                      f"from the bone at the nearest: not teeth of this mandible (upper teeth, metal)",
     }.get(found.get("no_teeth"), "no teeth found")
@@ -549,8 +568,10 @@ def make_prosthesis(repair: trimesh.Trimesh, region: DefectRegion, settings: Pro
             teeth_rep["note"] = ("no teeth on the stumps: the alveolar crest across the midline is unknown "
                                  "(edentulous?)" if midline else
                                  "no tooth crown found above the alveolar crest near the region (edentulous?)")
-            warns.append(teeth_not_found_warning(cr, s, ct, midline))
-            log.warning("%s", warns[-1]["message"])
+            # teeth found beside the region but no crown in it (a ramus): the detection worked
+            if cr.get("no_teeth") != "no crown above the crest":
+                warns.append(teeth_not_found_warning(cr, s, ct, midline))
+                log.warning("%s", warns[-1]["message"])
         else:
             from .surface import mask_to_mesh
 
@@ -602,6 +623,28 @@ def make_prosthesis(repair: trimesh.Trimesh, region: DefectRegion, settings: Pro
     mesh, pinched = _drop_pinched_fragments(mesh, s.min_fragment_mm3)
     info["fragments"] += len(pinched)
     info["fragments_mm3"] += float(sum(pinched))
+    mesh, beside = _drop_minor_pieces(mesh, s.max_shells)
+    if beside:
+        from .checks import warning
+
+        kept = float(mesh.volume)
+        where = "; ".join(f"{b['volume_mm3']:.0f} mm³ at {np.round(b['centroid_mm'], 1).tolist()}" for b in beside)
+        warns.append(warning(
+            "prosthesis_pieces_dropped",
+            f"the defect region holds {len(beside)} piece(s) of bone apart from the prosthesis ({kept:.0f} mm³), "
+            f"under {tol.PROSTHESIS_MINOR_PIECE_FRACTION:.0%} of it, which are not printed: {where} LPS mm. Most "
+            f"often bone of the stump that rises beyond the cut plane (the alveolar crest in front of a ramus cut). "
+            f"To print them, set prosthesis.max_shells: {s.max_shells + len(beside)}; to leave them out of the "
+            f"defect, move or tilt the resection plane, or give defect.box", serious=False))
+        log.warning("%s", warns[-1]["message"])
+    pieces = mesh.split(only_watertight=False)
+    if len(pieces) > s.max_shells:
+        listed = "; ".join(f"{abs(float(p.volume)):.0f} mm³ at {np.round(p.center_mass, 1).tolist()}"
+                           for p in sorted(pieces, key=lambda p: -abs(p.volume)))
+        raise QAError(f"{STAGE}: the prosthesis falls apart into {len(pieces)} pieces, more than prosthesis.max_shells "
+                      f"= {s.max_shells}: {listed} LPS mm. Does the defect region (resection planes or box) take in "
+                      f"bone of two places? Print them as separate parts with prosthesis.max_shells: {len(pieces)}, "
+                      f"or change the region")
     qa = require_qa(mesh, STAGE, max_shells=s.max_shells)
     # the printed part: a fold the repair left inside the region survives every Boolean after it
     crossing = int(self_intersecting_faces(mesh.vertices, mesh.faces).sum())
@@ -626,6 +669,7 @@ def make_prosthesis(repair: trimesh.Trimesh, region: DefectRegion, settings: Pro
                       "min_fragment_mm3": s.min_fragment_mm3},
         "boolean_slivers": info["slivers"],
         "self_intersecting_faces": crossing,
+        "pieces_dropped": beside,
         "warnings": warns,
         "shells": qa["shells"],
         "simplified_faces": faces_before - int(part.num_tri()),

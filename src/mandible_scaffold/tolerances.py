@@ -216,6 +216,10 @@ TEETH_CREST_RADIUS_MM = 4.0
 TEETH_CLEARANCE_MM = 0.8
 #: Prosthesis pieces smaller than this (mm^3) are dropped as debris.
 PROSTHESIS_MIN_FRAGMENT_MM3 = 5.0
+#: A piece of the cut part beyond prosthesis.max_shells under this share of the largest is bone the
+#: region takes in apart from the part to rebuild (a ramus cut: the alveolar crest in front of it,
+#: 88 mm³ beside a 5008 mm³ ramus on OpenKBP pt 189): dropped with a warning. A bigger one stops.
+PROSTHESIS_MINOR_PIECE_FRACTION = 0.05
 #: The defect region must overlap the repair model by at least this volume (mm^3).
 PROSTHESIS_MIN_VOLUME_MM3 = 10.0
 
