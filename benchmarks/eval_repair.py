@@ -588,7 +588,7 @@ def main(argv=None):
                                    seam_jump_mm=border_step(rep, intact, ds, plane0, kind, half_width=1.0))
                         if args.withheld and label != "given-plane":
                             row.update(withheld_plane(intact, region, plane0, rpt["plane"]["transform"]))
-                    if ci < 2 or kind == "midline" and ci < 4:
+                    if wanted or ci < 2 or kind == "midline" and ci < 4:   # masks asked for by name: always
                         render([cut, mir, rep, intact], ["cut + region", "mirror", f"repair ({label})", "intact"],
                                Path(args.png) / f"eval_{name}_{kind}_{label}.png", region=region.mesh)
                 except ScaffoldError as e:
