@@ -144,3 +144,44 @@ def test_mesh_case_runs_to_scaffold(tmp_path):
     assert metrics["repair"]["method"] == "mirror" and metrics["repair"]["position"] == 1
     assert 0.5 < metrics["porosity"]["practical"]["value"] < 0.75
     assert (out / "scaffold.3mf").is_file() and (out / "report" / "index.html").is_file()
+
+
+#: A cut face of OpenKBP patient 22's mandible contour (train-pats_pt_22, a half cut 25 mm from the
+#: symphysis), exported as an open mesh at 3.9 mm voxels: 77 border points in the cut plane, mm.
+JAGGED_CUT = np.array([
+    (17.89, 3.25), (17.44, 3.90), (16.54, 5.04), (15.72, 5.36), (14.65, 5.97), (13.26, 6.21), (12.14, 6.63),
+    (10.75, 7.01), (10.04, 7.42), (9.29, 7.81), (8.09, 7.98), (6.49, 7.94), (5.97, 7.77), (5.40, 7.55),
+    (3.77, 7.03), (2.40, 6.67), (1.54, 6.35), (0.79, 6.16), (-1.06, 6.04), (-2.06, 6.06), (-3.64, 6.28),
+    (-4.68, 6.62), (-5.50, 6.92), (-5.97, 7.43), (-7.04, 8.35), (-7.83, 9.03), (-8.47, 9.41), (-9.82, 9.67),
+    (-10.55, 9.66), (-11.62, 9.49), (-12.94, 9.48), (-13.93, 9.43), (-15.26, 9.10), (-16.13, 8.29),
+    (-17.08, 6.86), (-17.52, 4.86), (-17.98, 2.07), (-17.98, 0.38), (-18.00, -2.44), (-17.50, -3.80),
+    (-16.95, -5.21), (-15.35, -6.36), (-14.86, -6.79), (-14.56, -7.13), (-12.91, -8.35), (-12.48, -8.76),
+    (-11.29, -9.32), (-10.52, -9.53), (-8.84, -9.74), (-8.08, -9.82), (-6.31, -9.93), (-5.61, -9.98),
+    (-3.77, -9.97), (-3.24, -9.95), (-1.85, -9.68), (-1.50, -9.60), (-0.90, -9.36), (0.27, -8.89),
+    (0.51, -8.79), (2.82, -7.57), (3.23, -7.39), (5.22, -6.13), (6.52, -5.81), (7.21, -5.67), (7.35, -5.65),
+    (9.71, -5.86), (9.88, -5.87), (12.26, -6.34), (12.39, -6.36), (15.10, -6.24), (15.28, -6.19),
+    (17.62, -4.94), (17.89, -4.68), (19.09, -2.39), (19.13, -2.21), (18.96, 0.56), (18.95, 0.64),
+])
+
+
+def test_a_jagged_concave_cut_is_capped_flat_without_folding(tmp_path):
+    """pymeshlab's hole filling capped this cut with 2.5 % more area than it encloses (a fold) and
+    the import stopped ("a cap folds over itself"), as for 3 of 12 open OpenKBP contour meshes;
+    the planar triangulation closes it exactly."""
+    import manifold3d as m3
+
+    from mandible_scaffold.defect import to_trimesh
+
+    prism = to_trimesh(m3.CrossSection([JAGGED_CUT]).extrude(20.0))
+    opened = prism.copy()
+    opened.update_faces(~np.isclose(opened.triangles_center[:, 2], 20.0))
+    opened.remove_unreferenced_vertices()
+    assert len(boundary_loops(opened)) == 1
+    path = tmp_path / "jagged.stl"
+    opened.export(path)
+    mesh, report = import_mesh(path, _settings(path), max_pieces=1)
+    assert mesh.is_volume and mesh.volume == pytest.approx(prism.volume, rel=1e-6)
+    assert [c["kind"] for c in report["caps"]] == ["planar cut"]
+    # the cap lies in the cut plane and faces out of the solid
+    top = mesh.triangles_center[:, 2] > 19.999
+    assert np.allclose(mesh.face_normals[top], [0, 0, 1], atol=1e-6)

@@ -128,23 +128,36 @@ def describe_loop(mesh: trimesh.Trimesh, loop: np.ndarray) -> dict:
             "planarity_mm": dev, "diameter_mm": float(np.max(np.linalg.norm(p - c, axis=1)) * 2)}
 
 
-def _cap_loops(mesh: trimesh.Trimesh, loops: list[np.ndarray]) -> trimesh.Trimesh:
-    """Close the given boundary loops with triangles on their own vertices (pymeshlab hole filling).
+def _cap_loops(mesh: trimesh.Trimesh, loops: list[np.ndarray], planar: list[bool] | None = None) -> trimesh.Trimesh:
+    """Close the given boundary loops with triangles on their own vertices.
 
-    pymeshlab's ``meshing_close_holes`` triangulates each hole from its border vertices only, so
-    the cap of a planar loop is planar. (Its self-intersection test leaves slivers of planar
-    holes open, so it is off; instead the caps' area must equal the loops' enclosed area, which
-    a folded cap exceeds.) Holes are limited to the largest loop given.
+    A planar loop (a cut face) is triangulated in its plane by manifold3d's polygon triangulator,
+    which clips the ears of a concave border without folding (pymeshlab's hole filling folded the
+    caps of 3 of 12 cut faces of OpenKBP contours exported as open meshes, 4-7 % too much cap area).
+    The others (``planar`` False: small holes out of plane) are closed by pymeshlab's
+    ``meshing_close_holes``, up to the largest of them. Either way the caps' area must equal the
+    loops' enclosed area, which a folded cap exceeds.
     """
-    import pymeshlab
+    import manifold3d as m3
 
-    ms = pymeshlab.MeshSet()
-    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.asarray(mesh.vertices, float),
-                               face_matrix=np.asarray(mesh.faces, np.int32)))
-    ms.meshing_close_holes(maxholesize=int(max(len(lp) for lp in loops)) + 1, selfintersection=False,
-                           refinehole=False)
-    m = ms.current_mesh()
-    capped = trimesh.Trimesh(m.vertex_matrix(), m.face_matrix(), process=True)
+    planar = [True] * len(loops) if planar is None else list(planar)
+    faces = [np.asarray(mesh.faces, np.int64)]
+    for lp, flat in zip(loops, planar):
+        if flat:
+            faces.append(_planar_cap(mesh.vertices, lp, m3))
+    capped = trimesh.Trimesh(np.asarray(mesh.vertices, float), np.vstack(faces), process=True)
+    others = [lp for lp, flat in zip(loops, planar) if not flat]
+    if others:
+        import pymeshlab
+
+        ms = pymeshlab.MeshSet()
+        ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.asarray(capped.vertices, float),
+                                   face_matrix=np.asarray(capped.faces, np.int32)))
+        # its self-intersection test leaves slivers of planar holes open, so it is off
+        ms.meshing_close_holes(maxholesize=int(max(len(lp) for lp in others)) + 1, selfintersection=False,
+                               refinehole=False)
+        m = ms.current_mesh()
+        capped = trimesh.Trimesh(m.vertex_matrix(), m.face_matrix(), process=True)
     enclosed = sum(_enclosed_area(mesh.vertices[lp]) for lp in loops)
     added = capped.area - mesh.area
     if added > 1.02 * enclosed + 1.0:
@@ -152,6 +165,21 @@ def _cap_loops(mesh: trimesh.Trimesh, loops: list[np.ndarray]) -> trimesh.Trimes
                          "enclosed by their borders: a cap folds over itself (a cut border that crosses "
                          "itself?); cap the cuts in the segmentation tool")
     return capped
+
+
+def _planar_cap(vertices: np.ndarray, loop: np.ndarray, m3) -> np.ndarray:
+    """Triangles (vertex indices) closing one planar boundary loop. The loop runs as its faces hold
+    their boundary edges; the cap runs the other way, so the closed surface is consistently wound."""
+    cap = np.asarray(loop)[::-1]
+    p = np.asarray(vertices, float)[cap]
+    c = p.mean(axis=0)
+    _, _, vt = np.linalg.svd(p - c)
+    xy = np.c_[(p - c) @ vt[0], (p - c) @ vt[1]]
+    x, y = xy[:, 0], xy[:, 1]
+    if np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)) < 0:
+        xy[:, 1] *= -1.0    # the triangulator wants it counter-clockwise; the edges keep their order
+    tris = np.asarray(m3.triangulate([xy]), np.int64)
+    return cap[tris]
 
 
 def _enclosed_area(points: np.ndarray) -> float:
@@ -217,8 +245,9 @@ def import_mesh(path: str | Path, settings, max_pieces: int = 2) -> tuple[trimes
                          f"{settings.min_fragment_mm3:g} mm³ (convex hull); is the mesh in mm "
                          "(set input.unit_mm, e.g. 1000 for metres)?")
     if len(kept) > max_pieces:
-        sizes = ", ".join(f"{float(p.convex_hull.volume):.0f}" for p in kept)
-        raise InputError(f"input.path = '{src}': {len(kept)} separate pieces remain (convex hulls {sizes} mm³); "
+        sizes = ", ".join(f"{float(p.convex_hull.volume):.0f} mm³ at {np.round(p.vertices.mean(axis=0), 1).tolist()}"
+                          for p in kept)
+        raise InputError(f"input.path = '{src}': {len(kept)} separate pieces remain (convex hulls {sizes}, LPS mm); "
                          f"a mandible is one piece, or {max_pieces} with a segmental defect (its two stumps). "
                          "Remove the extra pieces from the mesh, or raise input.min_fragment_mm3 to drop them")
     # classify every hole first: pymeshlab closes all holes up to a size, not only the ones we chose
@@ -237,7 +266,7 @@ def import_mesh(path: str | Path, settings, max_pieces: int = 2) -> tuple[trimes
             else:
                 bad.append(d)
                 continue
-            to_cap.append(lp)
+            to_cap.append((lp, d["kind"] == "planar cut"))
             report["caps"].append(d)
         plans.append((piece, to_cap))
     if bad:
@@ -252,7 +281,7 @@ def import_mesh(path: str | Path, settings, max_pieces: int = 2) -> tuple[trimes
     out = []
     for k, (piece, to_cap) in enumerate(plans):
         if to_cap:
-            piece = _cap_loops(piece, to_cap)
+            piece = _cap_loops(piece, [lp for lp, _ in to_cap], [flat for _, flat in to_cap])
         piece.fix_normals()
         if not piece.is_volume:
             loops = boundary_loops(piece)
