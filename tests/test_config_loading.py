@@ -99,3 +99,22 @@ def test_two_pieces_without_a_defect_section_get_a_hint(tmp_path):
         run_reconstruct(SurfaceSettings(), tmp_path / "mask.nrrd", tmp_path / "o.stl", tmp_path / "o.json")
     run_reconstruct(SurfaceSettings(), tmp_path / "mask.nrrd", tmp_path / "o.stl", tmp_path / "o.json", max_shells=2)
     assert (tmp_path / "o.stl").is_file()
+
+
+def test_pieces_the_reconstruction_may_have_follow_the_defect():
+    """Two planes (or a box, or the phantom's defect) leave two stumps; one plane and the side
+    leave one, so a second piece is refused at the import with its place, not passed on to the
+    repair (an OpenKBP contour with a loose 1870 mm³ island, cut for a whole half: the repair
+    failed on 'the substitute does not connect to the stumps')."""
+    plane = {"point": [20.0, -40.0, 0.0], "normal": [1.0, 0.0, 0.0]}
+    cases = [
+        {"case": {"id": "intact"}, "input": {"kind": "mask", "path": "m.nrrd"}},
+        {"case": {"id": "segment"}, "input": {"kind": "mask", "path": "m.nrrd"},
+         "defect": {"planes": [plane, {"point": [40.0, -10.0, 0.0], "normal": [0.0, 1.0, 0.0]}]}},
+        {"case": {"id": "half"}, "input": {"kind": "mask", "path": "m.nrrd"},
+         "defect": {"planes": [plane], "side": "left"}},
+        {"case": {"id": "box"}, "input": {"kind": "mask", "path": "m.nrrd"},
+         "defect": {"box": {"min_mm": [10, -50, -30], "max_mm": [40, -10, 10]}}},
+    ]
+    study = Study(load_study({"cases": cases}))
+    assert {c: study.max_pieces(c) for c in study.ids} == {"intact": 1, "segment": 2, "half": 1, "box": 2}

@@ -248,7 +248,8 @@ def import_mesh(path: str | Path, settings, max_pieces: int = 2) -> tuple[trimes
         sizes = ", ".join(f"{float(p.convex_hull.volume):.0f} mm³ at {np.round(p.vertices.mean(axis=0), 1).tolist()}"
                           for p in kept)
         raise InputError(f"input.path = '{src}': {len(kept)} separate pieces remain (convex hulls {sizes}, LPS mm); "
-                         f"a mandible is one piece, or {max_pieces} with a segmental defect (its two stumps). "
+                         f"a mandible is one piece, or two when a segmental defect (two resection planes) leaves "
+                         f"two stumps, and this case allows {max_pieces}. "
                          "Remove the extra pieces from the mesh, or raise input.min_fragment_mm3 to drop them")
     # classify every hole first: pymeshlab closes all holes up to a size, not only the ones we chose
     plans = []

@@ -324,10 +324,13 @@ class Study:
         return self.cases[case_id].defect is not None
 
     def max_pieces(self, case_id: str) -> int:
-        """Shells the reconstructed mandible may have: a segmental defect leaves two stumps."""
+        """Shells the reconstructed mandible may have: a segmental defect (two planes, a box, the
+        phantom's) leaves two stumps; one plane and the side leave one, so a second piece there is
+        not bone of the mandible (it once went through to the repair, which failed on it)."""
         case = self.cases[case_id]
         phantom_defect = case.input.kind == "phantom" and case.input.phantom.defect is not None
-        return 2 if (case.defect is not None or phantom_defect) else 1
+        one_stump = case.defect is not None and case.defect.planes is not None and len(case.defect.planes) == 1
+        return 2 if ((case.defect is not None and not one_stump) or phantom_defect) else 1
 
     def targets(self) -> list[str]:
         """Final files of every case: the reconstruction, and with a defect the scaffold, its
