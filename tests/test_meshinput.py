@@ -166,7 +166,7 @@ JAGGED_CUT = np.array([
 
 def test_a_jagged_concave_cut_is_capped_flat_without_folding(tmp_path):
     """pymeshlab's hole filling capped this cut with 2.5 % more area than it encloses (a fold) and
-    the import stopped ("a cap folds over itself"), as for 3 of 12 open OpenKBP contour meshes;
+    the import stopped ("a cap folds over itself"), as for 7 of 12 open OpenKBP contour meshes;
     the planar triangulation closes it exactly."""
     import manifold3d as m3
 

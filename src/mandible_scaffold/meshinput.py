@@ -132,8 +132,8 @@ def _cap_loops(mesh: trimesh.Trimesh, loops: list[np.ndarray], planar: list[bool
     """Close the given boundary loops with triangles on their own vertices.
 
     A planar loop (a cut face) is triangulated in its plane by manifold3d's polygon triangulator,
-    which clips the ears of a concave border without folding (pymeshlab's hole filling folded the
-    caps of 3 of 12 cut faces of OpenKBP contours exported as open meshes, 4-7 % too much cap area).
+    which clips the ears of a concave border without folding (pymeshlab's hole filling folded a
+    cap in 7 of 12 OpenKBP contours exported as open meshes: 2.5-11 % more cap than the cut encloses).
     The others (``planar`` False: small holes out of plane) are closed by pymeshlab's
     ``meshing_close_holes``, up to the largest of them. Either way the caps' area must equal the
     loops' enclosed area, which a folded cap exceeds.
