@@ -54,7 +54,7 @@ from pathlib import Path
 
 import yaml
 
-from mandible_scaffold.workflow import stage_log_peak_mb
+from mandible_scaffold.workflow import stage_log_memory
 
 STAGES = ("scaffold", "metrics", "export", "report_case")
 DEFAULT_LATTICES = ("1,3,32", "0.2,0.6,16", "0.25,0.8,16")
@@ -162,7 +162,7 @@ def run_chain(project: Path, case: str, cfg: Path) -> dict:
         p = logs / f"{st}.benchmark.tsv"
         out[st] = read_tsv(p) if p.is_file() else None
         if out[st] is not None:
-            out[st]["peak_mb"] = stage_log_peak_mb(logs / f"{st}.log")
+            out[st]["peak_mb"] = stage_log_memory(logs / f"{st}.log")["peak_mb"]
     if proc.returncode != 0:
         log = logs / "scaffold.log"
         lines = [l for l in (log.read_text().splitlines() if log.is_file() else []) if "Error" in l or "memory" in l]

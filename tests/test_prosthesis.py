@@ -385,7 +385,7 @@ def test_a_crumb_hanging_on_the_prosthesis_by_a_vertex_is_a_fragment():
     of an OpenKBP contour: crumbs of 0.1 and 0.02 mm³). It goes as a fragment; real pieces stay."""
     import trimesh
 
-    from mandible_scaffold.prosthesis import _drop_pinched_fragments
+    from mandible_scaffold.prosthesis import _sort_pieces
 
     big = trimesh.creation.box(extents=(10, 10, 10))
     crumb = trimesh.creation.box(extents=(0.5, 0.5, 0.5))
@@ -393,13 +393,13 @@ def test_a_crumb_hanging_on_the_prosthesis_by_a_vertex_is_a_fragment():
     joined = trimesh.util.concatenate([big, crumb])
     joined.merge_vertices()                                        # one shared vertex, as Manifold has it
     assert len(joined.vertices) == 15 and len(joined.split(only_watertight=False)) == 2
-    kept, dropped = _drop_pinched_fragments(joined, 5.0)
+    kept, dropped, _, _ = _sort_pieces(joined, 5.0, max_shells=1)
     assert len(kept.split(only_watertight=False)) == 1 and kept.volume == pytest.approx(1000.0)
     assert dropped == [pytest.approx(0.125)]
     second = big.copy()
     second.apply_translation((20, 0, 0))
     two = trimesh.util.concatenate([big, second])   # two real pieces: left for max_shells to judge
-    assert _drop_pinched_fragments(two, 5.0)[1] == [] and len(_drop_pinched_fragments(two, 5.0)[0].faces) == 24
+    assert _sort_pieces(two, 5.0, 2)[1] == [] and len(_sort_pieces(two, 5.0, 2)[0].faces) == 24
 
 
 def test_bone_the_region_takes_in_apart_from_the_part_is_dropped_or_named(case):
@@ -409,18 +409,18 @@ def test_bone_the_region_takes_in_apart_from_the_part_is_dropped_or_named(case):
     every piece listed and what to set (was: '2 shells, at most 1 allowed')."""
     import trimesh
 
-    from mandible_scaffold.prosthesis import _drop_minor_pieces
+    from mandible_scaffold.prosthesis import _sort_pieces
 
     big = trimesh.creation.box(extents=(10, 10, 10))
     crumb = trimesh.creation.box(extents=(3, 3, 3))
     crumb.apply_translation((20, 0, 0))
-    kept, dropped = _drop_minor_pieces(trimesh.util.concatenate([big, crumb]), 1)
+    kept, _, dropped, _ = _sort_pieces(trimesh.util.concatenate([big, crumb]), 0.0, 1)
     assert kept.volume == pytest.approx(1000.0) and len(dropped) == 1
     assert dropped[0]["volume_mm3"] == pytest.approx(27.0) and dropped[0]["centroid_mm"] == pytest.approx([20, 0, 0])
-    assert _drop_minor_pieces(trimesh.util.concatenate([big, crumb]), 2)[1] == []   # allowed: kept
+    assert _sort_pieces(trimesh.util.concatenate([big, crumb]), 0.0, 2)[2] == []   # allowed: kept
     half = trimesh.creation.box(extents=(8, 8, 8))
     half.apply_translation((-20, 0, 0))
-    assert _drop_minor_pieces(trimesh.util.concatenate([big, half]), 1)[1] == []    # 51 %: not ours to drop
+    assert _sort_pieces(trimesh.util.concatenate([big, half]), 0.0, 1)[2] == []    # 51 %: not ours to drop
 
     # the tops of both rami in one box: condyles and coronoid processes, four pieces of a size
     V = np.asarray(case["repair"].vertices)

@@ -116,27 +116,23 @@ def test_every_stage_stays_within_its_declared_memory(runs):
     # a stage over its resources.mem_mb is killed on a cluster (the CI midline prosthesis once took
     # 5.4 GB of its 4000 MB). The peak is the larger of Snakemake's sampled max_rss (benchmark TSV)
     # and the stage's own ru_maxrss (its log), which a short peak cannot slip past.
-    from mandible_scaffold.provenance import read_benchmark
-    from mandible_scaffold.workflow import stage_log_memory
+    from mandible_scaffold.provenance import stage_benchmarks, stage_peak_mb
 
     over, unknown, unlogged, seen = [], [], [], 0
     for name, case_dir in runs["first"].items():
         declared = _declared_mem_mb(reg.ci_case(name, ROOT))
         logs = case_dir.parents[1] / "logs" / case_dir.name
-        for tsv in sorted(logs.glob("*.benchmark.tsv")):
-            stage = tsv.name.split(".")[0]
+        for stage, bench in stage_benchmarks(sorted(logs.glob("*.benchmark.tsv")))["stages"].items():
             if stage not in declared:
                 unknown.append(stage)
                 continue
-            logged = stage_log_memory(logs / f"{stage}.log")
-            if logged["mem_mb"] != declared[stage]:  # what the stage checks its own peak against
-                unlogged.append(f"{case_dir.name}/{stage}: {logged['mem_mb']} != {declared[stage]}")
-            peaks = [read_benchmark(tsv)["max_rss_mb"], logged["peak_mb"]]
-            peaks = [p for p in peaks if p is not None]
-            if peaks:
+            if bench["mem_mb"] != declared[stage]:  # what the stage checks its own peak against
+                unlogged.append(f"{case_dir.name}/{stage}: {bench['mem_mb']} != {declared[stage]}")
+            peak = stage_peak_mb(bench)
+            if peak is not None:
                 seen += 1
-                if max(peaks) > declared[stage]:
-                    over.append(f"{case_dir.name}/{stage}: {max(peaks):.0f} MB > mem_mb {declared[stage]}")
+                if peak > declared[stage]:
+                    over.append(f"{case_dir.name}/{stage}: {peak:.0f} MB > mem_mb {declared[stage]}")
     assert not unknown, f"no literal resources.mem_mb found in rules/*.smk for {sorted(set(unknown))}"
     assert seen >= 3 * 8, f"only {seen} stage peaks found"
     assert not unlogged, "a stage log's mem_mb is not its rule's: " + "; ".join(unlogged)

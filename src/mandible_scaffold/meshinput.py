@@ -138,13 +138,11 @@ def _cap_loops(mesh: trimesh.Trimesh, loops: list[np.ndarray], planar: list[bool
     ``meshing_close_holes``, up to the largest of them. Either way the caps' area must equal the
     loops' enclosed area, which a folded cap exceeds.
     """
-    import manifold3d as m3
-
     planar = [True] * len(loops) if planar is None else list(planar)
     faces = [np.asarray(mesh.faces, np.int64)]
     for lp, flat in zip(loops, planar):
         if flat:
-            faces.append(_planar_cap(mesh.vertices, lp, m3))
+            faces.append(_planar_cap(mesh.vertices, lp))
     capped = trimesh.Trimesh(np.asarray(mesh.vertices, float), np.vstack(faces), process=True)
     others = [lp for lp, flat in zip(loops, planar) if not flat]
     if others:
@@ -167,9 +165,11 @@ def _cap_loops(mesh: trimesh.Trimesh, loops: list[np.ndarray], planar: list[bool
     return capped
 
 
-def _planar_cap(vertices: np.ndarray, loop: np.ndarray, m3) -> np.ndarray:
+def _planar_cap(vertices: np.ndarray, loop: np.ndarray) -> np.ndarray:
     """Triangles (vertex indices) closing one planar boundary loop. The loop runs as its faces hold
     their boundary edges; the cap runs the other way, so the closed surface is consistently wound."""
+    import manifold3d as m3
+
     cap = np.asarray(loop)[::-1]
     p = np.asarray(vertices, float)[cap]
     c = p.mean(axis=0)

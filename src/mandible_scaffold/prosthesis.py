@@ -83,39 +83,38 @@ def _solid(man, min_fragment: float, what: str):
     return check_manifold(out, what), info
 
 
-def _drop_pinched_fragments(mesh: trimesh.Trimesh, min_fragment: float) -> tuple[trimesh.Trimesh, list[float]]:
-    """``mesh`` without the closed pieces under ``min_fragment`` mm³ that hang on it by a vertex, and
-    their volumes. Manifold counts such a piece as part of its shell (they share the vertex), so
-    :func:`_solid` keeps it; once the vertex is split for the STL it is a shell of its own (an
-    OpenKBP contour, midline fill: two of 0.1 and 0.02 mm³ beside 11,826 mm³ failed max_shells)."""
-    pieces = mesh.split(only_watertight=False)
+def _sort_pieces(mesh: trimesh.Trimesh, min_fragment: float, max_shells: int):
+    """The closed pieces of the prosthesis as the STL holds them, sorted out in one pass.
+
+    Returns ``(mesh, crumbs, beside, pieces)``: the mesh without what is dropped; the volumes
+    (mm³) of crumbs under ``min_fragment``; the pieces beyond the largest ``max_shells`` dropped
+    because each is under ``tol.PROSTHESIS_MINOR_PIECE_FRACTION`` of the largest (``volume_mm3``,
+    ``centroid_mm``); and the pieces kept (trimesh, largest first).
+
+    * A crumb hangs on the part by one vertex: Manifold counts it in the part's shell, so
+      :func:`_solid` keeps it, and once the vertex is split for the STL it is a shell of its own
+      (an OpenKBP contour, midline fill: 0.12 and 0.02 mm³ beside 11,826 mm³ failed max_shells).
+    * A minor piece is bone the region takes in apart from the part (OpenKBP pt 189, a ramus
+      cut: 88 mm³ of alveolar crest 40 mm in front of the 5008 mm³ ramus). Pieces of a size with
+      the part are kept, for max_shells to judge.
+    """
+    pieces = sorted(mesh.split(only_watertight=False), key=lambda q: -abs(float(q.volume)))
     if len(pieces) < 2:
-        return mesh, []
-    small = [abs(float(p.volume)) for p in pieces if abs(p.volume) < min_fragment]
-    if not small or len(small) == len(pieces):
-        return mesh, []
-    kept = [p for p in pieces if abs(p.volume) >= min_fragment]
-    return (kept[0] if len(kept) == 1 else trimesh.util.concatenate(kept)), small
-
-
-def _drop_minor_pieces(mesh: trimesh.Trimesh, max_shells: int) -> tuple[trimesh.Trimesh, list[dict]]:
-    """When ``mesh`` has more pieces than ``max_shells``: without the pieces beyond the largest
-    ``max_shells`` that are each under ``tol.PROSTHESIS_MINOR_PIECE_FRACTION`` of the largest, and
-    those pieces (``volume_mm3``, ``centroid_mm``). Bone the region takes in apart from the part to
-    rebuild (OpenKBP pt 189, a ramus cut: 88 mm³ of alveolar crest 40 mm in front of the 5008 mm³
-    ramus) is not part of the prosthesis; pieces of a size with the part are left for the caller."""
-    pieces = mesh.split(only_watertight=False)
-    if len(pieces) <= max_shells:
-        return mesh, []
-    pieces = sorted(pieces, key=lambda p: -abs(float(p.volume)))
-    largest = abs(float(pieces[0].volume))
-    rest = pieces[max_shells:]
-    if any(abs(float(p.volume)) >= tol.PROSTHESIS_MINOR_PIECE_FRACTION * largest for p in rest):
-        return mesh, []
-    kept = pieces[:max_shells]
-    out = kept[0] if len(kept) == 1 else trimesh.util.concatenate(kept)
-    return out, [{"volume_mm3": abs(float(p.volume)), "centroid_mm": np.asarray(p.center_mass, float).tolist()}
-                 for p in rest]
+        return mesh, [], [], pieces
+    crumbs = [abs(float(q.volume)) for q in pieces if abs(q.volume) < min_fragment]
+    kept = [q for q in pieces if abs(q.volume) >= min_fragment] or pieces   # all crumbs: the QA judges
+    if len(kept) == len(pieces):
+        crumbs = []
+    beside = []
+    largest = abs(float(kept[0].volume))
+    rest = kept[max_shells:]
+    if rest and all(abs(float(q.volume)) < tol.PROSTHESIS_MINOR_PIECE_FRACTION * largest for q in rest):
+        beside = [{"volume_mm3": abs(float(q.volume)), "centroid_mm": np.asarray(q.center_mass, float).tolist()}
+                  for q in rest]
+        kept = kept[:max_shells]
+    if len(kept) < len(pieces):
+        mesh = kept[0] if len(kept) == 1 else trimesh.util.concatenate(kept)
+    return mesh, crumbs, beside, kept
 
 
 def _merge(a: dict, b: dict) -> dict:
@@ -620,10 +619,9 @@ def make_prosthesis(repair: trimesh.Trimesh, region: DefectRegion, settings: Pro
     if moved:
         mesh = trimesh.Trimesh(V, mesh.faces, process=False)
     mesh.fix_normals()
-    mesh, pinched = _drop_pinched_fragments(mesh, s.min_fragment_mm3)
-    info["fragments"] += len(pinched)
-    info["fragments_mm3"] += float(sum(pinched))
-    mesh, beside = _drop_minor_pieces(mesh, s.max_shells)
+    mesh, crumbs, beside, pieces = _sort_pieces(mesh, s.min_fragment_mm3, s.max_shells)
+    info["fragments"] += len(crumbs)
+    info["fragments_mm3"] += float(sum(crumbs))
     if beside:
         from .checks import warning
 
@@ -637,10 +635,9 @@ def make_prosthesis(repair: trimesh.Trimesh, region: DefectRegion, settings: Pro
             f"To print them, set prosthesis.max_shells: {s.max_shells + len(beside)}; to leave them out of the "
             f"defect, move or tilt the resection plane, or give defect.box", serious=False))
         log.warning("%s", warns[-1]["message"])
-    pieces = mesh.split(only_watertight=False)
     if len(pieces) > s.max_shells:
         listed = "; ".join(f"{abs(float(p.volume)):.0f} mm³ at {np.round(p.center_mass, 1).tolist()}"
-                           for p in sorted(pieces, key=lambda p: -abs(p.volume)))
+                           for p in pieces)
         raise QAError(f"{STAGE}: the prosthesis falls apart into {len(pieces)} pieces, more than prosthesis.max_shells "
                       f"= {s.max_shells}: {listed} LPS mm. Does the defect region (resection planes or box) take in "
                       f"bone of two places? Print them as separate parts with prosthesis.max_shells: {len(pieces)}, "

@@ -458,11 +458,6 @@ def stage_log_memory(log_path: str | Path) -> dict:
     return {"peak_mb": float(peak), "mem_mb": float(limit) if limit else None}
 
 
-def stage_log_peak_mb(log_path: str | Path) -> float | None:
-    """A finished stage's own peak memory (MB), see :func:`stage_log_memory`."""
-    return stage_log_memory(log_path)["peak_mb"]
-
-
 def memory_overrun_warning(stage: str, peak_mb: float | None, mem_mb: float | None) -> dict | None:
     """The warning (``checks.warning``, code ``stage_memory_over_limit``, with ``stage``) for a
     stage whose peak memory (MB) went over its job's ``resources.mem_mb``; None when it did not or
