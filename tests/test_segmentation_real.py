@@ -49,8 +49,8 @@ def test_openkbp_default_settings_find_the_mandible(pid):
     ct, truth = _case(pid)
     mask, rep = isolate_mandible(ct, SegmentationSettings())
     d = _dice(mask.data, truth)
-    # whole set (eval_segmentation.py): 112 of 112 found, Dice median 0.86, p10 0.78, min 0.70;
-    # this subset seen 0.70 (pt_119) .. 0.89
+    # whole set (eval_segmentation.py): 112 of 112 found, Dice median 0.87, p10 0.80, min 0.74;
+    # this subset seen 0.77 (pt_119) .. 0.88
     assert d >= 0.68, f"{pid}: Dice {d:.3f}"
     assert 0.6 <= mask.data.sum() / truth.sum() <= 1.5
     assert rep["method_used"] == "shape_prior" and rep["grid"]["coarse"]
@@ -154,6 +154,19 @@ def test_mean_mandible_fit_locates_the_mandible():
     P = prior_on_grid(fit, ct, t)
     assert _dice(P >= 0.5, truth) >= 0.6                             # seen 0.72
     assert all(0.7 <= s <= 1.3 for s in fit.params["scale"])
+
+
+@pytest.mark.shared
+def test_scale_prior_keeps_the_rami_on_a_coarse_scan():
+    """pt_87 (4.7 mm pixels, faint rami under the skull base): unpriced, the fit shrank to scales
+    0.84/0.67/0.81 and the mask, bounded by it, lost the upper rami (volume 0.58 x the clinical
+    contour, Dice 0.72)."""
+    ct, truth = _case("pt_87")
+    mask, rep = isolate_mandible(ct, SegmentationSettings())
+    assert min(rep["shape_prior"]["scale"]) >= 0.8                     # seen 0.88
+    assert mask.data.sum() / truth.sum() >= 0.75                       # seen 0.83
+    assert _dice(mask.data, truth) >= 0.8                              # seen 0.83
+    assert rep["quality"]["passed"]
 
 
 def test_template_builder_on_two_masks(tmp_path):

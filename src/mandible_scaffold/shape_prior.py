@@ -205,7 +205,7 @@ class Fit:
     """Pose of the template in the CT: ``x_lps = A @ x_template + t``.
 
     ``params``: yaw, pitch, roll (deg), log-scales (x, y, z) and translation (mm); ``score``: the
-    weighted bone correlation at the optimum (0..1, higher is better).
+    weighted bone correlation at the optimum less the scale prior's charge (higher is better).
     """
 
     A: np.ndarray
@@ -333,7 +333,9 @@ def fit_template(hu: Volume, template: Template | None = None, frame=None,
        and roll come from ``frame`` (the mid-sagittal frame of the bone: ``(origin, R)``, rows of
        ``R`` left, posterior, superior) when given.
     2. Local refinement of all nine parameters (bounded Powell) on the scan's own grid,
-       trilinear, on a subset of the template's points.
+       trilinear, on a subset of the template's points, with a Gaussian prior on the three
+       log-scales (``PRIOR_SCALE_SD``, ``PRIOR_SCALE_WEIGHT``): without it the arch shrinks onto
+       the bright body of a coarse scan and leaves its faint rami out.
 
     ``bone``: a bone map (0..1) on the grid of ``hu`` to fit instead of :func:`soft_bone` of its
     HU (e.g. a finished mask, to measure how mandible-like it is). ``seed_mm``: a point (LPS mm)
@@ -389,6 +391,7 @@ def _refine(bone, hu: Volume, t: Template, pts, w, p0, base, seed_mm, max_eval: 
         ijk = (pr @ M.T + (inv[:3, :3] @ tt + inv[:3, 3])).T
         v = ndi.map_coordinates(bone, ijk, order=1, mode="constant", cval=0.0)
         out = -float(v @ wr) / wpos
+        out += tol.PRIOR_SCALE_WEIGHT * 0.5 * float(np.sum((np.asarray(p[3:6]) / tol.PRIOR_SCALE_SD) ** 2))
         if seed_mm is not None:
             q = (np.asarray(seed_mm, float) - tt) @ np.linalg.inv(A).T
             ps = float(ndi.map_coordinates(t.prob, ((q - t.origin) / t.spacing)[:, None], order=1)[0])

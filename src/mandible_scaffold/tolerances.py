@@ -349,6 +349,16 @@ TRABECULAR_PERMEABILITY_M2 = (1e-11, 1e-8)
 PRIOR_REFINE_ANGLE_DEG = 12.0
 PRIOR_REFINE_SCALE_RANGE = (0.85, 1.18)
 PRIOR_REFINE_SHIFT_MM = 12.0
+# Scale prior of the refinement: the objective is charged PRIOR_SCALE_WEIGHT * sum((ln s_i / SD)^2) / 2
+# for the three axis scales s_i of the mean mandible. Unpriced, the fit on coarse CT shrinks the
+# arch onto the bright body, clear of the skull base around the condyles and of the faint rami
+# (OpenKBP pt_87: scales 0.84/0.67/0.81 where its clinical contour fits at 0.98/0.98/1.01), and
+# the mask, bounded by the fit, loses the rami. SD: adult mandible dimensions vary by about 10 %
+# (the 14 template masks spread 0.03-0.05 in log scale, OpenKBP's 112 contours 0.05-0.085).
+# Weight chosen on the even-numbered OpenKBP patients (0, 0.003, 0.01, 0.03: Dice p10 0.773,
+# 0.778, 0.799, 0.791) and checked on the odd ones (0.774 -> 0.802).
+PRIOR_SCALE_SD = 0.1
+PRIOR_SCALE_WEIGHT = 0.01
 
 # --------------------------------------------------------------------------- one-stump defects
 #: A one-stump defect (ramus, angle, condyle or the whole half behind a body cut) may hold up to
@@ -457,8 +467,10 @@ STREAK_SHEET_MIN_MM = 5.0
 STREAK_SHEET_MARGIN_SLICES = 2
 # Mask volume / fitted mean-mandible volume: score 0 -> 1 between the first pair (too little),
 # 1 -> 0 between the second pair (too much).
-# (the crowns and a taller body than the toothless mean: the phantom's mask is 2.0x)
-QUALITY_FILL_RATIO = ((0.45, 0.7), (2.3, 3.0))
+# (the crowns and a taller body than the toothless mean: the phantom's mask is 2.0x; thin
+# mandibles: OpenKBP's clinical contours of pt_101 and pt_21 are 0.52 and 0.56x, so under 0.7 is a
+# warning and only under about 0.44 a refusal)
+QUALITY_FILL_RATIO = ((0.35, 0.7), (2.3, 3.0))
 QUALITY_CHECK_FLOOR = 0.25  # a mask with any check scoring below this is refused, whatever the mean
 # Bone coverage: the deep core of the fitted mean mandible (prior at least this) and the share of
 # the scan's bone there the mask must hold (score 0 at the first, 1 at the second value).
