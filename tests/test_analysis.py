@@ -41,8 +41,8 @@ def test_paper_numbers():
     assert m["pores"]["min_strut_polygonal_mm"]["value"] == pytest.approx(1.0)
     assert m["printability"]["printable"] is True
     assert m["facet_error"]["segments"] == 32 and m["facet_error"]["sagitta_mm"] > 0
-    # the paper's 2 mm pores are above the recommended 100-500 µm: warned, nothing else
-    assert m["warnings"] == ["pore size 2000 µm is outside the recommended 100-500 µm"]
+    # the paper's 2 mm pores are above its own 100-500 µm: warned, nothing else
+    assert m["warnings"] == ["design pore size 2r = 2000 µm is outside the paper's 100-500 µm (§4.2)"]
     comp = m["compensation"]
     assert comp["design_porosity"] == pytest.approx(0.6679) and comp["radius_shrink_mm"] > 0
     assert "proposed_radius_mm" not in comp                                     # no target given

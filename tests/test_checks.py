@@ -110,7 +110,7 @@ def _case(tmp_path, cid="c1", quality=True):
             {"check": "volume_cm3", "value": 130.0, "ok": False, "message": "volume above the adult range"},
             {"check": "shells", "value": 1, "ok": True, "message": "one piece"}]}
     write(d / "segmentation.json", seg)
-    write(d / "metrics.json", {"warnings": ["pore size 2000 µm is outside the recommended 100-500 µm"]})
+    write(d / "metrics.json", {"warnings": ["design pore size 2r = 2000 µm is outside the paper's 100-500 µm (§4.2)"]})
     write(d / "provenance.json", {"config": {"accept_warnings": ["segmentation_quality_low"]}})
     return d
 
@@ -123,7 +123,7 @@ def test_case_report_box_at_the_top(tmp_path):
     page = index.read_text()
     box = page.index("Check before printing")
     assert box < page.index("<h2 id=\"table-")
-    for text in ("segmentation_quality_low", "serious, accepted", "pore size 2000 µm", "score 0.41",
+    for text in ("segmentation_quality_low", "serious, accepted", "design pore size 2r = 2000 µm", "score 0.41",
                  "threshold 0.60", "FAILED", "volume_cm3", "volume above the adult range"):
         assert text in page[box:], text
     assert "one piece" not in page  # passed checks are not listed
@@ -146,7 +146,7 @@ def test_study_summary_lists_warnings_and_keeps_earlier_cases(tmp_path, capsys):
     assert rows[0]["warnings"] == "2" and rows[0]["accepted_warnings"] == "1" and rows[0]["serious_warnings"] == "0"
     assert "segmentation_quality_low" in rows[0]["warning_codes"]
     page = (res / "_study" / "index.html").read_text()
-    assert "Warnings (check before printing)" in page and page.count("pore size 2000 µm") == 2
+    assert "Warnings (check before printing)" in page and page.count("design pore size 2r = 2000 µm") == 2
 
 
 def test_stage_outputs_honour_the_umask(tmp_path):

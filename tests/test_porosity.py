@@ -53,7 +53,7 @@ def test_practical_and_physical_paper_numbers():
 def test_pore_strut_warnings_facets_and_sls():
     g = po.pore_and_strut(1, 3, 0.62)
     assert g["pore_size_mm"] == 2 and g["strut_width_mm"] == 1
-    assert any("pore size 2000" in w for w in g["warnings"])         # 2 mm pores are above 500 µm
+    assert any("design pore size 2r = 2000" in w for w in g["warnings"])  # 2 mm pores: above 500 µm
     assert po.pore_and_strut(0.2, 0.6, 0.62)["warnings"] == []
     assert any("porosity 40.0" in w for w in po.pore_and_strut(0.2, 0.6, 0.40)["warnings"])
     f = po.facet_error(1.0, 32)

@@ -175,14 +175,17 @@ def physical(mass_prosthesis_g: float, mass_scaffold_g: float, practical_porosit
 
 
 def pore_and_strut(r: float, t: float, porosity: Optional[float] = None) -> dict:
-    """Pore size 2r, strut width t - 2r, with warnings outside the recommended ranges
+    """Pore size 2r, strut width t - 2r, with warnings outside the paper's ranges
     (porosity 50-90 %, pore size 100-500 µm)."""
     _check_rt(r, t, strict=False)
     pore, strut = 2 * r, t - 2 * r
     warnings = []
     lo, hi = tol.PORE_SIZE_RANGE_MM
     if not lo <= pore <= hi:
-        warnings.append(f"pore size {pore * 1000:.0f} µm is outside the recommended {lo * 1000:.0f}-{hi * 1000:.0f} µm")
+        # the design's 2r against the paper's range; the pore size measured on the scaffold is held
+        # against the clinical 300-600 µm by properties (pore_size_out_of_band): two figures, two ranges
+        warnings.append(f"design pore size 2r = {pore * 1000:.0f} µm is outside the paper's "
+                        f"{lo * 1000:.0f}-{hi * 1000:.0f} µm (§4.2)")
     if porosity is not None:
         plo, phi = tol.POROSITY_RANGE
         if not plo <= porosity <= phi:
