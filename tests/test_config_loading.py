@@ -118,3 +118,12 @@ def test_pieces_the_reconstruction_may_have_follow_the_defect():
     ]
     study = Study(load_study({"cases": cases}))
     assert {c: study.max_pieces(c) for c in study.ids} == {"intact": 1, "segment": 2, "half": 1, "box": 2}
+
+
+def test_a_later_stage_of_an_intact_case_is_refused_by_name():
+    """Asking for results/<case>/plane.json of a case without a defect named the case and what to
+    add, not an AttributeError in Snakemake's input function (seen on an OpenKBP sweep)."""
+    study = Study(load_study({"cases": [{"case": {"id": "intact"}, "input": {"kind": "mask", "path": "m.nrrd"}}]}))
+    assert study.section("intact", "segmentation")
+    with pytest.raises(ConfigError, match=r"case 'intact' has no defect.*defect\.planes.*original\.stl"):
+        study.section("intact", "defect")

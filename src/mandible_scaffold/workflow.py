@@ -265,6 +265,13 @@ class Study:
         obj = self.cases[case_id]
         for part in path.split("."):
             obj = getattr(obj, part)
+            if obj is None and part == "defect":
+                # a target of a later stage asked for by name (results/<case>/plane.json) on an
+                # intact case: say so instead of an AttributeError in Snakemake's input function
+                raise ConfigError(
+                    f"case '{case_id}' has no defect: the repair and every stage after it need one "
+                    f"(defect.planes with defect.side, or defect.region); an intact case runs to "
+                    f"results/{case_id}/original.stl and its report")
         data = json.loads(obj.model_dump_json())
         return {k: v for k, v in data.items() if k not in exclude}
 
