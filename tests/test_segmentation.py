@@ -373,3 +373,31 @@ def test_sample_case_keeps_the_inferior_border():
     assert all(v >= 0.97 for k, v in bands.items() if k.startswith("z -")), bands
     assert rep["joint_space"]["rejoined_mm3"] > 0
     assert rep["quality"]["passed"]
+
+
+@pytest.mark.parametrize("contact", ["edge", "corner"])
+def test_parts_touching_on_an_edge_or_corner_become_one_surface(contact):
+    """Two blocks of bone touching only at a corner are one 26-connected piece, but marching
+    cubes closes two shells around them (OpenKBP pt_21: the condyle, joined at a corner, refused
+    at the surface as a second stump); along an edge they are joined by a sliver of no width."""
+    from scipy import ndimage as ndi
+
+    from mandible_scaffold.segmentation import face_connect
+
+    m = np.zeros((20, 20, 20), bool)
+    m[2:9, 2:9, 2:9] = True
+    if contact == "edge":
+        m[9:16, 9:16, 2:9] = True
+    else:
+        m[9:16, 9:16, 9:16] = True
+    vol = Volume(m, np.diag([4.7, 4.7, 3.0, 1.0]))
+    # marching cubes joins an edge contact by a sliver and leaves a corner contact two shells
+    assert len(mask_to_mesh(vol).split(only_watertight=False)) == (1 if contact == "edge" else 2)
+    out, added = face_connect(m)
+    assert ndi.label(out)[1] == 1 and (out & m).sum() == m.sum()
+    assert added == (14 if contact == "edge" else 6)    # the voxels along the contact
+    shells = mask_to_mesh(vol.with_data(out)).split(only_watertight=False)
+    assert len(shells) == 1
+    # already face-connected: unchanged
+    same, none = face_connect(out)
+    assert none == 0 and np.array_equal(same, out)
