@@ -163,6 +163,11 @@ def test_cli_check_and_update(runs, tmp_path):
     assert proc.returncode == 1
     assert "volume_mm3.scaffold" in proc.stderr and "repair.method" in proc.stderr
     assert reg.update_command() in proc.stderr
+    # the one-case update the failure message prints keeps the case_config already recorded
+    record["case_config"] = {"case": {"id": REPRO_CASE}}
+    expected.write_text(json.dumps(record))
+    assert subprocess.run(cli + ["update", *args], capture_output=True, text=True).returncode == 0
+    assert json.loads(expected.read_text())["case_config"] == {"case": {"id": REPRO_CASE}}
 
 
 # --------------------------------------------------------------------------- the comparison itself

@@ -65,6 +65,7 @@ Every float figure has a tolerance; anything not listed (ints, strings, booleans
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import fnmatch
 import hashlib
@@ -329,9 +330,15 @@ def expected_record(case_dir: str | Path, case_config: dict | None = None) -> di
 
 
 def write_expected(case_dir: str | Path, expected_path: str | Path, case_config: dict | None = None) -> dict:
-    """Write (atomically) the expected file of the finished case in ``case_dir``."""
-    record = expected_record(case_dir, case_config)
+    """Write (atomically) the expected file of the finished case in ``case_dir``.
+
+    Without ``case_config`` the one recorded in an existing ``expected_path`` is kept: the update
+    command a failing check prints for one case gives none, and it wrote ``null`` over it."""
     path = Path(expected_path)
+    if case_config is None and path.is_file():
+        with contextlib.suppress(ValueError, OSError):
+            case_config = json.loads(path.read_text()).get("case_config")
+    record = expected_record(case_dir, case_config)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".part")
     tmp.write_text(json.dumps(record, indent=2) + "\n")
