@@ -382,7 +382,10 @@ def test_parts_touching_on_an_edge_or_corner_become_one_surface(contact):
     at the surface as a second stump); along an edge they are joined by a sliver of no width."""
     from scipy import ndimage as ndi
 
-    from mandible_scaffold.segmentation import face_connect
+    import trimesh
+    from skimage.measure import marching_cubes
+
+    from mandible_scaffold.surface import face_connect
 
     m = np.zeros((20, 20, 20), bool)
     m[2:9, 2:9, 2:9] = True
@@ -391,13 +394,18 @@ def test_parts_touching_on_an_edge_or_corner_become_one_surface(contact):
     else:
         m[9:16, 9:16, 9:16] = True
     vol = Volume(m, np.diag([4.7, 4.7, 3.0, 1.0]))
-    # marching cubes joins an edge contact by a sliver and leaves a corner contact two shells
-    assert len(mask_to_mesh(vol).split(only_watertight=False)) == (1 if contact == "edge" else 2)
+    # plain marching cubes joins an edge contact by a sliver and leaves a corner contact two shells
+    v, f, _, _ = marching_cubes(np.pad(m, 2).astype(np.float32), level=0.5, allow_degenerate=False)
+    plain = trimesh.Trimesh(v, f, process=True)
+    assert len(plain.split(only_watertight=False)) == (1 if contact == "edge" else 2)
     out, added = face_connect(m)
     assert ndi.label(out)[1] == 1 and (out & m).sum() == m.sum()
     assert added == (14 if contact == "edge" else 6)    # the voxels along the contact
     shells = mask_to_mesh(vol.with_data(out)).split(only_watertight=False)
     assert len(shells) == 1
+    # the surface joins them itself, for a mask from any source (a CT, a ready mask)
+    joined = mask_to_mesh(vol)
+    assert len(joined.split(only_watertight=False)) == 1 and joined.metadata["face_bridged_voxels"] == added
     # already face-connected: unchanged
     same, none = face_connect(out)
     assert none == 0 and np.array_equal(same, out)

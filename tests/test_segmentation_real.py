@@ -49,7 +49,7 @@ def test_openkbp_default_settings_find_the_mandible(pid):
     ct, truth = _case(pid)
     mask, rep = isolate_mandible(ct, SegmentationSettings())
     d = _dice(mask.data, truth)
-    # whole set (eval_segmentation.py): 112 of 112 found, Dice median 0.87, p10 0.80, min 0.73;
+    # whole set (eval_segmentation.py): 112 of 112 found, Dice median 0.87, p10 0.80, min 0.74;
     # this subset seen 0.77 (pt_119) .. 0.88
     assert d >= 0.68, f"{pid}: Dice {d:.3f}"
     assert 0.6 <= mask.data.sum() / truth.sum() <= 1.5

@@ -89,7 +89,9 @@ def run_reconstruct(settings: SurfaceSettings, mask_path: str | Path, out_mesh: 
 
     mask = load_nrrd(mask_path)
     mask = mask.with_data(mask.data > 0)
-    mesh = snap_to_stl_precision(mask_to_mesh(mask, settings))
+    mesh = mask_to_mesh(mask, settings)
+    bridged = mesh.metadata.get("face_bridged_voxels", 0)
+    mesh = snap_to_stl_precision(mesh)
     try:
         qa = require_qa(mesh, stage="reconstruct (original.stl)", max_shells=max_shells)
     except QAError as exc:
@@ -101,6 +103,7 @@ def run_reconstruct(settings: SurfaceSettings, mask_path: str | Path, out_mesh: 
         raise
     qa["mask_volume_mm3"] = float(np.count_nonzero(mask.data) * mask.voxel_volume)
     qa["volume_vs_mask"] = qa["volume_mm3"] / qa["mask_volume_mm3"] - 1.0
+    qa["face_bridged_voxels"] = int(bridged)
     write_mesh(mesh, out_mesh)
     write_json(qa, out_qa)
 

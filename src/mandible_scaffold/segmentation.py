@@ -984,10 +984,6 @@ def isolate_mandible(hu: Volume, settings: SegmentationSettings | None = None,
             method = "shape_prior"
     if method == "shape_prior":
         mask, report = _isolate_with_prior(hu, s)
-    bridged, added = face_connect(np.asarray(mask.data, bool))
-    if added:
-        mask = mask.with_data(bridged)
-        report["face_bridged_voxels"] = added
     report["method_used"] = method
     report["grid"] = {"voxel_edge_mm": round(voxel_edge_mm(hu.spacing), 3), "coarse": bool(coarse)}
     if fallback:
@@ -1037,47 +1033,6 @@ def isolate_mandible(hu: Volume, settings: SegmentationSettings | None = None,
     log.info("segmentation quality %.2f (%s)", q["score"], ", ".join(f"{r['check']} {r['score']:.2f}"
                                                                        for r in q["reasons"]))
     return mask, report
-
-
-def face_connect(mask: np.ndarray) -> tuple[np.ndarray, int]:
-    """Join the parts of each 26-connected piece of ``mask`` that touch only along an edge or at
-    a corner, by the voxels between them; returns the mask (bool, same shape) and how many voxels
-    were added.
-
-    The isolation keeps 26-connected pieces, but marching cubes closes a separate surface
-    around parts that meet at a corner, and joins parts that meet along an edge by a sliver of
-    no width: a condyle whose neck thins to a corner contact on a coarse grid (OpenKBP pt_21,
-    4.7 mm pixels: a 2.4 cm^3 condyle and coronoid) came out as a second shell, and the intact
-    mandible was refused as a resected one. The voxels added are those 6-adjacent
-    to both parts (an edge contact) and, for a corner contact, first those 6-adjacent to one part
-    and edge-adjacent to the other: every such voxel, so no side is chosen (2 for an edge contact,
-    at most 6 for a corner).
-    """
-    m = np.asarray(mask, bool)
-    lab26, n26 = ndi.label(m, _CONN26)
-    _, n6 = ndi.label(m)
-    if n6 == n26:
-        return m, 0
-    out = m.copy()
-    six, edge = ndi.generate_binary_structure(3, 1), ndi.generate_binary_structure(3, 2)
-    for c, box in enumerate(ndi.find_objects(lab26), start=1):
-        box = tuple(slice(max(b.start - 1, 0), b.stop + 1) for b in box)
-        sub = out[box] & (lab26[box] == c)
-        for _ in range(64):   # each pass joins at least one part; a piece has few
-            parts, n = ndi.label(sub)
-            if n <= 1:
-                break
-            sizes = np.bincount(parts.ravel())[1:]
-            main = parts == 1 + int(np.argmax(sizes))
-            grow6 = ndi.binary_dilation(main, six)
-            add = ndi.binary_dilation(~main & sub, six) & grow6 & ~sub
-            if not add.any():
-                add = ndi.binary_dilation(~main & sub, six) & ndi.binary_dilation(main, edge) & ~sub
-            if not add.any():
-                break
-            sub |= add
-        out[box] |= sub
-    return out, int(np.count_nonzero(out) - np.count_nonzero(m))
 
 
 def ready_mask_quality(mask: Volume, exclude: np.ndarray | None, settings: SegmentationSettings) -> dict:
