@@ -30,6 +30,54 @@ def test_cell_tiles_into_a_closed_solid_of_exact_volume(kind, form):
     assert man.volume() == pytest.approx(len(cells) * cell.volume, rel=1e-9)
 
 
+#: The decimated cell has at most this share of the level set's triangles, i.e. 1.8x fewer (measured
+#: at 0.03 mm, period 3 mm, 60 %: 0.19 (Schwarz P sheet) to 0.48 (gyroid sheet); docs/tpms.md).
+DECIMATED_SHARE_MAX = 0.55
+
+
+def _self_intersecting_faces(V, F) -> int:
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(V, F))
+    ms.compute_selection_by_self_intersections_per_face()
+    return int(ms.current_mesh().selected_face_number())
+
+
+@pytest.mark.parametrize("kind,form", FORMS)
+def test_decimated_cell_meets_the_tolerance_keeps_its_walls_and_has_fewer_triangles(kind, form):
+    c = tpms.quadrature_isovalue(kind, form, 0.6)
+    grid = tpms.tpms_cell(kind, form, 3.0, c, 0.03, False)
+    cell = tpms.tpms_cell(kind, form, 3.0, c, 0.03, True)
+    assert cell.decimation["applied"], cell.decimation
+    assert grid.decimation is None and cell.triangles_grid == len(grid.faces)
+    # the same ten-point measure, taken again on the decimated surface triangles
+    assert tpms.chord_error(kind, form, c, 3.0, cell.verts, cell.core_faces) <= 0.03
+    assert len(cell.faces) <= DECIMATED_SHARE_MAX * len(grid.faces)
+    # every vertex is a vertex of the level set's cell (none moved)
+    assert np.all(L.match_rows(grid.verts, cell.verts) >= 0)
+    # opposite walls hold the same polygon, bit for bit
+    for ax in range(3):
+        lo = cell.verts[cell.verts[:, ax] == -1.5]
+        hi = cell.verts[cell.verts[:, ax] == 1.5].copy()
+        hi[:, ax] = -1.5
+        assert len(lo) == len(hi) and np.all(L.match_rows(lo, hi) >= 0)
+    # copies weld into one closed solid of the exact volume, without self-intersections
+    mask = tpms.well_composed(np.random.default_rng(3).random((3, 3, 3)) < 0.6)
+    til = tpms.tile_periodic(cell, np.argwhere(mask), np.array([0.25, -0.5, 1.0]))
+    assert L.edges_paired(til.faces, len(til.vertices))
+    man = L._to_manifold(til.vertices, til.faces)
+    assert man.volume() == pytest.approx(int(mask.sum()) * cell.volume, rel=1e-9)
+    assert _self_intersecting_faces(til.vertices, til.faces) == 0
+
+
+def test_default_chord_tolerance_is_a_share_of_the_period_with_a_floor():
+    assert tpms.default_chord_tolerance(10.0) == pytest.approx(tol.TPMS_CHORD_TOL_REL * 10.0)
+    assert tpms.default_chord_tolerance(1.0) == tol.TPMS_CHORD_TOL_MIN_MM
+    s = L.parse_lattice({"kind": "gyroid", "tpms": {"period_mm": 1.0, "porosity": 0.6}})
+    assert tpms.cell_for_settings(s)[0].chord_tolerance_mm == tol.TPMS_CHORD_TOL_MIN_MM
+
+
 def test_well_composed_removes_edge_and_corner_contacts():
     edge = np.zeros((3, 3, 3), bool)
     edge[0, 0, 0] = edge[1, 1, 0] = True             # touching along an edge only
@@ -117,7 +165,7 @@ def test_sample_case_gyroid_scaffold_stage(tmp_path, sample_prosthesis):
 
     rep = json.loads((tmp_path / "scaffold.qa.json").read_text())["report"]
     assert abs(rep["porosity_mesh"] - 0.6) <= 0.01
-    assert rep["shells"]["solid_kept"] == 1 and rep["unit_cell"]["chord_error_mm"] <= 0.018
+    assert rep["shells"]["solid_kept"] == 1 and rep["unit_cell"]["chord_error_mm"] <= tpms.default_chord_tolerance(3.0)
     assert qa["n_faces"] > 0
     run_export("phantom_left_gyroid", tmp_path / "scaffold.stl", prosthesis, tmp_path / "print",
                tmp_path / "scaffold.3mf", tmp_path / "scaffold.qa.json", tmp_path / "scaffold.mesh.npz")

@@ -740,7 +740,12 @@ class TpmsSettings(StrictModel):
     isovalue: Optional[float] = Field(None, description="The isovalue c itself, instead of a target porosity.")
     chord_tolerance_mm: Optional[float] = Field(
         None, gt=0, description="Largest distance of the unit cell's triangles from the implicit surface, mm; "
-                                "default 0.006 x period (tolerances.TPMS_CHORD_TOL_REL).")
+                                "default 0.006 x period (tolerances.TPMS_CHORD_TOL_REL), not below 0.02 mm "
+                                "(tolerances.TPMS_CHORD_TOL_MIN_MM).")
+    decimate: bool = Field(
+        True, description="Thin the meshed unit cell to the chord tolerance (half-edge collapses onto its own "
+                          "surface vertices, walls kept periodic) before tiling: 2-4x fewer triangles. false: "
+                          "tile the level set's cell as meshed.")
 
     @model_validator(mode="after")
     def _one_of(self):

@@ -188,6 +188,18 @@ LATTICE_SLIVER_THICKNESS_MM = 0.01
 #: surface. 0.006 x 3 mm = 18 um, below a 0.45 mm voxel marching-cubes gyroid (measured in
 #: benchmarks/bench_tpms.py) and far below an SLS beam (0.4 mm).
 TPMS_CHORD_TOL_REL = 0.006
+#: ... but the default is never finer than this, mm: 0.006 x period would ask 6 um of a 1 mm
+#: period, a twentieth of what a powder-bed printer resolves (SLS and SLM: 50-100 um layers, 70-400
+#: um spots; this project's beam is 0.4 mm). 20 um is a fifth of the 0.1 mm layer and still a
+#: sixth of the ~0.13 mm sheet of a 1 mm, 60 % sheet gyroid. Triangles per cell scale about as
+#: 1/tolerance (1 mm sheet gyroid, decimated: 1,380 triangles at 10 um, 772 at 20 um).
+TPMS_CHORD_TOL_MIN_MM = 0.02
+#: Decimation of the unit cell (tpms.decimate_cell): a collapse or flip is refused when a changed
+#: triangle's normal turns more than this from its old normal or from the implicit surface's.
+TPMS_DECIMATE_MAX_TURN_DEG = 60.0
+#: At most this many rounds of flips and independent collapses (each round removes roughly a
+#: sixth of what is left; seen: 15-25 rounds to a standstill).
+TPMS_DECIMATE_MAX_ROUNDS = 100
 #: Grid divisions per period tried for the unit cell (level set), smallest first; the first whose
 #: cell meets the chord tolerance is used. Below 8 the thin sheets of 70 % porosity are lost.
 TPMS_CELL_DIVISIONS = (8, 9, 10, 11, 12, 13, 14, 16, 18, 20, 24, 28, 32)

@@ -1355,19 +1355,46 @@ def _interface_wall_faces(S_v, S_f, origin, a: float, surface_mask, interior_mas
     return out
 
 
+def _seam_paired(faces: np.ndarray, seam: np.ndarray) -> bool:
+    """:func:`edges_paired` restricted to the edges with an end in ``seam`` ((n,) bool): every such
+    directed edge once, and its reverse once."""
+    sub = faces[seam[faces].any(axis=1)]
+    a, b = sub.ravel(), sub[:, [1, 2, 0]].ravel()
+    near = seam[a] | seam[b]
+    a, b = a[near], b[near]
+    if len(a) == 0:
+        return True
+    n = len(seam)
+    key = 2 * (np.minimum(a, b) * n + np.maximum(a, b)) + (a > b)
+    key.sort()
+    even, odd = key[0::2], key[1::2]
+    if len(even) != len(odd) or np.any(even & 1) or np.any(odd != even + 1):
+        return False
+    return bool(np.all(even[1:] > odd[:-1]))
+
+
 def _glue_periodic(S_v, S_f, til_i, origin, a, surface_mask, interior_mask, offset):
     """Weld the inside-out interior tiling onto the Boolean result: the result's faces in the walls
     between surface and interior cells (the surface tiling's caps, :func:`_interface_wall_faces`)
     are removed and the interior tiling's open rims welded to the result's bit-identical vertices.
-    None when the seam does not close (the caller subtracts all cells instead)."""
+    None when the seam does not close (the caller subtracts all cells instead).
+
+    The seam is checked where it can fail: the Boolean result is closed (manifold3d) and so is the
+    tiling away from its cell walls, so every edge with no end at a removed cap or a wall vertex
+    of the tiling is paired already; :func:`_seam_paired` tests the others."""
     cap = _interface_wall_faces(S_v, S_f, origin, a, surface_mask, interior_mask, offset)
-    rim = match_rows(S_v, til_i.vertices)
-    vmap = rim.copy()
+    x = (til_i.vertices - origin) / a + 0.5
+    on_wall = np.flatnonzero((np.abs(x - np.rint(x)) < 1e-6).any(axis=1))   # a superset of the rims
+    vmap = np.full(len(til_i.vertices), -1, np.int64)
+    vmap[on_wall] = match_rows(S_v, til_i.vertices[on_wall])
     free = vmap < 0
     vmap[free] = len(S_v) + np.arange(int(free.sum()))
     verts = np.concatenate([S_v, til_i.vertices[free]])
     faces = np.concatenate([S_f[~cap], vmap[til_i.faces[:, ::-1]]])   # inside out: pore walls face the pore
-    if not edges_paired(faces, len(verts)):
+    seam = np.zeros(len(verts), bool)
+    seam[S_f[cap].ravel()] = True
+    seam[vmap[on_wall]] = True
+    if not _seam_paired(faces, seam):
         return None
     used = np.zeros(len(verts), bool)              # cap corners and cap-only vertices drop out
     used[faces.ravel()] = True
@@ -1472,6 +1499,7 @@ def make_tpms_scaffold(prosthesis: trimesh.Trimesh, settings: SettingsLike, *, w
                       "isovalue_solve": {k: v for k, v in solve.items()}, "divisions_per_period": cell.divisions,
                       "chord_error_mm": cell.chord_error_mm, "chord_tolerance_mm": cell.chord_tolerance_mm,
                       "triangles": int(len(cell.faces)), "triangles_core": est["core_triangles"],
+                      "triangles_level_set": cell.triangles_grid, "decimation": cell.decimation,
                       "pore_volume_mm3": cell.volume, "pore_fraction": cell.porosity},
         "cells": {"surface": int(len(surf_cells)), "interior": int(len(int_cells)),
                   "surface_added_well_composed": int(np.count_nonzero(surf & ~cls["surface"])),

@@ -35,9 +35,11 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
+from typing import Optional
 
 import manifold3d as m3d
 import numpy as np
+from scipy.sparse import coo_matrix
 from scipy.spatial import cKDTree
 
 from mandible_scaffold import tolerances as tol
@@ -168,6 +170,8 @@ class TpmsCell:
     volume: float              # pore volume of the cell, mm^3
     chord_error_mm: float
     chord_tolerance_mm: float
+    triangles_grid: int = 0    # the level set's cell before decimation
+    decimation: Optional[dict] = None   # decimate_cell's record, None when not decimated
 
     @property
     def porosity(self) -> float:
@@ -237,24 +241,294 @@ def _periodic_map(V: np.ndarray, F: np.ndarray, a: float, what: str):
     return V, wall_of_face, canon, shift
 
 
+#: The ten fixed barycentric points of a triangle at which the chord error is taken: the centroid,
+#: the edge midpoints and seven more (rows sum to one).
+_CHORD_W = np.array([[1, 1, 1], [1, 1, 0], [0, 1, 1], [1, 0, 1], [4, 1, 1], [1, 4, 1], [1, 1, 4], [2, 1, 0],
+                     [0, 2, 1], [1, 0, 2]], float)
+_CHORD_W /= _CHORD_W.sum(axis=1, keepdims=True)
+
+
+def triangle_chord_errors(kind: str, form: str, c: float, period: float, T: np.ndarray) -> np.ndarray:
+    """(m,) the largest first-order distance ``|field| / |grad g|`` (mm) of the ten fixed points of each
+    triangle of ``T`` ((m, 3, 3) mm) from the surface g = c (sheet: |g| = c)."""
+    if len(T) == 0:
+        return np.zeros(0)
+    P = np.einsum("sj,fjk->fsk", _CHORD_W, T).reshape(-1, 3)
+    dist = np.abs(pore_field(kind, form, implicit(kind, P, period), c))
+    grad = np.linalg.norm(gradient(kind, P, period), axis=1)
+    return (dist / np.maximum(grad, 1e-12)).reshape(len(T), -1).max(axis=1)
+
+
 def chord_error(kind: str, form: str, c: float, period: float, verts: np.ndarray, faces: np.ndarray) -> float:
     """Largest first-order distance (mm) of ten sample points per triangle from the surface g = c
     (sheet: |g| = c): ``|field| / |grad g|`` at the centroid, the edge midpoints and seven fixed
     barycentric points."""
-    T = verts[faces]
-    w = np.array([[1, 1, 1], [1, 1, 0], [0, 1, 1], [1, 0, 1], [4, 1, 1], [1, 4, 1], [1, 1, 4], [2, 1, 0],
-                  [0, 2, 1], [1, 0, 2]], float)
-    w /= w.sum(axis=1, keepdims=True)
-    P = np.einsum("sj,fjk->fsk", w, T).reshape(-1, 3)
-    dist = np.abs(pore_field(kind, form, implicit(kind, P, period), c))
-    grad = np.linalg.norm(gradient(kind, P, period), axis=1)
-    return float(np.max(dist / np.maximum(grad, 1e-12))) if len(P) else 0.0
+    e = triangle_chord_errors(kind, form, c, period, verts[faces])
+    return float(e.max()) if len(e) else 0.0
 
 
-@functools.lru_cache(maxsize=16)
-def tpms_cell(kind: str, form: str, period: float, isovalue: float, chord_tolerance_mm: float) -> TpmsCell:
+# --------------------------------------------------------------------------- decimated unit cell
+#
+# The level set's marching tetrahedra place triangles on a uniform grid, so the flat parts of the
+# surface carry as many triangles as the curved ones: far more than the chord tolerance needs. The
+# cell is thinned by half-edge collapses (vertex v merged into a neighbour u), each kept only when
+# every triangle it changes still meets the chord tolerance by the same ten-point measure, faces the
+# way the surface does and the mesh stays a closed 2-manifold. Vertices never move, so every one is
+# still a level-set vertex on the surface (to 1e-3 grid step), and the isovalue is solved again on
+# the decimated cell's exact volume. The walls stay periodic: a vertex on one wall may only slide
+# along the cut curve to its neighbour there, and its twin a period across does the same in the same
+# round, so opposite walls keep bit-identical polygons; vertices on cube edges and corners stay.
+
+
+def _outward(kind: str, form: str, period: float, P: np.ndarray) -> np.ndarray:
+    """(m, 3) unit outward normal of the pore solid (-grad of the pore field) at ``P`` (m, 3)."""
+    gr = gradient(kind, P, period)
+    gr = -gr * np.sign(implicit(kind, P, period))[:, None] if form == "sheet" else gr
+    return gr / np.maximum(np.linalg.norm(gr, axis=1, keepdims=True), 1e-300)
+
+
+def _wall_flags(V: np.ndarray, a: float) -> np.ndarray:
+    """(n, 6) bool: vertex on wall 2 * axis + side (coordinates are exactly +-a/2 after snapping)."""
+    return np.stack([V[:, w // 2] == (a / 2 if w % 2 else -a / 2) for w in range(6)], axis=1)
+
+
+def _twins(V: np.ndarray, flags: np.ndarray) -> np.ndarray:
+    """(3, n): the vertex a period across axis ax of each vertex on an ax wall, else -1."""
+    tw = np.full((3, len(V)), -1, np.int64)
+    for ax in range(3):
+        on = np.nonzero(flags[:, 2 * ax] | flags[:, 2 * ax + 1])[0]
+        index = {V[i].tobytes(): int(i) for i in on}
+        for i in on:
+            p = V[i].copy()
+            p[ax] = -p[ax]                                   # -a/2 <-> +a/2 exactly
+            tw[ax, i] = index.get(p.tobytes(), -1)
+    return tw
+
+
+class _ChordCache:
+    """Chord errors of surface triangles by their (sorted) vertex ids, so a round tests only new
+    triangles; inf for a triangle whose normal turns more than TPMS_DECIMATE_MAX_TURN_DEG from the
+    implicit surface's at its centroid, or that lies in a wall plane (it would be taken for a cap)."""
+
+    def __init__(self, kind: str, form: str, c: float, period: float, V: np.ndarray, flags: np.ndarray):
+        self.args, self.V, self.n, self.flags = (kind, form, c, period), V, len(V), flags
+        self.keys, self.vals = np.zeros(0, np.int64), np.zeros(0)
+        self.cos_max = math.cos(math.radians(tol.TPMS_DECIMATE_MAX_TURN_DEG))
+
+    def _measure(self, F: np.ndarray) -> np.ndarray:
+        kind, form, c, a = self.args
+        T = self.V[F]
+        e = triangle_chord_errors(kind, form, c, a, T)
+        nn = np.cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 0])
+        ok = np.einsum("ij,ij->i", nn, _outward(kind, form, a, T.mean(axis=1))) > self.cos_max * np.linalg.norm(nn, axis=1)
+        fl = self.flags[F]
+        ok &= ~(fl[:, 0] & fl[:, 1] & fl[:, 2]).any(axis=1)
+        return np.where(ok, e, np.inf)
+
+    def __call__(self, F: np.ndarray) -> np.ndarray:
+        s = np.sort(F, axis=1)
+        k = (s[:, 0] * self.n + s[:, 1]) * self.n + s[:, 2]
+        pos = np.minimum(np.searchsorted(self.keys, k), max(len(self.keys) - 1, 0))
+        hit = self.keys[pos] == k if len(self.keys) else np.zeros(len(k), bool)
+        out = np.empty(len(k))
+        out[hit] = self.vals[pos[hit]]
+        if not hit.all():
+            uk, first, inv = np.unique(k[~hit], return_index=True, return_inverse=True)
+            e = self._measure(F[~hit][first])
+            out[~hit] = e[inv]
+            keys, vals = np.concatenate([self.keys, uk]), np.concatenate([self.vals, e])
+            order = np.argsort(keys, kind="stable")
+            self.keys, self.vals = keys[order], vals[order]
+        return out
+
+
+def _edge_keys(x: np.ndarray, y: np.ndarray, n: int) -> np.ndarray:
+    return np.minimum(x, y) * n + np.maximum(x, y)
+
+
+def _new_triangles_ok(a, V, Fo, Fn, is_cap, flags, vv, uu, cap_keys, chord) -> tuple:
+    """For each changed face (old ``Fo``, new ``Fn``, rows of candidate collapses vv -> uu, ``chord``
+    the new surface faces' cached errors): is it still valid, and its chord error. Valid: not
+    degenerate, not turned over against the old face by more than TPMS_DECIMATE_MAX_TURN_DEG (the
+    surface's normal and the wall planes are :class:`_ChordCache`'s), no new surface edge in a
+    wall unless it was a cap edge (the cut curve moves along, never across, a wall)."""
+    n = len(V)
+    To, Tn = V[Fo], V[Fn]
+    no = np.cross(To[:, 1] - To[:, 0], To[:, 2] - To[:, 0])
+    nn = np.cross(Tn[:, 1] - Tn[:, 0], Tn[:, 2] - Tn[:, 0])
+    ln, lo = np.linalg.norm(nn, axis=1), np.linalg.norm(no, axis=1)
+    cos_max = math.cos(math.radians(tol.TPMS_DECIMATE_MAX_TURN_DEG))
+    good = (ln > 1e-12 * a * a) & (np.einsum("ij,ij->i", no, nn) > cos_max * ln * lo)
+    err = np.zeros(len(Fn))
+    core = np.nonzero(~is_cap)[0]
+    if len(core):
+        Fc, uc, vc = Fn[core], uu[core], vv[core]
+        err[core] = chord
+        ok = np.isfinite(chord)
+        for j in range(3):                                  # edges (u, y) new in the face
+            y = Fc[:, j]
+            in_wall = (flags[uc] & flags[y]).any(axis=1) & (y != uc)
+            ok &= ~(in_wall & ~np.isin(_edge_keys(vc, y, n), cap_keys))
+        good[core] &= ok
+    return good, err
+
+
+def _collapse_candidates(cell_args, V, F, is_cap, flags, tol_mm, chord_of, active):
+    """Valid half-edge collapses v -> u of the closed cell mesh: (v, u, edge length, adjacency).
+
+    A vertex off the walls may go to any neighbour, one on a single wall only along a cut-curve edge
+    (core and cap both hold it) to a neighbour on that wall; vertices on two or three walls stay.
+    The link condition (exactly two common neighbours) keeps the mesh a 2-manifold. Only vertices
+    in ``active`` (n,) are tried."""
+    n, m = len(V), len(F)
+    nw = flags.sum(axis=1)
+    v, u = F.ravel(), F[:, [1, 2, 0]].ravel()                 # every directed edge once (closed mesh)
+    k = _edge_keys(v, u, n)
+    cap_keys = np.unique(_edge_keys(F[is_cap].ravel(), F[is_cap][:, [1, 2, 0]].ravel(), n))
+    core_keys = np.unique(_edge_keys(F[~is_cap].ravel(), F[~is_cap][:, [1, 2, 0]].ravel(), n))
+    on_curve = np.isin(k, cap_keys) & np.isin(k, core_keys)
+    ok = active[v] & ((nw[v] == 0) | ((nw[v] == 1) & on_curve & (flags[v] & flags[u]).any(axis=1)))
+    A = coo_matrix((np.ones(3 * m, np.int32), (F.ravel(), F[:, [1, 2, 0]].ravel())), shape=(n, n)).tocsr()
+    A = ((A + A.T) > 0).astype(np.int32)
+    v, u = v[ok], u[ok]
+    common = np.asarray((A @ A)[v, u]).ravel()
+    v, u = v[common == 2], u[common == 2]
+    # the star of each v (vertex -> faces), minus the two faces holding u, with v replaced by u
+    order = np.argsort(F.ravel(), kind="stable")
+    ptr = np.concatenate([[0], np.cumsum(np.bincount(F.ravel(), minlength=n))])
+    deg = ptr[v + 1] - ptr[v]
+    row = np.repeat(np.arange(len(v)), deg)
+    f = order[np.arange(int(deg.sum())) - np.repeat(np.cumsum(deg) - deg, deg) + np.repeat(ptr[v], deg)] // 3
+    Fo = F[f]
+    keep = ~(Fo == u[row][:, None]).any(axis=1)
+    row, f, Fo = row[keep], f[keep], Fo[keep]
+    Fn = np.where(Fo == v[row][:, None], u[row][:, None], Fo)
+    chord = chord_of(Fn[~is_cap[f]])
+    good, err = _new_triangles_ok(cell_args[3], V, Fo, Fn, is_cap[f], flags, v[row], u[row], cap_keys, chord)
+    bad = np.zeros(len(v), bool)
+    np.logical_or.at(bad, row, ~good | (err > tol_mm))
+    return v[~bad], u[~bad], np.linalg.norm(V[v[~bad]] - V[u[~bad]], axis=1), A
+
+
+def _select_collapses(v, u, cost, A, flags, twins) -> tuple[list, list]:
+    """Collapses of one round, shortest edge first, with disjoint closed 1-rings (so each was tested
+    on the mesh it is applied to); a wall vertex's collapse only together with its twin's."""
+    n = A.shape[0]
+    nw = flags.sum(axis=1)
+    valid = set((v * n + u).tolist())
+    locked = np.zeros(n, bool)
+    ptr, idx = A.indptr, A.indices
+    sel_v, sel_u = [], []
+    for i in np.argsort(cost, kind="stable"):
+        group = [(int(v[i]), int(u[i]))]
+        if nw[v[i]] == 1:
+            ax = int(np.argmax(flags[v[i]])) // 2
+            tv, tu = int(twins[ax, v[i]]), int(twins[ax, u[i]])
+            if tv < 0 or tu < 0 or tv * n + tu not in valid:
+                continue
+            group.append((tv, tu))
+        if any(locked[x] or locked[idx[ptr[x]:ptr[x + 1]]].any() for x, _ in group):
+            continue
+        for x, y in group:
+            locked[x] = True
+            locked[idx[ptr[x]:ptr[x + 1]]] = True
+            sel_v.append(x)
+            sel_u.append(y)
+    return sel_v, sel_u
+
+
+def _flip_edges(cell_args, V, F, is_cap, flags, chord_of) -> tuple[np.ndarray, list]:
+    """Flip surface edges (a, b) -> (x, y) where that lowers the larger chord error of the two faces
+    (by 2 % at least, so flips never cycle); the new edge may not exist yet nor lie in a wall.
+    Returns the faces and the vertices of the flipped edges' faces."""
+    kind, form, c, a = cell_args
+    n = len(V)
+    core = np.nonzero(~is_cap)[0]
+    Fc = F[core]
+    A_, B_, X_ = Fc.ravel(), Fc[:, [1, 2, 0]].ravel(), Fc[:, [2, 0, 1]].ravel()
+    fidx = np.repeat(core, 3)
+    k = _edge_keys(A_, B_, n)
+    o = np.argsort(k, kind="stable")
+    pair = np.nonzero(k[o][1:] == k[o][:-1])[0]
+    i1, i2 = o[pair], o[pair + 1]
+    x, y, f1, f2 = X_[i1], X_[i2], fidx[i1], fidx[i2]
+    all_keys = np.unique(_edge_keys(F.ravel(), F[:, [1, 2, 0]].ravel(), n))
+    ok = (x != y) & ~np.isin(_edge_keys(x, y, n), all_keys) & ~(flags[x] & flags[y]).any(axis=1)
+    N1, N2 = np.stack([A_[i1], y, x], axis=1), np.stack([B_[i1], x, y], axis=1)
+    for N, fo in ((N1, f1), (N2, f2)):
+        T, To = V[N], V[F[fo]]
+        nn = np.cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 0])
+        no = np.cross(To[:, 1] - To[:, 0], To[:, 2] - To[:, 0])
+        ok &= (np.linalg.norm(nn, axis=1) > 1e-12 * a * a) & (np.einsum("ij,ij->i", nn, no) > 0)
+    old = np.maximum(chord_of(F[f1]), chord_of(F[f2]))
+    new = np.full(len(old), np.inf)
+    if ok.any():
+        new[ok] = np.maximum(chord_of(N1[ok]), chord_of(N2[ok]))
+    cand = np.nonzero(new < 0.98 * old)[0]
+    used, new_edges, done = np.zeros(len(F), bool), set(), []
+    for i in cand[np.argsort(new[cand] - old[cand], kind="stable")]:
+        e = int(_edge_keys(x[i], y[i], n))
+        if used[f1[i]] or used[f2[i]] or e in new_edges:
+            continue
+        used[f1[i]] = used[f2[i]] = True
+        new_edges.add(e)
+        F[f1[i]], F[f2[i]] = N1[i], N2[i]
+        done += [int(A_[i1[i]]), int(B_[i1[i]]), int(x[i]), int(y[i])]
+    return F, done
+
+
+def decimate_cell(kind: str, form: str, c: float, period: float, V: np.ndarray, F: np.ndarray,
+                  wall_of_face: np.ndarray, tol_mm: float) -> tuple[np.ndarray, np.ndarray, dict]:
+    """The closed cell mesh (``V`` (n, 3) mm with walls snapped, ``F`` (m, 3), ``wall_of_face`` as
+    :func:`_periodic_map` gives) thinned to the chord tolerance ``tol_mm``; returns (V, F, record).
+
+    Rounds of edge flips (:func:`_flip_edges`) and independent half-edge collapses
+    (:func:`_collapse_candidates`, :func:`_select_collapses`) until none is left. The result's
+    vertices are a subset of the input's."""
+    cell_args = (kind, form, float(c), float(period))
+    V = np.asarray(V, np.float64)
+    F = np.array(F, np.int64)
+    is_cap = np.asarray(wall_of_face) >= 0
+    flags = _wall_flags(V, period)
+    twins = _twins(V, flags)
+    chord_of = _ChordCache(kind, form, c, period, V, flags)
+    rounds = flips = collapses = 0
+    active = np.ones(len(V), bool)
+    for rounds in range(1, tol.TPMS_DECIMATE_MAX_ROUNDS + 1):
+        F, flipped = _flip_edges(cell_args, V, F, is_cap, flags, chord_of)
+        v, u, cost, A = _collapse_candidates(cell_args, V, F, is_cap, flags, tol_mm, chord_of, active)
+        sel_v, sel_u = _select_collapses(v, u, cost, A, flags, twins)
+        flips, collapses = flips + len(flipped) // 4, collapses + len(sel_v)
+        if not sel_v and not flipped:
+            break
+        remap = np.arange(len(V))
+        remap[sel_v] = sel_u
+        F = remap[F]
+        keep = (F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 2] != F[:, 0])
+        F, is_cap = F[keep], is_cap[keep]
+        # next round tries the vertices that had a valid collapse and the two rings round a change;
+        # elsewhere nothing a test depends on has moved
+        ring = np.zeros(len(V), bool)
+        ring[sel_u + flipped] = True
+        B = coo_matrix((np.ones(3 * len(F), np.int32), (F.ravel(), F[:, [1, 2, 0]].ravel())), shape=A.shape).tocsr()
+        for _ in range(2):
+            ring |= (B @ ring + B.T @ ring) > 0
+        active = ring
+        active[v] = True
+        active[sel_v] = False
+    used = np.zeros(len(V), bool)
+    used[F.ravel()] = True
+    remap = np.cumsum(used) - 1
+    return V[used], remap[F], {"rounds": rounds, "collapses": collapses, "flips": flips,
+                               "caps": int(is_cap.sum())}
+
+
+@functools.lru_cache(maxsize=32)
+def tpms_cell(kind: str, form: str, period: float, isovalue: float, chord_tolerance_mm: float,
+              decimate: bool = True) -> TpmsCell:
     """The unit cell at a given isovalue: the coarsest grid of ``tol.TPMS_CELL_DIVISIONS`` whose
-    chord error is within ``chord_tolerance_mm``; raises ConfigError when none is."""
+    chord error is within ``chord_tolerance_mm``, then (``decimate``) thinned to the same tolerance
+    by :func:`decimate_cell`; raises ConfigError when no grid meets it."""
     lo, hi = isovalue_range(kind, form)
     if not lo < isovalue < hi:
         raise ConfigError(f"lattice.tpms.isovalue {isovalue} is outside ({lo:g}, {hi:g}) for a {form} {kind}: "
@@ -270,69 +544,128 @@ def tpms_cell(kind: str, form: str, period: float, isovalue: float, chord_tolera
             continue
         err = chord_error(kind, form, isovalue, period, V, F[wall_of_face < 0])
         if err <= chord_tolerance_mm:
-            return TpmsCell(kind=kind, form=form, period=float(period), isovalue=float(isovalue), divisions=nd,
+            cell = TpmsCell(kind=kind, form=form, period=float(period), isovalue=float(isovalue), divisions=nd,
                             verts=V, faces=F, wall_of_face=wall_of_face, canon=canon, shift=shift, volume=vol,
-                            chord_error_mm=err, chord_tolerance_mm=float(chord_tolerance_mm))
+                            chord_error_mm=err, chord_tolerance_mm=float(chord_tolerance_mm),
+                            triangles_grid=int(len(F)))
+            return _decimated(cell, what) if decimate else cell
     raise ConfigError(f"{what}: chord error {err:.3g} mm at up to {tol.TPMS_CELL_DIVISIONS[-1]} divisions per period "
                       f"(not periodic at {not_periodic}) is above lattice.tpms.chord_tolerance_mm = "
                       f"{chord_tolerance_mm:g}; raise the tolerance or the period")
 
 
-def solve_isovalue(kind: str, form: str, period: float, porosity: float, chord_tolerance_mm: float) -> dict:
+def _decimated(cell: TpmsCell, what: str) -> TpmsCell:
+    """``cell`` thinned by :func:`decimate_cell`, its walls re-checked periodic, its volume the
+    closed decimated mesh's (manifold3d, status checked); ``cell`` itself when the result fails a
+    check (recorded in ``decimation``)."""
+    a, args = cell.period, (cell.kind, cell.form, cell.isovalue, cell.period)
+    V, F, rec = decimate_cell(*args, cell.verts, cell.faces, cell.wall_of_face, cell.chord_tolerance_mm)
+    try:
+        V, wall_of_face, canon, shift = _periodic_map(V, F, a, what + ", decimated")
+        if int(np.count_nonzero(wall_of_face >= 0)) != rec["caps"]:
+            raise QAError(f"{what}, decimated: {rec['caps']} cap faces, {np.count_nonzero(wall_of_face >= 0)} in walls")
+        man = m3d.Manifold(m3d.Mesh64(vert_properties=np.ascontiguousarray(V), tri_verts=F.astype(np.uint64)))
+        if man.status() != m3d.Error.NoError or man.num_tri() != len(F):
+            raise QAError(f"{what}, decimated: manifold3d status {man.status().name}")
+    except (QAError, RuntimeError, ValueError) as exc:
+        return TpmsCell(**{**cell.__dict__, "decimation": {**rec, "applied": False, "reason": str(exc)}})
+    err = chord_error(*args, V, F[wall_of_face < 0])
+    return TpmsCell(**{**cell.__dict__, "verts": V, "faces": F, "wall_of_face": wall_of_face, "canon": canon,
+                       "shift": shift, "volume": float(man.volume()), "chord_error_mm": err,
+                       "decimation": {**rec, "applied": True}})
+
+
+def _secant(target: float, porosity_at, pts: list, history: list, lo: float, hi: float) -> Optional[tuple]:
+    """Secant steps from the two points ``pts`` [(c, p), (c, p)] until porosity_at(c) is within
+    ``tol.TPMS_POROSITY_SOLVE_TOL`` of ``target``; (c, p) or None. Appends to ``history``."""
+    (c0, p0), (c1, p1) = pts
+    for _ in range(12):
+        if abs(p1 - target) <= tol.TPMS_POROSITY_SOLVE_TOL:
+            return c1, p1
+        if p1 == p0:
+            return None
+        c2 = c1 + (target - p1) * (c1 - c0) / (p1 - p0)
+        c2 = min(max(c2, lo + 1e-6 * (hi - lo)), hi - 1e-6 * (hi - lo))
+        c0, p0, c1 = c1, p1, c2
+        p1 = porosity_at(c1)
+        history.append((c1, p1))
+    return None
+
+
+def solve_isovalue(kind: str, form: str, period: float, porosity: float, chord_tolerance_mm: float,
+                   decimate: bool = True) -> dict:
     """The isovalue whose meshed cell has ``porosity`` (fraction) within ``tol.TPMS_POROSITY_SOLVE_TOL``.
 
     Quantile first guess (:func:`quadrature_isovalue`), then secant steps on the exact volume of the
-    meshed cell (:func:`tpms_cell`). Returns ``isovalue``, ``porosity_cell`` (meshed), the first
-    guess and the iterations."""
+    level set's cell (:func:`tpms_cell` undecimated, cheap); with ``decimate`` the secant goes on
+    on the decimated cell's exact volume (what is tiled), from the level set's slope. Returns
+    ``isovalue``, ``porosity_cell`` (of the cell that is tiled), the first guess and the iterations
+    (level set, then decimated)."""
     lo, hi = isovalue_range(kind, form)
     c0 = quadrature_isovalue(kind, form, porosity)
     # porosity falls with c for sheets (thicker walls), rises with it for skeletal
     dc = 0.02 * (hi - lo)
     c1 = c0 + (dc if c0 + dc < hi else -dc)
-    history = []
-    p0 = tpms_cell(kind, form, period, c0, chord_tolerance_mm).porosity
-    history.append((c0, p0))
-    if abs(p0 - porosity) <= tol.TPMS_POROSITY_SOLVE_TOL:
-        return {"isovalue": c0, "porosity_cell": p0, "first_guess": c0, "iterations": history}
-    p1 = tpms_cell(kind, form, period, c1, chord_tolerance_mm).porosity
-    history.append((c1, p1))
-    for _ in range(12):
-        if abs(p1 - porosity) <= tol.TPMS_POROSITY_SOLVE_TOL:
-            return {"isovalue": c1, "porosity_cell": p1, "first_guess": c0, "iterations": history}
-        if p1 == p0:
-            break
-        c2 = c1 + (porosity - p1) * (c1 - c0) / (p1 - p0)
-        c2 = min(max(c2, lo + 1e-6 * (hi - lo)), hi - 1e-6 * (hi - lo))
-        c0, p0 = c1, p1
-        c1 = c2
-        p1 = tpms_cell(kind, form, period, c1, chord_tolerance_mm).porosity
-        history.append((c1, p1))
-    raise ConfigError(f"lattice.tpms.porosity {porosity}: no isovalue of the {form} {kind} reaches it within "
-                      f"{tol.TPMS_POROSITY_SOLVE_TOL} (tried {[(round(c, 5), round(p, 5)) for c, p in history]}); "
-                      f"choose a porosity further from the extremes")
+
+    def grid(c):
+        return tpms_cell(kind, form, period, c, chord_tolerance_mm, False).porosity
+
+    history = [(c0, grid(c0))]
+    found = history[0] if abs(history[0][1] - porosity) <= tol.TPMS_POROSITY_SOLVE_TOL else None
+    if found is None:
+        history.append((c1, grid(c1)))
+        found = _secant(porosity, grid, history[-2:], history, lo, hi)
+    refined = []
+    if found is not None and decimate:
+        def decimated(c):
+            return tpms_cell(kind, form, period, c, chord_tolerance_mm, True).porosity
+
+        cg, pg = found
+        refined.append((cg, decimated(cg)))
+        # the level set's previous point, shifted by the decimation's porosity change: its slope
+        if len(history) == 1:                   # the first guess hit: one more point for the slope
+            history.append((c1, grid(c1)))
+        prev = next(h for h in reversed(history) if h[0] != cg)
+        bias = refined[0][1] - pg
+        found = _secant(porosity, decimated, [(prev[0], prev[1] + bias), refined[0]], refined, lo, hi)
+    if found is None:
+        raise ConfigError(f"lattice.tpms.porosity {porosity}: no isovalue of the {form} {kind} reaches it within "
+                          f"{tol.TPMS_POROSITY_SOLVE_TOL} (tried {[(round(c, 5), round(p, 5)) for c, p in history]}"
+                          f"{', decimated ' + str([(round(c, 5), round(p, 5)) for c, p in refined]) if refined else ''}"
+                          f"); choose a porosity further from the extremes")
+    return {"isovalue": found[0], "porosity_cell": found[1], "first_guess": c0, "iterations": history,
+            "iterations_decimated": refined}
+
+
+def default_chord_tolerance(period_mm: float) -> float:
+    """The chord tolerance when lattice.tpms.chord_tolerance_mm is not given, mm:
+    ``TPMS_CHORD_TOL_REL`` x period, but not finer than ``TPMS_CHORD_TOL_MIN_MM``."""
+    return max(tol.TPMS_CHORD_TOL_REL * float(period_mm), tol.TPMS_CHORD_TOL_MIN_MM)
 
 
 def cell_for_settings(settings) -> tuple[TpmsCell, dict]:
     """The unit cell of a TPMS ``LatticeSettings`` (``kind`` and ``tpms``) and its isovalue record."""
     tp = settings.tpms
     a = float(tp.period_mm)
-    ct = float(tp.chord_tolerance_mm if tp.chord_tolerance_mm is not None else tol.TPMS_CHORD_TOL_REL * a)
-    return _cell_for(settings.kind, tp.form, a, tp.porosity, tp.isovalue, ct)
+    ct = float(tp.chord_tolerance_mm if tp.chord_tolerance_mm is not None else default_chord_tolerance(a))
+    return _cell_for(settings.kind, tp.form, a, tp.porosity, tp.isovalue, ct, bool(tp.decimate))
 
 
 @functools.lru_cache(maxsize=16)
-def _cell_for(kind, form, a, porosity, isovalue, ct) -> tuple[TpmsCell, dict]:
+def _cell_for(kind, form, a, porosity, isovalue, ct, decimate=True) -> tuple[TpmsCell, dict]:
     if kind not in KINDS:
         raise ConfigError(f"lattice.kind {kind!r}: TPMS kinds are {', '.join(KINDS)}")
     if isovalue is not None:
         c, solve = float(isovalue), {"isovalue": float(isovalue), "method": "given"}
     else:
-        solve = solve_isovalue(kind, form, a, float(porosity), ct)
+        solve = solve_isovalue(kind, form, a, float(porosity), ct, decimate)
         solve["method"] = ("quantile of g on a %d^3 grid, then secant steps on the meshed cell's exact volume to "
-                           "within %g" % (tol.TPMS_QUADRATURE_SAMPLES, tol.TPMS_POROSITY_SOLVE_TOL))
-        solve["iterations"] = [[float(x), float(y)] for x, y in solve["iterations"]]
+                           "within %g%s" % (tol.TPMS_QUADRATURE_SAMPLES, tol.TPMS_POROSITY_SOLVE_TOL,
+                                            " (level-set cell, then the decimated cell)" if decimate else ""))
+        for key in ("iterations", "iterations_decimated"):
+            solve[key] = [[float(x), float(y)] for x, y in solve[key]]
         c = solve["isovalue"]
-    return tpms_cell(kind, form, a, c, ct), solve
+    return tpms_cell(kind, form, a, c, ct, decimate), solve
 
 
 # --------------------------------------------------------------------------- tiling
@@ -389,13 +722,27 @@ def tile_periodic(cell: TpmsCell, cells: np.ndarray, origin: np.ndarray, *, caps
     rows, fidx = np.nonzero(keep)
     F = cell.faces[fidx]                                          # (M, 3) local ids
     q = rel[rows][:, None, :] + cell.shift[F]                     # canonical cells of the corners
-    lin = (q[..., 0] * shape[1] + q[..., 1]) * shape[2] + q[..., 2]
-    key = lin * nb + local[cell.canon[F]]
-    uniq, inv = np.unique(key.reshape(-1), return_inverse=True)
-    qv = np.stack(np.unravel_index(uniq // nb, tuple(shape)), axis=1) + lo
+    lin = ((q[..., 0] * shape[1] + q[..., 1]) * shape[2] + q[..., 2]).reshape(-1)
+    del q
+    # vertex ids in the order of the key (canonical cell, local vertex), as a sort would give them,
+    # by two dense tables (cells of the grid, then vertices of the cells used) instead of a sort
+    used_cell = np.zeros(int(np.prod(shape)), bool)
+    used_cell[lin] = True
+    cell_lin = np.flatnonzero(used_cell)
+    cid = np.cumsum(used_cell, dtype=np.int64) - 1
+    del used_cell
+    key = cid[lin] * nb + local[cell.canon[F]].reshape(-1)
+    del cid, lin
+    used = np.zeros(len(cell_lin) * nb, bool)
+    used[key] = True
+    uniq = np.flatnonzero(used)
+    vid = np.cumsum(used, dtype=np.int64) - 1
+    del used
+    faces = vid[key].reshape(-1, 3)
+    del vid, key
+    qv = np.stack(np.unravel_index(cell_lin[uniq // nb], tuple(shape)), axis=1) + lo
     verts = _node(np.asarray(origin, float), a, qv) + cell.verts[base[uniq % nb]]
-    return PeriodicTiling(vertices=verts, faces=inv.reshape(-1, 3).astype(np.int64), cell_of_face=rows,
-                          cap_wall=wf[fidx])
+    return PeriodicTiling(vertices=verts, faces=faces, cell_of_face=rows, cap_wall=wf[fidx])
 
 
 def well_composed(mask: np.ndarray) -> np.ndarray:
@@ -529,7 +876,7 @@ def graded_field(settings, origin: np.ndarray, R: np.ndarray, centroid: np.ndarr
     frame (columns of ``R``: lattice axes in world); planes are oriented towards ``centroid`` (world)."""
     tp, gr = settings.tpms, settings.tpms.grading
     a = float(tp.period_mm)
-    ct = float(tp.chord_tolerance_mm if tp.chord_tolerance_mm is not None else tol.TPMS_CHORD_TOL_REL * a)
+    ct = float(tp.chord_tolerance_mm if tp.chord_tolerance_mm is not None else default_chord_tolerance(a))
     normals, offsets = [], []
     for pl in gr.planes:
         n, p = np.asarray(pl.normal, float), np.asarray(pl.point, float)
@@ -541,7 +888,8 @@ def graded_field(settings, origin: np.ndarray, R: np.ndarray, centroid: np.ndarr
     nodes = np.linspace(lo, hi, tol.TPMS_GRADING_NODES)
     rel, divisions = [], 0
     for p in nodes:
-        cell, solve = _cell_for(settings.kind, tp.form, a, float(p), None, ct)
+        # the level set meshes the graded field on the cells' grid: the relation of the undecimated cells
+        cell, solve = _cell_for(settings.kind, tp.form, a, float(p), None, ct, False)
         rel.append((float(cell.porosity), float(cell.isovalue)))
         divisions = max(divisions, cell.divisions)
     por, iso = np.array(rel).T
