@@ -2,6 +2,11 @@
 
     python benchmarks/bench_tpms.py PROSTHESIS.stl --pyscaffolder-python /tmp/pysc_venv/bin/python \
         [--period 3] [--grid 100] [--form skeletal] [--out /tmp/bench_tpms]
+    python benchmarks/bench_tpms.py --cells [--porosity 0.6]     # triangles per unit cell, docs/tpms.md
+
+``--cells``: for every kind and form at periods 3 and 1 mm, the default chord tolerance and the
+isovalue solved for the porosity, the level set's cell against the decimated one (grid steps,
+triangles, factor, chord error, porosity, seconds), as a markdown table.
 
 PyScaffolder (pip install PyScaffolder==1.5.4) goes into a separate venv: it is not a dependency.
 Each tool runs in its own process (wall time and peak RSS of the process, /usr/bin/time -v style
@@ -94,15 +99,40 @@ def surface_error(prosthesis, npz: Path, period: float) -> dict:
             **best}
 
 
+def cell_table(porosity: float, periods=(3.0, 1.0)) -> None:
+    """Print the level-set and the decimated unit cell of every kind and form (docs/tpms.md)."""
+    from mandible_scaffold.scaffold import tpms
+
+    print("| period | kind | form | tolerance (um) | steps | level set | decimated | factor | chord error (um) | "
+          "porosity | s |")
+    print("| --- " * 11 + "|")
+    for a in periods:
+        for kind in tpms.KINDS:
+            for form in ("sheet", "skeletal"):
+                ct = tpms.default_chord_tolerance(a)
+                t0 = time.perf_counter()
+                cell, _ = tpms._cell_for(kind, form, a, porosity, None, ct, True)
+                dt = time.perf_counter() - t0
+                print(f"| {a:g} | {kind} | {form} | {ct * 1e3:.0f} | {cell.divisions} | {cell.triangles_grid:,} | "
+                      f"{len(cell.faces):,} | {cell.triangles_grid / len(cell.faces):.2f} | "
+                      f"{cell.chord_error_mm * 1e3:.2f} | {cell.porosity:.4f} | {dt:.2f} |", flush=True)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("prosthesis")
-    ap.add_argument("--pyscaffolder-python", required=True)
+    ap.add_argument("prosthesis", nargs="?")
+    ap.add_argument("--pyscaffolder-python")
+    ap.add_argument("--cells", action="store_true", help="only the unit-cell table (no PyScaffolder)")
+    ap.add_argument("--porosity", type=float, default=0.6, help="target porosity of --cells")
     ap.add_argument("--period", type=float, default=3.0)
     ap.add_argument("--grid", type=int, default=100)
     ap.add_argument("--form", default="skeletal", choices=["sheet", "skeletal"])
     ap.add_argument("--out", default=tempfile.mkdtemp(prefix="bench_tpms_"))
     a = ap.parse_args(argv)
+    if a.cells:
+        return cell_table(a.porosity)
+    if not a.prosthesis or not a.pyscaffolder_python:
+        ap.error("PROSTHESIS and --pyscaffolder-python are needed (or --cells)")
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     import trimesh
