@@ -71,6 +71,17 @@ def test_decimated_cell_meets_the_tolerance_keeps_its_walls_and_has_fewer_triang
     assert _self_intersecting_faces(til.vertices, til.faces) == 0
 
 
+def test_seam_check_finds_an_open_or_doubled_edge_next_to_the_seam():
+    c = tpms.quadrature_isovalue("gyroid", "skeletal", 0.5)
+    cell = tpms.tpms_cell("gyroid", "skeletal", 3.0, c, 0.04)
+    til = tpms.tile_periodic(cell, np.argwhere(np.ones((2, 2, 2), bool)), np.zeros(3))
+    seam = np.zeros(len(til.vertices), bool)
+    seam[til.faces[0]] = True
+    assert L._seam_paired(til.faces, seam)
+    assert not L._seam_paired(til.faces[1:], seam)                       # a hole at the seam
+    assert not L._seam_paired(np.concatenate([til.faces, til.faces[:1]]), seam)   # a doubled face
+
+
 def test_default_chord_tolerance_is_a_share_of_the_period_with_a_floor():
     assert tpms.default_chord_tolerance(10.0) == pytest.approx(tol.TPMS_CHORD_TOL_REL * 10.0)
     assert tpms.default_chord_tolerance(1.0) == tol.TPMS_CHORD_TOL_MIN_MM
