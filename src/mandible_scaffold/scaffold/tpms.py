@@ -720,27 +720,32 @@ def tile_periodic(cell: TpmsCell, cells: np.ndarray, origin: np.ndarray, *, caps
         if caps:
             keep[:, wf == w] = ~has[:, None]
     rows, fidx = np.nonzero(keep)
+    del keep
     F = cell.faces[fidx]                                          # (M, 3) local ids
-    q = rel[rows][:, None, :] + cell.shift[F]                     # canonical cells of the corners
-    lin = ((q[..., 0] * shape[1] + q[..., 1]) * shape[2] + q[..., 2]).reshape(-1)
-    del q
+    # canonical cell of each corner, as a linear grid index: the cell's plus its vertex's shift
+    # (linear, so no (M, 3, 3) array of cell indices is built)
+    cell_lin = (rel[:, 0] * shape[1] + rel[:, 1]) * shape[2] + rel[:, 2]
+    shift_lin = (cell.shift[:, 0] * shape[1] + cell.shift[:, 1]) * shape[2] + cell.shift[:, 2]
+    lin = (cell_lin[rows][:, None] + shift_lin[F]).reshape(-1)
     # vertex ids in the order of the key (canonical cell, local vertex), as a sort would give them,
     # by two dense tables (cells of the grid, then vertices of the cells used) instead of a sort
     used_cell = np.zeros(int(np.prod(shape)), bool)
     used_cell[lin] = True
-    cell_lin = np.flatnonzero(used_cell)
+    canon_lin = np.flatnonzero(used_cell)
     cid = np.cumsum(used_cell, dtype=np.int64) - 1
     del used_cell
-    key = cid[lin] * nb + local[cell.canon[F]].reshape(-1)
+    key = cid[lin]
     del cid, lin
-    used = np.zeros(len(cell_lin) * nb, bool)
+    key *= nb
+    key += local[cell.canon][F].reshape(-1)
+    used = np.zeros(len(canon_lin) * nb, bool)
     used[key] = True
     uniq = np.flatnonzero(used)
     vid = np.cumsum(used, dtype=np.int64) - 1
     del used
     faces = vid[key].reshape(-1, 3)
     del vid, key
-    qv = np.stack(np.unravel_index(cell_lin[uniq // nb], tuple(shape)), axis=1) + lo
+    qv = np.stack(np.unravel_index(canon_lin[uniq // nb], tuple(shape)), axis=1) + lo
     verts = _node(np.asarray(origin, float), a, qv) + cell.verts[base[uniq % nb]]
     return PeriodicTiling(vertices=verts, faces=faces, cell_of_face=rows, cap_wall=wf[fidx])
 
