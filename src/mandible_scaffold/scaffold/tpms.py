@@ -412,21 +412,26 @@ def _collapse_candidates(cell_args, V, F, is_cap, flags, tol_mm, chord_of, activ
 
 def _select_collapses(v, u, cost, A, flags, twins) -> tuple[list, list]:
     """Collapses of one round, shortest edge first, with disjoint closed 1-rings (so each was tested
-    on the mesh it is applied to); a wall vertex's collapse only together with its twin's."""
+    on the mesh it is applied to); a wall vertex's collapse only together with its twin's.
+
+    Whether a collapse of v can be taken depends on u only through its twin's validity, so each v
+    is represented by its cheapest candidate whose twin (if any) is valid: the greedy pass then
+    visits each vertex once."""
     n = A.shape[0]
     nw = flags.sum(axis=1)
-    valid = set((v * n + u).tolist())
+    ax = np.argmax(flags[v], axis=1) // 2
+    tv = np.where(nw[v] == 1, twins[ax, v], -1)
+    tu = np.where(nw[v] == 1, twins[ax, u], -1)
+    wall = nw[v] == 1
+    ok = ~wall | ((tv >= 0) & (tu >= 0) & np.isin(tv * n + tu, v * n + u))
+    order = np.nonzero(ok)[0][np.argsort(cost[ok], kind="stable")]
+    _, first = np.unique(v[order], return_index=True)          # the cheapest candidate of each v
+    order = order[np.sort(first)]
     locked = np.zeros(n, bool)
     ptr, idx = A.indptr, A.indices
     sel_v, sel_u = [], []
-    for i in np.argsort(cost, kind="stable"):
-        group = [(int(v[i]), int(u[i]))]
-        if nw[v[i]] == 1:
-            ax = int(np.argmax(flags[v[i]])) // 2
-            tv, tu = int(twins[ax, v[i]]), int(twins[ax, u[i]])
-            if tv < 0 or tu < 0 or tv * n + tu not in valid:
-                continue
-            group.append((tv, tu))
+    for i in order.tolist():
+        group = [(int(v[i]), int(u[i]))] + ([(int(tv[i]), int(tu[i]))] if wall[i] else [])
         if any(locked[x] or locked[idx[ptr[x]:ptr[x + 1]]].any() for x, _ in group):
             continue
         for x, y in group:
