@@ -210,3 +210,41 @@ def test_graded_porosity_follows_the_distance_from_the_cut_faces():
     assert mesh[-1] - mesh[0] > 0.2                  # open in the core, dense at the stumps
     for b in bands:
         assert abs(b["porosity_mesh"] - b["porosity_design"]) < 0.06
+
+
+@pytest.mark.parametrize("kind,form,period,decimate", [("gyroid", "sheet", 1.0, True), ("diamond", "sheet", 1.0, True),
+                                                       ("schwarz_p", "skeletal", 3.0, True),
+                                                       ("gyroid", "skeletal", 3.0, False)])
+def test_cell_triangle_estimate_is_not_below_the_meshed_cell(kind, form, period, decimate):
+    # the scaffold rule asks its memory from this estimate before any cell is meshed: below the
+    # cell's count, a cluster job would be given too little (diamond sheet 1 mm: 1,138 of 1,200)
+    s = L.parse_lattice({"kind": kind, "tpms": {"form": form, "period_mm": period, "porosity": 0.6,
+                                                "decimate": decimate}})
+    est = tpms.estimate_cell_triangles(s)
+    n = len(tpms.cell_for_settings(s)[0].faces)
+    # and not far above it (the level set's K is one envelope of all kinds: 2.6x for this one)
+    assert n <= est <= (1.5 if decimate else 3.0) * n
+
+
+def test_scaffold_memory_ask_follows_the_tpms_period_and_keeps_the_cartesian_formula():
+    from mandible_scaffold.workflow.snakemake_glue import Study
+
+    base = load_case(ROOT / "config" / "cases" / "phantom_left_gyroid.yaml")
+
+    def ask(lattice: dict) -> int:
+        return Study({"c": base.model_copy(update={"lattice": L.parse_lattice(lattice)})}).scaffold_mem_mb("c")
+
+    gyroid = {"kind": "gyroid", "tpms": {"form": "sheet", "period_mm": 3.0, "porosity": 0.6}}
+    fine = {"kind": "gyroid", "tpms": {"form": "sheet", "period_mm": 1.2, "porosity": 0.6}}
+    finest = {"kind": "gyroid", "tpms": {"form": "sheet", "period_mm": 1.0, "porosity": 0.6}}
+    a3, a12, a1 = ask(gyroid), ask(fine), ask(finest)
+    assert 4000 < a3 < a12 < a1 <= 16000
+    # the period, not spacing_mm, sets it: the TPMS ask does not move with the unused spacing_mm
+    assert ask({**gyroid, "spacing_mm": 1.0, "radius_mm": 0.25}) == a3
+    # a finer chord tolerance means more triangles per cell, so more memory
+    assert ask({"kind": "gyroid", "tpms": {"form": "sheet", "period_mm": 3.0, "porosity": 0.6,
+                                           "chord_tolerance_mm": 0.01}}) > a3
+    # Cartesian: 4000 MB + 0.25 MB x cells per cm^3 x segments, as before
+    for r, t, n in [(1.0, 3.0, 32), (0.25, 1.0, 16), (0.2, 0.6, 16)]:
+        want = int(min(4000 + 0.25 * (1000.0 / t ** 3) * n, 16000))
+        assert ask({"kind": "cartesian", "radius_mm": r, "spacing_mm": t, "segments": n}) == want

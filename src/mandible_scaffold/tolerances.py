@@ -203,6 +203,18 @@ TPMS_DECIMATE_MAX_ROUNDS = 100
 #: Grid divisions per period tried for the unit cell (level set), smallest first; the first whose
 #: cell meets the chord tolerance is used. Below 8 the thin sheets of 70 % porosity are lost.
 TPMS_CELL_DIVISIONS = (8, 9, 10, 11, 12, 13, 14, 16, 18, 20, 24, 28, 32)
+#: Triangles of one unit cell before it is meshed (tpms.estimate_cell_triangles, for the scaffold
+#: rule's resources.mem_mb): about K x period / chord tolerance, since a triangle within a chord
+#: error e of a surface curved as 1/a covers about e x a. K of the decimated cell by kind and form:
+#: the larger of the two measured by `bench_tpms.py --cells` (periods 3 and 1 mm at 20 um, 60 %;
+#: gyroid sheet 13.1/15.3, skeletal 7.1/8.2, Schwarz P 6.9/8.7 and 3.8/4.6, diamond 22.0/22.8 and
+#: 11.1/11.7), rounded up. The level set (not decimated; graded lattices): K 12.5-47.4 over the
+#: twelve cells, and at least the coarsest grid's 7,104 (diamond sheet at 8 steps).
+TPMS_MEM_CELL_TRIANGLES_K_DECIMATED = {("gyroid", "sheet"): 16.0, ("gyroid", "skeletal"): 9.0,
+                                       ("schwarz_p", "sheet"): 9.0, ("schwarz_p", "skeletal"): 5.0,
+                                       ("diamond", "sheet"): 24.0, ("diamond", "skeletal"): 12.0}
+TPMS_MEM_CELL_TRIANGLES_K_LEVEL_SET = 48.0
+TPMS_MEM_CELL_TRIANGLES_MIN_LEVEL_SET = 7_200
 #: The isovalue solved for a target porosity is refined until the meshed cell's exact porosity is
 #: this close (fraction) to the target.
 TPMS_POROSITY_SOLVE_TOL = 0.001

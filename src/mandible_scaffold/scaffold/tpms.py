@@ -648,6 +648,24 @@ def default_chord_tolerance(period_mm: float) -> float:
     return max(tol.TPMS_CHORD_TOL_REL * float(period_mm), tol.TPMS_CHORD_TOL_MIN_MM)
 
 
+def estimate_cell_triangles(settings) -> int:
+    """Triangles of the unit cell of a TPMS ``LatticeSettings``, estimated before meshing it (no
+    level set is run: the scaffold rule's memory is asked when the workflow is planned).
+
+    An upper estimate, ``K x period / chord tolerance``: the decimated cell's K by kind and form;
+    with ``lattice.tpms.decimate`` false or a graded lattice (its level set is not decimated) the
+    level set's K, and at least its coarsest grid's count. The K are envelopes of measured cells
+    (``tolerances.TPMS_MEM_CELL_TRIANGLES_*``).
+    """
+    tp = settings.tpms
+    a = float(tp.period_mm)
+    ct = float(tp.chord_tolerance_mm if tp.chord_tolerance_mm is not None else default_chord_tolerance(a))
+    if tp.decimate and tp.grading is None:
+        return int(math.ceil(tol.TPMS_MEM_CELL_TRIANGLES_K_DECIMATED[(settings.kind, tp.form)] * a / ct))
+    return int(max(math.ceil(tol.TPMS_MEM_CELL_TRIANGLES_K_LEVEL_SET * a / ct),
+                   tol.TPMS_MEM_CELL_TRIANGLES_MIN_LEVEL_SET))
+
+
 def cell_for_settings(settings) -> tuple[TpmsCell, dict]:
     """The unit cell of a TPMS ``LatticeSettings`` (``kind`` and ``tpms``) and its isovalue record."""
     tp = settings.tpms

@@ -394,11 +394,24 @@ class Study:
         return self.ct_source(case_id) or list(self.mask_source(case_id).values())
 
     def scaffold_mem_mb(self, case_id: str) -> int:
-        """Memory to ask a cluster for: grows with the number of lattice cells (fine lattices)."""
+        """Memory to ask a cluster for: grows with the lattice's triangles per cm^3, cells per cm^3
+        times triangles per cell (fine lattices).
+
+        4000 MB plus 0.25 MB per cell per cm^3 and per 12 triangles of the cell: a Cartesian cell
+        has 12 x segments triangles (0.25 MB x cells/cm^3 x segments); a TPMS cell's are estimated
+        from its period and chord tolerance before it is meshed (``tpms.estimate_cell_triangles``),
+        and its cell is the period, not ``spacing_mm``.
+        """
         lat = self.cases[case_id].lattice
+        if lat.kind == "cartesian":
+            cell_mm, triangles = lat.spacing_mm, 12 * lat.segments
+        else:
+            from mandible_scaffold.scaffold.tpms import estimate_cell_triangles
+
+            cell_mm, triangles = lat.tpms.period_mm, estimate_cell_triangles(lat)
         # 1/t^3 leaves float range for t under ~1e-100 mm; any t under 1 µm asks for the cap anyway
-        cells_per_cm3 = 1000.0 / max(lat.spacing_mm, 1e-3) ** 3
-        return int(min(4000 + 0.25 * cells_per_cm3 * lat.segments, 16000))
+        cells_per_cm3 = 1000.0 / max(cell_mm, 1e-3) ** 3
+        return int(min(4000 + 0.25 * cells_per_cm3 * triangles / 12, 16000))
 
     def mask_source(self, case_id: str) -> dict[str, str]:
         """Input of the segmentation stage: the imported CT, or a ready mask file."""
