@@ -1,7 +1,7 @@
 """TPMS scaffold (issue #30) against PyScaffolder at the same period and porosity, whole process.
 
     python benchmarks/bench_tpms.py PROSTHESIS.stl --pyscaffolder-python /tmp/pysc_venv/bin/python \
-        [--period 3] [--grid 100] [--form skeletal] [--out /tmp/bench_tpms]
+        [--period 3] [--grid 100] [--form skeletal] [--chord-tolerance MM [MM ...]] [--out /tmp/bench_tpms]
     python benchmarks/bench_tpms.py --cells [--porosity 0.6]     # triangles per unit cell, docs/tpms.md
 
 ``--cells``: for every kind and form at periods 3 and 1 mm, the default chord tolerance and the
@@ -11,7 +11,8 @@ triangles, factor, chord error, porosity, seconds), as a markdown table.
 PyScaffolder (pip install PyScaffolder==1.5.4) goes into a separate venv: it is not a dependency.
 Each tool runs in its own process (wall time and peak RSS of the process, /usr/bin/time -v style
 via os.wait4); PyScaffolder first, at its default isolevel, then this project's gyroid at the
-porosity PyScaffolder reports. Surface error is measured the same way on both meshes: ten fixed
+porosity PyScaffolder reports, once per ``--chord-tolerance`` (mm; default: the project's default,
+max(0.006 a, 0.02 mm)), each against the same PyScaffolder run. Surface error is measured the same way on both meshes: ten fixed
 barycentric points per triangle (of 100 000 triangles drawn with a fixed seed) farther than 0.3 mm
 from the prosthesis surface (the TPMS
 surface, not the part's skin), first-order distance |g - c| / |grad g| to the gyroid; for
@@ -45,6 +46,8 @@ import sys, json, numpy as np, trimesh
 from mandible_scaffold.scaffold import lattice as L
 m = trimesh.load(sys.argv[1])
 s = {"kind": "gyroid", "tpms": {"form": sys.argv[3], "period_mm": float(sys.argv[2]), "porosity": float(sys.argv[4])}}
+if sys.argv[6] != "default":
+    s["tpms"]["chord_tolerance_mm"] = float(sys.argv[6])
 sc, _, rep = L.make_scaffold(m, s, with_negative=False)
 np.savez(sys.argv[5], v=sc.vertices, f=sc.faces, c=rep["unit_cell"]["isovalue"], origin=rep["origin_lattice_mm"],
          form=sys.argv[3], report=json.dumps({k: rep[k] for k in ("method", "porosity_mesh", "shells", "timings_s",
@@ -127,6 +130,9 @@ def main(argv=None) -> None:
     ap.add_argument("--period", type=float, default=3.0)
     ap.add_argument("--grid", type=int, default=100)
     ap.add_argument("--form", default="skeletal", choices=["sheet", "skeletal"])
+    ap.add_argument("--chord-tolerance", type=float, nargs="+", default=[None], metavar="MM",
+                    help="lattice.tpms.chord_tolerance_mm of this project's runs, one run each "
+                         "(default: the project's default)")
     ap.add_argument("--out", default=tempfile.mkdtemp(prefix="bench_tpms_"))
     a = ap.parse_args(argv)
     if a.cells:
@@ -143,12 +149,19 @@ def main(argv=None) -> None:
                                str(out / "pysc.npz")])
     porosity = float(np.load(out / "pysc.npz")["porosity"])
     res["pyscaffolder"].update(grid=a.grid, porosity_own=porosity)
-    res["ours"] = run([sys.executable, "-c", OURS, a.prosthesis, str(a.period), a.form, str(porosity),
-                       str(out / "ours.npz")])
-    res["ours"]["report"] = json.loads(str(np.load(out / "ours.npz")["report"]))
     res["pyscaffolder"]["surface_error"] = surface_error(prosthesis, out / "pysc.npz", a.period)
-    res["ours"]["surface_error"] = surface_error(prosthesis, out / "ours.npz", a.period)
-    res["speedup_whole_process"] = round(res["pyscaffolder"]["wall_s"] / res["ours"]["wall_s"], 2)
+    res["ours"] = []
+    for ct in a.chord_tolerance:
+        tag = "default" if ct is None else f"{ct:g}"
+        npz = out / ("ours.npz" if ct is None else f"ours_ct{tag}.npz")
+        r = run([sys.executable, "-c", OURS, a.prosthesis, str(a.period), a.form, str(porosity), str(npz), tag])
+        r["report"] = json.loads(str(np.load(npz)["report"]))
+        r["chord_tolerance_mm"] = r["report"]["unit_cell"].get("chord_tolerance_mm", ct)
+        r["surface_error"] = surface_error(prosthesis, npz, a.period)
+        r["speedup_whole_process"] = round(res["pyscaffolder"]["wall_s"] / r["wall_s"], 2)
+        res["ours"].append(r)
+        print(json.dumps({k: r[k] for k in ("chord_tolerance_mm", "wall_s", "peak_mb", "speedup_whole_process",
+                                            "surface_error")}), flush=True)
     print(json.dumps(res, indent=1))
     (out / "bench_tpms.json").write_text(json.dumps(res, indent=1))
 
