@@ -21,7 +21,7 @@ rule scaffold:
         "logs/{case}/scaffold.benchmark.tsv"
     threads: 1
     resources:
-        mem_mb=lambda w: STUDY.scaffold_mem_mb(w.case),
+        mem_mb=lambda w, input: STUDY.scaffold_mem_mb(w.case, input.prosthesis),
         runtime=60,
     script:
         "../scripts/scaffold.py"

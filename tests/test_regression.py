@@ -94,8 +94,9 @@ def test_same_case_twice_gives_identical_outputs(runs):
     assert reg.key_figures(a) == reg.key_figures(b)
 
 
-def _declared_mem_mb(case_config: dict) -> dict[str, int]:
-    """resources.mem_mb of every rule (what a cluster job is given, and killed above)."""
+def _declared_mem_mb(case_config: dict, case_dir=None) -> dict[str, int]:
+    """resources.mem_mb of every rule (what a cluster job is given, and killed above); the scaffold
+    rule's as Snakemake evaluates it before the job runs, with the case's prosthesis built."""
     import re
 
     from mandible_scaffold.config import load_study
@@ -107,7 +108,8 @@ def _declared_mem_mb(case_config: dict) -> dict[str, int]:
             m = re.search(r"mem_mb=(\d+)", body)
             if m:
                 out[rule] = int(m.group(1))
-    out["scaffold"] = Study(load_study(case_config)).scaffold_mem_mb(case_config["case"]["id"])
+    prosthesis = None if case_dir is None else case_dir / "prosthesis.stl"
+    out["scaffold"] = Study(load_study(case_config)).scaffold_mem_mb(case_config["case"]["id"], prosthesis)
     return out
 
 
@@ -120,7 +122,7 @@ def test_every_stage_stays_within_its_declared_memory(runs):
 
     over, unknown, unlogged, seen = [], [], [], 0
     for name, case_dir in runs["first"].items():
-        declared = _declared_mem_mb(reg.ci_case(name, ROOT))
+        declared = _declared_mem_mb(reg.ci_case(name, ROOT), case_dir)
         logs = case_dir.parents[1] / "logs" / case_dir.name
         for stage, bench in stage_benchmarks(sorted(logs.glob("*.benchmark.tsv")))["stages"].items():
             if stage not in declared:

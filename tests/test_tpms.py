@@ -1,5 +1,6 @@
 """TPMS lattices (issue #30): periodic unit cell, solved isovalue, tiled exact scaffold."""
 
+import json
 from pathlib import Path
 
 import manifold3d as m3d
@@ -244,7 +245,30 @@ def test_scaffold_memory_ask_follows_the_tpms_period_and_keeps_the_cartesian_for
     # a finer chord tolerance means more triangles per cell, so more memory
     assert ask({"kind": "gyroid", "tpms": {"form": "sheet", "period_mm": 3.0, "porosity": 0.6,
                                            "chord_tolerance_mm": 0.01}}) > a3
-    # Cartesian: 4000 MB + 0.25 MB x cells per cm^3 x segments, as before
+    # Cartesian: base + planning volume x cells per cm^3 x 12 segments triangles x bytes each
     for r, t, n in [(1.0, 3.0, 32), (0.25, 1.0, 16), (0.2, 0.6, 16)]:
-        want = int(min(4000 + 0.25 * (1000.0 / t ** 3) * n, 16000))
+        want = int(min(tol.SCAFFOLD_MEM_BASE_MB + tol.SCAFFOLD_MEM_PLANNING_VOLUME_CM3 * (1000.0 / t ** 3) * 12 * n
+                       * tol.SCAFFOLD_MEM_BYTES_PER_TRIANGLE / 1e6, tol.SCAFFOLD_MEM_MAX_MB))
         assert ask({"kind": "cartesian", "radius_mm": r, "spacing_mm": t, "segments": n}) == want
+
+
+def test_scaffold_memory_ask_reads_the_prosthesis_volume_once_it_exists(tmp_path):
+    # Snakemake calls the resource again before the job runs, with the prosthesis built: the ask then
+    # follows the part (a 13.6 cm^3 part at a 1 mm period must not ask the 16 GB cap a laptop lacks)
+    from mandible_scaffold.workflow.snakemake_glue import Study
+
+    base = load_case(ROOT / "config" / "cases" / "phantom_left_gyroid.yaml")
+    lattice = L.parse_lattice({"kind": "gyroid", "tpms": {"form": "sheet", "period_mm": 1.0, "porosity": 0.6}})
+    study = Study({"c": base.model_copy(update={"lattice": lattice})})
+    stl = tmp_path / "prosthesis.stl"
+    planned = study.scaffold_mem_mb("c", stl)             # no QA record yet: the planning volume
+    assert planned == study.scaffold_mem_mb("c")
+    sizes = {}
+    for cm3 in (5.0, 13.6, 27.2):
+        (tmp_path / "prosthesis.qa.json").write_text(json.dumps({"volume_mm3": cm3 * 1000.0}))
+        sizes[cm3] = study.scaffold_mem_mb("c", stl)
+    extra = {k: v - tol.SCAFFOLD_MEM_BASE_MB for k, v in sizes.items()}
+    assert extra[27.2] == pytest.approx(2 * extra[13.6], rel=1e-3)   # linear in the part's volume
+    assert sizes[5.0] < sizes[13.6] < planned
+    (tmp_path / "prosthesis.qa.json").write_text("{not json")           # unreadable: the planning figure
+    assert study.scaffold_mem_mb("c", stl) == planned

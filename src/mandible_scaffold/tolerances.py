@@ -674,6 +674,15 @@ YAML_MAX_ALIASES = 1_000
 #: Lattice radius r and spacing t (mm) above which a lattice is no scaffold (paper: r = 1, t = 3;
 #: the largest defect the phantom makes is 80 mm of arch). They also keep the cluster memory
 #: estimate (workflow.snakemake_glue.Study.scaffold_mem_mb, 1/t^3) in float range.
+#: The scaffold rule's memory ask (workflow.snakemake_glue.Study.scaffold_mem_mb): base (Python,
+#: the prosthesis, the unit cell) plus the scaffold's estimated triangles at the bytes each costs in
+#: the Boolean and its QA (lattice.estimate_memory's 380 B), for the prosthesis's volume once it
+#: exists; while the workflow is planned the volume is not known and a large part is assumed
+#: (55 cm^3, four times the sample prosthesis: about a hemimandible's body), so a dry run asks more.
+SCAFFOLD_MEM_BASE_MB = 4000.0
+SCAFFOLD_MEM_BYTES_PER_TRIANGLE = 380.0
+SCAFFOLD_MEM_PLANNING_VOLUME_CM3 = 55.0
+SCAFFOLD_MEM_MAX_MB = 16000
 LATTICE_MAX_RADIUS_MM = 25.0
 LATTICE_MAX_SPACING_MM = 100.0
 #: CT voxel edge (mm) a head CT can have: the finest clinical CBCT is ~0.075 mm, the coarsest

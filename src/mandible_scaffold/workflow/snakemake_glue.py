@@ -13,6 +13,7 @@ import importlib.util
 import inspect
 import json
 import logging
+import math
 import re
 import sys
 import time
@@ -20,6 +21,7 @@ import traceback
 import warnings
 from pathlib import Path
 
+from mandible_scaffold import tolerances as tol
 from mandible_scaffold.config import CaseConfig, load_study, read_yaml
 from mandible_scaffold.errors import ConfigError, ScaffoldError
 
@@ -393,14 +395,16 @@ class Study:
         """The case's input data files (for the provenance hash)."""
         return self.ct_source(case_id) or list(self.mask_source(case_id).values())
 
-    def scaffold_mem_mb(self, case_id: str) -> int:
-        """Memory to ask a cluster for: grows with the lattice's triangles per cm^3, cells per cm^3
-        times triangles per cell (fine lattices).
+    def scaffold_mem_mb(self, case_id: str, prosthesis=None) -> int:
+        """Memory to ask a cluster for (MB): a base plus the scaffold's estimated triangles, which
+        grow with the part's volume, the cells per cm^3 and the triangles per cell.
 
-        4000 MB plus 0.25 MB per cell per cm^3 and per 12 triangles of the cell: a Cartesian cell
-        has 12 x segments triangles (0.25 MB x cells/cm^3 x segments); a TPMS cell's are estimated
-        from its period and chord tolerance before it is meshed (``tpms.estimate_cell_triangles``),
-        and its cell is the period, not ``spacing_mm``.
+        ``prosthesis``: the job's prosthesis STL. Snakemake evaluates a resource callable again
+        just before the job is scheduled, when that file exists: the part's volume is then read
+        from the prosthesis QA record beside it (``prosthesis.qa.json``). Before (``snakemake -n``,
+        planning) it is ``tol.SCAFFOLD_MEM_PLANNING_VOLUME_CM3``. A Cartesian cell has
+        12 x segments triangles; a TPMS cell's are estimated from its period and chord tolerance
+        before it is meshed (``tpms.estimate_cell_triangles``), and its cell is the period.
         """
         lat = self.cases[case_id].lattice
         if lat.kind == "cartesian":
@@ -409,9 +413,11 @@ class Study:
             from mandible_scaffold.scaffold.tpms import estimate_cell_triangles
 
             cell_mm, triangles = lat.tpms.period_mm, estimate_cell_triangles(lat)
+        volume_cm3 = _prosthesis_volume_cm3(prosthesis) or tol.SCAFFOLD_MEM_PLANNING_VOLUME_CM3
         # 1/t^3 leaves float range for t under ~1e-100 mm; any t under 1 µm asks for the cap anyway
         cells_per_cm3 = 1000.0 / max(cell_mm, 1e-3) ** 3
-        return int(min(4000 + 0.25 * cells_per_cm3 * triangles / 12, 16000))
+        mb = tol.SCAFFOLD_MEM_BASE_MB + volume_cm3 * cells_per_cm3 * triangles * tol.SCAFFOLD_MEM_BYTES_PER_TRIANGLE / 1e6
+        return int(min(mb, tol.SCAFFOLD_MEM_MAX_MB))
 
     def mask_source(self, case_id: str) -> dict[str, str]:
         """Input of the segmentation stage: the imported CT, or a ready mask file."""
@@ -422,6 +428,19 @@ class Study:
             return {"mask": str(inp.path)}
         return {"ct": f"results/{case_id}/ct.nrrd"}
 
+
+
+def _prosthesis_volume_cm3(prosthesis) -> float | None:
+    """Volume (cm^3) of the prosthesis from the QA record beside its STL, None when there is none
+    yet (the workflow is being planned) or it cannot be read."""
+    if not prosthesis:
+        return None
+    qa = Path(str(prosthesis)).with_suffix(".qa.json")
+    try:
+        volume = float(json.loads(qa.read_text())["volume_mm3"]) / 1000.0
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return volume if math.isfinite(volume) and volume > 0 else None
 
 def _snakemake_job():
     """The ``snakemake`` object Snakemake injects into a ``script:`` (None outside one)."""
