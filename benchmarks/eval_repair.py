@@ -552,6 +552,9 @@ def main(argv=None):
     ap.add_argument("--withheld", action="store_true",
                     help="one-stump kinds: also the plane of the intact mandible fitted with the region's bone "
                          "withheld (withheld_plane), and where it and the repair's plane place the substitute")
+    ap.add_argument("--shape-model-plane", choices=["off", "auto", "on"], default="auto",
+                    help="one-stump kinds: repair.symmetry.shape_model (the shape model's plane combined with the "
+                         "arch's, by a model without the patient as for --shape-model); off: the arch's plane alone")
     ap.add_argument("--shape-model", action="store_true",
                     help="midline: also repair with repair.hole_fill.method shape_model, by a model built without the "
                          "patient (both annotators, both mirror images) from the correspondences cached under "
@@ -603,6 +606,8 @@ def main(argv=None):
                     variants.append(("shape_model", "shape_model"))
             if kind in ONE_STUMP and args.given_plane:
                 variants.append(("given-plane", None))
+            if kind in ONE_STUMP and args.shape_model_plane != "off":
+                loo_shape_model(name)    # the plane's shape-model source, without the patient
             try:
                 ds = DefectSettings(**defs[kind])
                 region = defect_region(intact, ds, plane0)
@@ -622,8 +627,9 @@ def main(argv=None):
             for label, hf in variants:
                 t1 = time.time()
                 try:
-                    rs = RepairSettings(hole_fill=HoleFillSettings(method=hf), fit=args.fit) if hf else \
-                        RepairSettings(fit=args.fit)
+                    sym = {"shape_model": args.shape_model_plane}
+                    rs = RepairSettings(hole_fill=HoleFillSettings(method=hf), fit=args.fit, symmetry=sym) if hf else \
+                        RepairSettings(fit=args.fit, symmetry=sym)
                     if label == "given-plane":
                         rs = RepairSettings(fit=args.fit, plane={"point": plane0["point"], "normal": plane0["normal"]})
                     rep, mir, rpt = repair_model(cut, ds, rs)
@@ -657,6 +663,9 @@ def main(argv=None):
                                    condyle_truth_mm=head_distance(condyle_head(intact, plane0, sign), rep),
                                    condyle_err_mm=float(np.linalg.norm(rebuilt - plain)),
                                    condyle_natural_mm=float(np.linalg.norm(condyle_centre(intact, plane0, sign) - plain)),
+                                   condyle_intact_mm=_condyle_to_intact(rep, intact, plane0, ds.side),
+                                   condyle_floor_mm=_condyle_floor(intact, plane0, ds.side),
+                                   **_source_rows(rpt["plane"], plane0),
                                    seam_step_mm=border_step(rep, intact, ds, plane0, kind),
                                    seam_jump_mm=border_step(rep, intact, ds, plane0, kind, half_width=1.0))
                         if args.withheld and label != "given-plane":
@@ -707,6 +716,8 @@ def main(argv=None):
         print_shape_table(real)
     if args.withheld:
         print_withheld(real)
+    if any(k in ONE_STUMP for k in kinds):
+        print_stump_table(real)
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
     return 0
@@ -817,6 +828,107 @@ def print_withheld(rows):
         print(f"| {kind} | {len(sel)} | {np.median([r['plane_dev_deg'] for r in sel]):.2f} | "
               f"{np.median([r['plane_withheld_deg'] for r in sel]):.2f} | {np.median(a):.2f} | {np.median(b):.2f} | "
               f"{spearmanr(a, b)[0]:+.2f} |")
+
+
+def _source_rows(plane: dict, plane0: dict) -> dict:
+    """Each plane source's angle to the intact plane (``plane_<source>_deg``) and whether the sources
+    disagreed (repair.plane_sources), from a repair's plane dict."""
+    out = {f"plane_{src['source']}_deg": plane_angle_deg(src["normal"], plane0["normal"])
+           for src in plane.get("sources") or []}
+    if plane.get("agreement"):
+        out.update(sources_angle_deg=plane["agreement"][0]["angle_deg"],
+                   sources_offset_mm=plane["agreement"][0]["offset_mm"], sources_disagree=bool(plane["disagrees"]))
+    return out
+
+
+def _condyle_to_intact(repair, intact, plane0, side: str) -> float:
+    """Distance (mm) from the rebuilt condyle's centre to the intact mandible's on the defect side
+    (:func:`repair.posture.condyle_centre`, both in the intact mandible's plane); NaN when either has
+    none."""
+    from mandible_scaffold.repair.posture import condyle_centre as head_centre
+
+    a, b = head_centre(repair, plane0, side), head_centre(intact, plane0, side)
+    return float(np.linalg.norm(a - b)) if a is not None and b is not None else float("nan")
+
+
+def _condyle_floor(intact, plane0, side: str) -> float:
+    """What a perfect mirror gives the condyle: the intact healthy condyle reflected across the intact
+    plane against the intact condyle on the defect side (mm; the patient's asymmetry there)."""
+    from mandible_scaffold.repair.posture import condyle_centre as head_centre
+
+    other = "right" if side == "left" else "left"
+    a, b = head_centre(intact, plane0, other), head_centre(intact, plane0, side)
+    if a is None or b is None:
+        return float("nan")
+    M = np.asarray(plane0["transform"], float)
+    return float(np.linalg.norm(M[:3, :3] @ a + M[:3, 3] - b))
+
+
+#: One-stump floor criterion (issue 28): within max(target, plain reflection + this), mean and HD95 each
+STUMP_FLOOR_SLACK_MM = 0.5
+STUMP_CONDYLE_MM = 3.0
+
+
+def stump_floor_rows(rows) -> list[dict]:
+    """Every one-stump repair row paired with the plain reflection across the intact plane on the same
+    cut (``floor/plain-reflection``, from ``--floor``): its excess mean and HD95 over that floor (mm),
+    whether it is within max(target, floor + ``STUMP_FLOOR_SLACK_MM``) in both, and the rebuilt
+    condyle's distance to the intact one (mm)."""
+    floor = {(r["case"], r["defect"]): r for r in rows
+             if r.get("method") == "floor/plain-reflection" and "error" not in r}
+    out = []
+    for r in rows:
+        if r["defect"] not in ONE_STUMP or str(r.get("method", "")).startswith("floor/"):
+            continue
+        f = floor.get((r["case"], r["defect"]))
+        if f is None:
+            continue
+        tm, th = TARGETS[r["defect"]]
+        row = dict(case=r["case"], defect=r["defect"], method=r.get("method", "error"), floor_mean_mm=f["mean_mm"],
+                   floor_hd95_mm=f["hd95_mm"], error="error" in r)
+        if "error" not in r:
+            row.update(mean_mm=r["mean_mm"], hd95_mm=r["hd95_mm"], excess_mean_mm=r["mean_mm"] - f["mean_mm"],
+                       excess_hd95_mm=r["hd95_mm"] - f["hd95_mm"],
+                       within_floor=bool(r["mean_mm"] <= max(tm, f["mean_mm"] + STUMP_FLOOR_SLACK_MM)
+                                         and r["hd95_mm"] <= max(th, f["hd95_mm"] + STUMP_FLOOR_SLACK_MM)),
+                       within_target=bool(r["mean_mm"] <= tm and r["hd95_mm"] <= th),
+                       condyle_intact_mm=r.get("condyle_intact_mm", float("nan")),
+                       condyle_floor_mm=r.get("condyle_floor_mm", float("nan")),
+                       plane_dev_deg=r.get("plane_dev_deg", float("nan")))
+        out.append(row)
+    return out
+
+
+def print_stump_table(rows):
+    """Issue 28's one-stump table: per kind and method, the excess HD95 / mean over the plain reflection
+    across the intact plane (median / max), the count within max(target, floor + 0.5 mm), the floor's
+    own count within target, and the rebuilt condyle to the intact one (median / max, count within
+    ``STUMP_CONDYLE_MM``; in brackets the floor's count: the healthy condyle reflected across the
+    intact plane, :func:`_condyle_floor`). Errors count as off target."""
+    paired = stump_floor_rows(rows)
+    if not paired:
+        print("\n(one-stump floor table: run with --floor)")
+        return
+    print("\n| kind | method | n | errors | plane dev deg med | excess HD95 med / max | excess mean med / max | "
+          "within max(target, floor + 0.5) | within target (floor: plain reflection) | "
+          f"condyle to intact med / max | condyle within {STUMP_CONDYLE_MM:g} mm (floor) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for kind in ONE_STUMP:
+        for meth in sorted({r["method"] for r in paired if r["defect"] == kind and not r["error"]}):
+            sel = [r for r in paired if r["defect"] == kind and (r["method"] == meth or r["error"])]
+            ok = [r for r in sel if not r["error"]]
+            eh = np.array([r["excess_hd95_mm"] for r in ok])
+            em = np.array([r["excess_mean_mm"] for r in ok])
+            cd = np.array([r["condyle_intact_mm"] for r in ok], float)
+            cf = np.array([r["condyle_floor_mm"] for r in sel], float)
+            fl = sum(1 for r in sel if r["floor_mean_mm"] <= TARGETS[kind][0] and r["floor_hd95_mm"] <= TARGETS[kind][1])
+            print(f"| {kind} | {meth} | {len(sel)} | {len(sel) - len(ok)} | "
+                  f"{np.nanmedian([r['plane_dev_deg'] for r in ok]):.2f} | "
+                  f"{np.median(eh):+.2f} / {np.max(eh):+.2f} | {np.median(em):+.2f} / {np.max(em):+.2f} | "
+                  f"{sum(r['within_floor'] for r in ok)} of {len(sel)} | "
+                  f"{sum(r['within_target'] for r in ok)} of {len(sel)} ({fl}) | "
+                  f"{np.nanmedian(cd):.2f} / {np.nanmax(cd):.2f} | {int(np.sum(cd <= STUMP_CONDYLE_MM))} of {len(sel)} "
+                  f"({int(np.sum(cf <= STUMP_CONDYLE_MM))}) |")
 
 
 TARGETS = {"lateral": (1.0, 2.5), "angle": (1.0, 2.5), "half": (1.0, 2.5), "ramus": (1.0, 2.5),

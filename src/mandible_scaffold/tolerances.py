@@ -724,3 +724,16 @@ POSTURE_MAX_ROLL_DEG = 7.0
 POSTURE_MAX_TURN_DEG = 10.0
 POSTURE_MAX_CONDYLE_HEIGHT_MM = 10.0
 POSTURE_MAX_CONDYLE_AP_MM = 15.0
+
+# --------------------------------------------------------------------------- one-stump plane sources (issue 28)
+#: Spread (one SD: angle of the normal, deg; offset at the reference point, mm) of each mid-sagittal
+#: plane source for a one-stump cut, by stump kind, against the intact mandible's own plane
+#: (benchmarks/eval_stump_plane.py, the 14 shared masks, shape model leave one patient out): the weights
+#: of repair.plane_sources.combine_planes (inverse variance) and its disagreement bound.
+PLANE_SOURCE_SIGMA = {"half": {"arch": (2.0, 2.0), "shape_model": (2.0, 2.0)},
+                      "ramus": {"arch": (0.5, 0.5), "shape_model": (2.0, 2.0)}}
+#: Two plane sources disagree (serious warning repair_plane_sources_disagree) beyond this many times the
+#: root sum of squares of their spreads, in angle or in offset.
+PLANE_DISAGREEMENT_SIGMAS = 3.0
+#: Stump kinds on which repair.plane_sources.shape_model = auto uses the shape model.
+PLANE_SHAPE_MODEL_KINDS = ("half",)

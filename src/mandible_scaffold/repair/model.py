@@ -738,11 +738,13 @@ def _check_inputs(original, defect_settings, rs) -> None:
 
 
 def _mid_sagittal_plane(original, region0: DefectRegion, rs) -> dict:
-    """The plane dict: ``repair.plane`` checked against the bone, or fitted with the region left out."""
+    """The plane dict: ``repair.plane`` checked against the bone, or fitted with the region left out;
+    for one stump that fit (the arch left) combined with the shape model's plane where
+    ``repair.symmetry.shape_model`` asks for it (:func:`repair.plane_sources.one_stump_plane`)."""
     if rs.plane is not None:
         return _given_plane(original, region0, rs)
     try:
-        return find_symmetry_plane(original, exclude=region0, settings=rs.symmetry)
+        plane = find_symmetry_plane(original, exclude=region0, settings=rs.symmetry)
     except QAError as exc:
         if region0.kind != "one_stump":
             raise
@@ -750,6 +752,12 @@ def _mid_sagittal_plane(original, region0: DefectRegion, rs) -> dict:
                       "(the other half has no partner): give repair.plane (the mid-sagittal plane; "
                       f"e.g. {_PLANE_HINT}) or lower repair.symmetry.min_inlier_fraction after "
                       "checking plane.json and the repair.") from None
+    if region0.kind == "one_stump":
+        # the arch left and the shape model, combined by their spreads (repair.plane_sources)
+        from mandible_scaffold.repair.plane_sources import one_stump_plane
+
+        plane = one_stump_plane(original, region0, plane, rs.symmetry)
+    return plane
 
 
 def _place_mirror(original, defect_settings, rs, plane: dict, region0: DefectRegion, report: dict):

@@ -1,0 +1,144 @@
+"""One-stump plane sources on the 14 shared masks (issue 28, item 1a): the plane of the arch left
+(the repair's symmetry fit) and of the shape model fitted to the bone left, leave one patient out,
+each against the intact mandible's own plane.
+
+For every mask and one-stump kind (half, ramus: the cuts of eval_repair.defects_for) the cut mandible
+is made as eval_repair makes it; then
+
+* ``arch``: :func:`repair.symmetry.find_symmetry_plane` with the defect region left out (what the
+  repair uses today);
+* ``sm``: :func:`repair.plane_sources.shape_model_plane`: the model without the patient
+  (eval_repair.loo_shape_model: both annotators and the mirror images left out) fitted to the bone
+  left, started on the arch plane, the fitted instance's own symmetry plane;
+* ``sm_default``: the same fit from the model's default start (centroids and sizes matched);
+* ``combined``: :func:`repair.plane_sources.combine_planes` of arch and sm with the sigmas in
+  ``tolerances.PLANE_SOURCE_SIGMA``.
+
+Per plane: its angle to the intact plane (deg), its offset at the intact plane's point (mm), the
+placement of the substitute (eval_repair.placement_mm: mean distance between where it and the intact
+plane put the bone that becomes the rebuilt part) and the condyle it gives (the intact healthy
+condyle reflected across it, against the intact condyle on the defect side, mm); for the model also
+its own predicted condyle (the instance's condylar head) against the intact one.
+
+Usage: python benchmarks/eval_stump_plane.py [--case NAMES] [--only half,ramus] [--json OUT]
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import eval_repair as er  # noqa: E402
+from mandible_scaffold import tolerances as tol  # noqa: E402
+from mandible_scaffold.config import DefectSettings  # noqa: E402
+from mandible_scaffold.repair import plane_sources as ps  # noqa: E402
+from mandible_scaffold.repair import shape_model as sm  # noqa: E402
+from mandible_scaffold.repair.defect import build_region, defect_region, to_manifold, to_trimesh  # noqa: E402
+from mandible_scaffold.repair.posture import condyle_centre  # noqa: E402
+from mandible_scaffold.repair.symmetry import find_symmetry_plane, reflection_matrix  # noqa: E402
+
+
+def measure(plane, plane0, intact, region, side):
+    M0 = np.asarray(plane0["transform"], float)
+    S = reflection_matrix(plane["point"], ps._plus_x(plane["normal"]))
+    other = "right" if side == "left" else "left"
+    healthy, truth = condyle_centre(intact, plane0, other), condyle_centre(intact, plane0, side)
+    cond = float(np.linalg.norm(S[:3, :3] @ healthy + S[:3, 3] - truth))
+    return dict(deg=er.plane_angle_deg(plane["normal"], plane0["normal"]),
+                off_mm=abs(ps.plane_offset(plane["point"], plane["normal"], plane0["point"])),
+                place_mm=er.placement_mm(intact, region, M0, S)[0], condyle_mm=cond)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--case", default="")
+    ap.add_argument("--only", default="half,ramus")
+    ap.add_argument("--json", default="")
+    args = ap.parse_args(argv)
+    files = sorted(glob.glob(str(er.MASKS / "*.nrrd")))
+    wanted = [w for w in args.case.split(",") if w]
+    rows = []
+    for ci, f in enumerate(files):
+        name = Path(f).stem.replace("validation_", "")
+        if wanted and not any(w in name for w in wanted):
+            continue
+        intact = er.mask_mesh(f)
+        plane0 = find_symmetry_plane(intact)
+        sign = 1 if ci % 2 == 0 else -1
+        defs = er.defects_for(intact, plane0, sign)
+        model = sm.load_model(er.loo_shape_model(name))
+        for kind in args.only.split(","):
+            if kind not in defs:
+                continue
+            t0 = time.time()
+            ds = DefectSettings(**defs[kind])
+            region = defect_region(intact, ds, plane0)
+            cut = to_trimesh(to_manifold(intact, "intact") - region.manifold)
+            region0 = build_region(cut, ds, None)
+            arch = find_symmetry_plane(cut, exclude=region0)
+            t1 = time.time()
+            smp = ps.shape_model_plane(cut, region0, init_plane=arch, model=model)
+            t2 = time.time()
+            smd = ps.shape_model_plane(cut, region0, init_plane=None, model=model)
+            row = dict(case=name, defect=kind, side=ds.side, arch_s=t1 - t0, sm_s=t2 - t1,
+                       sm_rms=smp["fit"]["rms_mm"], sm_mahal=smp["fit"]["mahalanobis"],
+                       smd_rms=smd["fit"]["rms_mm"])
+            for label, pl in (("arch", arch), ("sm", smp), ("sm_default", smd)):
+                for k, v in measure(pl, plane0, intact, region, ds.side).items():
+                    row[f"{label}_{k}"] = v
+            inst = trimesh.Trimesh(smp["instance"], model.faces, process=False)
+            pc = condyle_centre(inst, plane0, ds.side)
+            tc = condyle_centre(intact, plane0, ds.side)
+            row["sm_own_condyle_mm"] = float(np.linalg.norm(pc - tc)) if pc is not None else float("nan")
+            if kind in tol.PLANE_SOURCE_SIGMA:
+                sig = tol.PLANE_SOURCE_SIGMA[kind]
+                comb = ps.combine_planes([
+                    {"source": "arch", "point": arch["point"], "normal": arch["normal"],
+                     "sigma_deg": sig["arch"][0], "sigma_mm": sig["arch"][1]},
+                    {"source": "shape_model", "point": smp["point"], "normal": smp["normal"],
+                     "sigma_deg": sig["shape_model"][0], "sigma_mm": sig["shape_model"][1]}], at=arch["point"])
+                for k, v in measure(comb, plane0, intact, region, ds.side).items():
+                    row[f"combined_{k}"] = v
+                row["combined_disagrees"] = comb["disagrees"]
+                row["pair_angle_deg"] = comb["agreement"][0]["angle_deg"]
+                row["pair_offset_mm"] = comb["agreement"][0]["offset_mm"]
+            rows.append(row)
+            print({k: (round(v, 2) if isinstance(v, float) else v) for k, v in row.items()}, flush=True)
+    labels = ["arch", "sm", "sm_default", "combined"]
+    print("\n| kind | plane | n | angle deg med / max | offset mm med | placement mm med / max | "
+          "condyle (reflected) mm med / max | condyle within 3 mm |")
+    print("|---|---|---|---|---|---|---|---|")
+    for kind in args.only.split(","):
+        sel = [r for r in rows if r["defect"] == kind]
+        for lab in labels:
+            if not sel or f"{lab}_deg" not in sel[0]:
+                continue
+            a = np.array([r[f"{lab}_deg"] for r in sel])
+            o = np.array([r[f"{lab}_off_mm"] for r in sel])
+            p = np.array([r[f"{lab}_place_mm"] for r in sel])
+            c = np.array([r[f"{lab}_condyle_mm"] for r in sel])
+            print(f"| {kind} | {lab} | {len(sel)} | {np.median(a):.2f} / {a.max():.2f} | {np.median(o):.2f} | "
+                  f"{np.median(p):.2f} / {p.max():.2f} | {np.median(c):.2f} / {c.max():.2f} | "
+                  f"{int(np.sum(c <= 3.0))} of {len(sel)} |")
+        if sel:
+            oc = np.array([r["sm_own_condyle_mm"] for r in sel])
+            print(f"| {kind} | model's own condyle | {len(sel)} | | | | {np.nanmedian(oc):.2f} / {np.nanmax(oc):.2f} | "
+                  f"{int(np.sum(oc <= 3.0))} of {len(sel)} |")
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,67 @@
+"""Plane sources for one-stump defects (repair.plane_sources, issue 28): the combination by spreads,
+the disagreement warning, the shape model's plane on a real half cut."""
+
+import numpy as np
+import pytest
+
+from mandible_scaffold.errors import InputError
+from mandible_scaffold.repair import plane_sources as ps
+
+
+def _rot_z(n, deg):
+    a = np.radians(deg)
+    R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    return (R @ np.asarray(n, float)).tolist()
+
+
+def _cand(source, deg=0.0, x=0.0, sd=1.0, smm=1.0):
+    return {"source": source, "point": [x, 0.0, 0.0], "normal": _rot_z([1.0, 0.0, 0.0], deg),
+            "sigma_deg": sd, "sigma_mm": smm}
+
+
+def test_equal_spreads_give_the_bisecting_plane_and_agree():
+    out = ps.combine_planes([_cand("a", 2.0, 1.0), _cand("b", -2.0, -1.0)], at=[0.0, 0.0, 0.0])
+    n = np.asarray(out["normal"])
+    assert np.degrees(np.arccos(n @ [1.0, 0.0, 0.0])) < 1e-6
+    assert abs(ps.plane_offset(out["point"], n, [0.0, 0.0, 0.0])) < 1e-6
+    (pair,) = out["agreement"]
+    assert abs(pair["angle_deg"] - 4.0) < 1e-6 and abs(pair["offset_mm"] - 2.0) < 0.01
+    assert not out["disagrees"] and ps.disagreement_warning(out) is None
+    # a pure reflection across the combined plane
+    T = np.asarray(out["transform"])
+    assert np.allclose(T[:3, :3], np.diag([-1.0, 1.0, 1.0]), atol=1e-9)
+
+
+def test_weights_follow_the_inverse_variances():
+    # sigma 1 against 3: weights 0.9 and 0.1 -> the normal 0.9 * 0 + 0.1 * 5 deg (small angles), offset 0.1 * 4 mm
+    out = ps.combine_planes([_cand("sure", 0.0, 0.0, 1.0, 1.0), _cand("vague", 5.0, 4.0, 3.0, 3.0)],
+                            at=[0.0, 0.0, 0.0])
+    ang = np.degrees(np.arctan2(out["normal"][1], out["normal"][0]))
+    assert abs(ang - 0.5) < 0.01
+    assert abs(ps.plane_offset(out["point"], out["normal"], [0.0, 0.0, 0.0]) + 0.4) < 0.01
+    w = {s["source"]: s["weight_normal"] for s in out["sources"]}
+    assert abs(w["sure"] - 0.9) < 1e-9 and abs(w["vague"] - 0.1) < 1e-9
+
+
+def test_disagreement_beyond_the_bound_is_a_serious_warning_naming_both():
+    pts = np.array([[40.0, 10.0, 20.0], [45.0, 30.0, 40.0]])
+    out = ps.combine_planes([_cand("arch", 0.0, 0.0, 1.0, 1.0), _cand("shape_model", 6.0, 0.0, 1.0, 1.0)],
+                            at=[0.0, 0.0, 0.0], points=pts, bound_sigmas=3.0)
+    (pair,) = out["agreement"]
+    assert abs(pair["bound_deg"] - 3.0 * np.sqrt(2.0)) < 1e-9 and pair["disagrees"]
+    assert pair["placement_mm"] > 5.0
+    w = ps.disagreement_warning(out)
+    assert w["code"] == "repair_plane_sources_disagree" and w["serious"]
+    assert "arch and shape_model" in w["message"] and "6.0 deg" in w["message"]
+    # within the bound: no warning
+    ok = ps.combine_planes([_cand("arch", 0.0), _cand("shape_model", 4.0)], bound_sigmas=3.0)
+    assert not ok["disagrees"]
+
+
+def test_a_source_without_a_spread_is_refused():
+    bad = _cand("skull")
+    bad.pop("sigma_deg")
+    with pytest.raises(InputError, match="skull.*sigma_deg"):
+        ps.combine_planes([_cand("arch"), bad])
+    with pytest.raises(InputError, match="no plane sources"):
+        ps.combine_planes([])
