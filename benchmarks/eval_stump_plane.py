@@ -10,7 +10,7 @@ is made as eval_repair makes it; then
 * ``sm``: :func:`repair.plane_sources.shape_model_plane`: the model without the patient
   (eval_repair.loo_shape_model: both annotators and the mirror images left out) fitted to the bone
   left, started on the arch plane, the fitted instance's own symmetry plane;
-* ``sm_default``: the same fit from the model's default start (centroids and sizes matched);
+* ``sm_default``: the same with two starts only (the default and the arch plane, no turns);
 * ``combined``: :func:`repair.plane_sources.combine_planes` of arch and sm with the sigmas in
   ``tolerances.PLANE_SOURCE_SIGMA``.
 
@@ -60,11 +60,58 @@ def measure(plane, plane0, intact, region, side):
                 place_mm=er.placement_mm(intact, region, M0, S)[0], condyle_mm=cond)
 
 
+def plane_slab(plane, centre, size_mm: float = 110.0, thick_mm: float = 0.6) -> trimesh.Trimesh:
+    """A thin box along ``plane`` about ``centre`` projected onto it, for renders."""
+    n = ps._plus_x(plane["normal"])
+    c = np.asarray(centre, float)
+    c = c - ((c - np.asarray(plane["point"], float)) @ n) * n
+    T = np.eye(4)
+    T[:3, :3] = np.column_stack([n, ps.unit(np.cross([0.0, 0.0, 1.0], n)), np.cross(n, ps.unit(np.cross([0.0, 0.0, 1.0], n)))])
+    T[:3, 3] = c
+    return trimesh.creation.box((thick_mm, size_mm, size_mm), transform=T)
+
+
+def render_half(name, intact, plane0, cut, ds, out_dir: Path) -> list[dict]:
+    """Repairs of the half cut with the arch plane alone and with the combined plane (the model without
+    the patient), rendered top and front against the intact mandible with the planes as slabs (green:
+    the intact mandible's, red: the arch's, blue: the shape model's, black: the combination).
+    Returns the rows (surface distances of each)."""
+    from mandible_scaffold.config import RepairSettings
+    from mandible_scaffold.report.render import render_mesh
+    from mandible_scaffold.repair.model import repair_model
+
+    region = defect_region(intact, ds, plane0)
+    rows = []
+    for mode in ("off", "on"):
+        rep, _, rpt = repair_model(cut, ds, RepairSettings(symmetry={"shape_model": mode}))
+        pl = rpt["plane"]
+        c = intact.centroid
+        slabs = [plane_slab(plane0, c)]
+        for src in pl.get("sources") or []:
+            slabs.append(plane_slab(src, c))
+        if mode == "on":
+            slabs.append(plane_slab(pl, c))
+        cols = ["#bbbbbb", (0.9, 0.4, 0.1, 0.55), (0.1, 0.7, 0.1, 0.5), (0.85, 0.1, 0.1, 0.5), (0.1, 0.2, 0.9, 0.5),
+                (0.0, 0.0, 0.0, 0.6)][: 2 + len(slabs)]
+        labels = ["intact", "repair", "intact plane", "arch plane", "shape-model plane", "combined"][: 2 + len(slabs)]
+        met = er.surface_metrics(rep, intact, region)
+        title = (f"{name} half, shape model {mode}: plane {er.plane_angle_deg(pl['normal'], plane0['normal']):.1f} deg off, "
+                 f"mean {met['mean_mm']:.2f} / HD95 {met['hd95_mm']:.2f} mm")
+        render_mesh([intact, rep, *slabs], out_dir / f"stump_{name}_half_{mode}.png", views=("top", "front"),
+                    colors=cols, labels=labels, title=title, size_px=520)
+        rows.append(dict(case=name, mode=mode, **met))
+        print(title, flush=True)
+    return rows
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--case", default="")
     ap.add_argument("--only", default="half,ramus")
     ap.add_argument("--json", default="")
+    ap.add_argument("--render", default="", help="only render the half repairs of these masks (comma list) into "
+                                                  "--png, arch plane alone and combined")
+    ap.add_argument("--png", default="/tmp/stump_png")
     args = ap.parse_args(argv)
     files = sorted(glob.glob(str(er.MASKS / "*.nrrd")))
     wanted = [w for w in args.case.split(",") if w]
@@ -78,6 +125,13 @@ def main(argv=None):
         sign = 1 if ci % 2 == 0 else -1
         defs = er.defects_for(intact, plane0, sign)
         model = sm.load_model(er.loo_shape_model(name))
+        if args.render:
+            if any(w in name for w in args.render.split(",")):
+                ds = DefectSettings(**defs["half"])
+                cut = to_trimesh(to_manifold(intact, "intact") - defect_region(intact, ds, plane0).manifold)
+                Path(args.png).mkdir(parents=True, exist_ok=True)
+                render_half(name, intact, plane0, cut, ds, Path(args.png))
+            continue
         for kind in args.only.split(","):
             if kind not in defs:
                 continue
@@ -90,8 +144,8 @@ def main(argv=None):
             t1 = time.time()
             smp = ps.shape_model_plane(cut, region0, init_plane=arch, model=model)
             t2 = time.time()
-            smd = ps.shape_model_plane(cut, region0, init_plane=None, model=model)
-            row = dict(case=name, defect=kind, side=ds.side, arch_s=t1 - t0, sm_s=t2 - t1,
+            smd = ps.shape_model_plane(cut, region0, init_plane=arch, model=model, turns_deg=(0.0,))
+            row = dict(case=name, defect=kind, side=ds.side, arch_s=t1 - t0, sm_s=t2 - t1, starts=smp["fit"]["starts_rms_mm"],
                        sm_rms=smp["fit"]["rms_mm"], sm_mahal=smp["fit"]["mahalanobis"],
                        smd_rms=smd["fit"]["rms_mm"])
             for label, pl in (("arch", arch), ("sm", smp), ("sm_default", smd)):

@@ -65,3 +65,59 @@ def test_a_source_without_a_spread_is_refused():
         ps.combine_planes([_cand("arch"), bad])
     with pytest.raises(InputError, match="no plane sources"):
         ps.combine_planes([])
+
+
+def _real_half(name, sign):
+    """A shared mask (Nikolov et al., CC BY 4.0) with the half behind a body cut 25 mm of arch from the
+    symphysis cut away, as benchmarks/eval_repair.py cuts it; (ev, intact, plane0, cut, region0)."""
+    from conftest import shared_path
+
+    from test_repair import _eval_module
+    from mandible_scaffold.config import DefectSettings
+    from mandible_scaffold.repair.defect import build_region, defect_region, to_manifold, to_trimesh
+
+    ev = _eval_module()
+    intact = ev.mask_mesh(shared_path("mandible_masks", f"validation_{name}.nrrd"))
+    plane0 = ev.find_symmetry_plane(intact)
+    ds = DefectSettings(**ev.defects_for(intact, plane0, sign)["half"])
+    cut = to_trimesh(to_manifold(intact, "intact") - defect_region(intact, ds, plane0).manifold)
+    return ev, intact, plane0, cut, build_region(cut, ds, None)
+
+
+def test_real_half_cut_gets_both_sources_and_a_combined_plane_near_the_intact_one():
+    """radiographer 0522c0519, left half cut: the arch plane and the shape model's (the packaged
+    model, which holds this patient: leave-one-patient-out, eval_stump_plane.py measured arch 1.59 deg,
+    shape model 2.96 deg off the intact plane on this cut) combined within 2 deg of the intact
+    mandible's plane, agreeing, with both sources in the report."""
+    from mandible_scaffold.config import SymmetrySettings
+    from mandible_scaffold.repair.symmetry import find_symmetry_plane
+
+    ev, intact, plane0, cut, region0 = _real_half("radiographer_0522c0519", 1)
+    arch = find_symmetry_plane(cut, exclude=region0)
+    out = ps.one_stump_plane(cut, region0, arch, SymmetrySettings())
+    assert out["stump_kind"] == "half"
+    assert [s["source"] for s in out["sources"]] == ["arch", "shape_model"]
+    assert ev.plane_angle_deg(out["normal"], plane0["normal"]) < 2.0
+    assert not out["disagrees"] and not any(w["code"] == "repair_plane_sources_disagree"
+                                            for w in out.get("warnings") or [])
+    # off: the arch's plane alone, said so
+    off = ps.one_stump_plane(cut, region0, arch, SymmetrySettings(shape_model="off"))
+    assert off["normal"] == arch["normal"] and "not used" in off["sources"][0]["note"]
+
+
+def test_real_half_cut_with_a_wrong_arch_plane_raises_the_disagreement():
+    """The same cut with the arch plane turned 15 deg about the vertical (a plane that slid along the
+    arch): the shape model, started from it and from its own default, stays near the midline, and
+    the two differ beyond the bound (3 x their combined spread, 11.1 deg for a half): the serious
+    warning names both sources."""
+    from mandible_scaffold.config import SymmetrySettings
+    from mandible_scaffold.repair.symmetry import find_symmetry_plane
+
+    ev, intact, plane0, cut, region0 = _real_half("radiographer_0522c0519", 1)
+    arch = dict(find_symmetry_plane(cut, exclude=region0))
+    arch["normal"] = _rot_z(arch["normal"], 15.0)
+    out = ps.one_stump_plane(cut, region0, arch, SymmetrySettings())
+    sm_src = out["sources"][1]
+    assert ev.plane_angle_deg(sm_src["normal"], plane0["normal"]) < 6.0
+    (w,) = [w for w in out["warnings"] if w["code"] == "repair_plane_sources_disagree"]
+    assert w["serious"] and "arch and shape_model" in w["message"]

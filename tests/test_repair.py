@@ -212,7 +212,10 @@ def test_one_stump_defect_is_mirrored_with_condyle_in_its_joint(mandible, plane)
     # With half the jaw gone the plane rests on the arch left, and 3000 samples (FAST) or the
     # default 6000 leave it up to 1 deg off on some draws even on this exactly symmetric jaw
     # (1 of 8 seeds at 6000; 0.008 deg at most over 4 seeds with 12000): 1.8 mm at the condyle.
-    rs = RepairSettings(symmetry=SymmetrySettings(n_samples=12000))
+    # The arch's plane alone: the shape model's plane (repair.plane_sources) is a mandible's, and this
+    # exactly symmetric tube is none (combined, its condyle lands 3.5 mm off); it is tested on real
+    # masks in test_plane_sources.py.
+    rs = RepairSettings(symmetry=SymmetrySettings(n_samples=12000, shape_model="off"))
     rep, _, report = repair_model(cut, d, rs)
     assert report["position"] == 1 and report["method"] == "mirror"
     assert report["local_registration"] == "not used (one stump)"

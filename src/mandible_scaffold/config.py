@@ -580,7 +580,7 @@ class SymmetrySettings(StrictModel):
                                      description="Points this close to the defect region are ignored too.")
     seed: int = Field(0, ge=0, description="Random seed of the surface sampling.")
     shape_model: Literal["auto", "on", "off"] = Field(
-        "off", description="One-stump defects: also fit the statistical shape model to the bone left and combine its "
+        "auto", description="One-stump defects: also fit the statistical shape model to the bone left and combine its "
                             "mid-sagittal plane with the arch's by their measured spreads (a serious warning when they "
                             "disagree). auto: for a cut in the body (the whole half behind it), where it measured "
                             "better on the shared masks; on: also for a ramus cut; off: the arch's plane alone.")

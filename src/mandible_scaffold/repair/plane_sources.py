@@ -78,13 +78,32 @@ def _rotation_onto(a, b) -> np.ndarray:
     return np.eye(3) + K + K @ K / (1 + c)
 
 
+def _start_planes(init_plane: Optional[dict], turns_deg: Sequence[float]) -> list:
+    """The fit's starts: the default (None), and ``init_plane`` turned about the vertical by each of
+    ``turns_deg`` (0 included: the plane itself)."""
+    starts: list = [None]
+    if init_plane is None:
+        return starts
+    n = _plus_x(init_plane["normal"])
+    for deg in turns_deg:
+        a = np.radians(deg)
+        Rz = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        starts.append({"point": init_plane["point"], "normal": (Rz @ n).tolist()})
+    return starts
+
+
 def shape_model_plane(original: trimesh.Trimesh, region, init_plane: Optional[dict] = None, model=None,
-                      seed: int = 0) -> dict:
+                      seed: int = 0, turns_deg: Sequence[float] = tol.PLANE_SHAPE_MODEL_START_TURNS_DEG) -> dict:
     """The mid-sagittal plane of the shape model fitted to the bone left of a one-stump defect.
 
     ``region``: the defect region (:class:`repair.defect.DefectRegion`), left out with
-    ``tol.SHAPE_MODEL_FIT_MARGIN_MM``; ``init_plane``: the arch-left plane, the fit's start
-    (:func:`fit_to_bone`). The plane is the fitted instance's own symmetry plane
+    ``tol.SHAPE_MODEL_FIT_MARGIN_MM``. The fit (:func:`fit_to_bone`) is started from the model's
+    default placement and from ``init_plane`` (the arch-left plane) turned about the vertical by
+    each of ``turns_deg``; the start whose fit meets the bone closest (lowest RMS of the trimmed
+    pairs) is kept: with half the mandible gone a single start ends in a local minimum turned
+    2-10 deg on some masks, with a higher RMS.
+
+    The plane is the fitted instance's own symmetry plane
     (:func:`repair.symmetry.find_symmetry_plane` on its whole surface, the predicted missing half
     included): the model's shape knowledge (where a half with this ramus, body and angle puts its
     midline) enters through the half it predicts. Why not the midpoints of the model's
@@ -92,18 +111,22 @@ def shape_model_plane(original: trimesh.Trimesh, region, init_plane: Optional[di
     the nearest-vertex pairing is up to half a spacing off in a way that does not cancel; on an
     instance fitted to a whole intact mandible (0522c0014) that plane was 3.2 deg off the
     mandible's own, the instance's symmetry plane 0.6 deg. (The model frame's x = 0 carried by the
-    fitted similarity would leave out the asymmetric modes the fit found.) Returns a candidate dict (source ``shape_model``) with
-    ``instance`` (p, 3) and ``fit``."""
+    fitted similarity would leave out the asymmetric modes the fit found.)
+    Returns a candidate dict (source ``shape_model``) with ``instance`` (p, 3) and ``fit`` (with
+    ``starts``: each start's RMS)."""
     from mandible_scaffold.repair import shape_model as sm
     from mandible_scaffold.repair.symmetry import find_symmetry_plane
 
     model = model or sm.load_model()
     margin = tol.SHAPE_MODEL_FIT_MARGIN_MM
-    X, info = fit_to_bone(model, original, lambda x: region.contains(x, margin=margin), init_plane, seed)
+    excl = lambda x: region.contains(x, margin=margin)  # noqa: E731
+    fits = [fit_to_bone(model, original, excl, st, seed) for st in _start_planes(init_plane, turns_deg)]
+    X, info = min(fits, key=lambda f: f[1]["rms_mm"])
     inst = trimesh.Trimesh(X, model.faces, process=False)
     sym = find_symmetry_plane(inst)
     return {"source": "shape_model", "point": sym["point"], "normal": sym["normal"], "instance": X,
-            "fit": {**info, "instance_symmetry_rms_mm": sym["rms_mm"]}}
+            "fit": {**info, "instance_symmetry_rms_mm": sym["rms_mm"],
+                    "starts_rms_mm": [f[1]["rms_mm"] for f in fits]}}
 
 
 # --------------------------------------------------------------------------- combination
