@@ -91,7 +91,7 @@ def render_half(name, intact, plane0, cut, ds, out_dir: Path) -> list[dict]:
             slabs.append(plane_slab(src, c))
         if mode == "on":
             slabs.append(plane_slab(pl, c))
-        cols = ["#bbbbbb", (0.9, 0.4, 0.1, 0.55), (0.1, 0.7, 0.1, 0.5), (0.85, 0.1, 0.1, 0.5), (0.1, 0.2, 0.9, 0.5),
+        cols = [(0.73, 0.73, 0.73, 1.0), (0.9, 0.4, 0.1, 0.55), (0.1, 0.7, 0.1, 0.5), (0.85, 0.1, 0.1, 0.5), (0.1, 0.2, 0.9, 0.5),
                 (0.0, 0.0, 0.0, 0.6)][: 2 + len(slabs)]
         labels = ["intact", "repair", "intact plane", "arch plane", "shape-model plane", "combined"][: 2 + len(slabs)]
         met = er.surface_metrics(rep, intact, region)
@@ -151,6 +151,12 @@ def main(argv=None):
             for label, pl in (("arch", arch), ("sm", smp), ("sm_default", smd)):
                 for k, v in measure(pl, plane0, intact, region, ds.side).items():
                     row[f"{label}_{k}"] = v
+            other = "right" if ds.side == "left" else "left"
+            row.update(planes={lab: {"point": list(map(float, pl["point"])), "normal": list(map(float, pl["normal"]))}
+                               for lab, pl in (("intact", plane0), ("arch", arch), ("sm", smp))},
+                       arch_jackknife_deg=arch.get("jackknife_deg"),
+                       condyles={"healthy": condyle_centre(intact, plane0, other).tolist(),
+                                 "truth": condyle_centre(intact, plane0, ds.side).tolist()})
             inst = trimesh.Trimesh(smp["instance"], model.faces, process=False)
             pc = condyle_centre(inst, plane0, ds.side)
             tc = condyle_centre(intact, plane0, ds.side)
@@ -168,7 +174,8 @@ def main(argv=None):
                 row["pair_angle_deg"] = comb["agreement"][0]["angle_deg"]
                 row["pair_offset_mm"] = comb["agreement"][0]["offset_mm"]
             rows.append(row)
-            print({k: (round(v, 2) if isinstance(v, float) else v) for k, v in row.items()}, flush=True)
+            print({k: (round(v, 2) if isinstance(v, float) else v) for k, v in row.items()
+                   if k not in ("planes", "condyles")}, flush=True)
     labels = ["arch", "sm", "sm_default", "combined"]
     print("\n| kind | plane | n | angle deg med / max | offset mm med | placement mm med / max | "
           "condyle (reflected) mm med / max | condyle within 3 mm |")

@@ -108,7 +108,7 @@ def test_real_half_cut_gets_both_sources_and_a_combined_plane_near_the_intact_on
 def test_real_half_cut_with_a_wrong_arch_plane_raises_the_disagreement():
     """The same cut with the arch plane turned 15 deg about the vertical (a plane that slid along the
     arch): the shape model, started from it and from its own default, stays near the midline, and
-    the two differ beyond the bound (3 x their combined spread, 11.1 deg for a half): the serious
+    the two differ beyond the bound (3 x their combined spread, 9-11 deg for a half): the serious
     warning names both sources."""
     from mandible_scaffold.config import SymmetrySettings
     from mandible_scaffold.repair.symmetry import find_symmetry_plane

@@ -735,6 +735,13 @@ POSTURE_MAX_CONDYLE_AP_MM = 15.0
 #: numbers per source, not fitted to a case).
 PLANE_SOURCE_SIGMA = {"half": {"arch": (2.75, 1.24), "shape_model": (2.48, 0.60)},
                       "ramus": {"arch": (0.89, 0.30), "shape_model": (0.76, 0.29)}}
+#: Per case, the arch plane's angular spread for the combination is hypot(s0, k * jackknife_deg) (its
+#: jackknife, repair.symmetry, sees how well the arch left fixes the plane: Spearman +0.57 with its error
+#: on the 14 half cuts), by stump kind: (s0 deg, k). On the 14 half cuts (benchmarks/eval_stump_plane.py,
+#: the combination recomputed from the stored planes) the combined plane's angle to the intact one was
+#: 1.82 deg median with the fixed spread, 1.06 with (1.5, 1.5), 0.99-1.41 over s0 0.5-2, k 1-2 (chosen in
+#: the middle of that grid, not at its best; in-sample).
+PLANE_ARCH_SIGMA_ADAPTIVE = {"half": (1.5, 1.5)}
 #: Two plane sources disagree (serious warning repair_plane_sources_disagree) beyond this many times the
 #: root sum of squares of their spreads, in angle or in offset.
 PLANE_DISAGREEMENT_SIGMAS = 3.0

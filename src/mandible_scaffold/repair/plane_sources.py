@@ -245,8 +245,9 @@ def one_stump_plane(original: trimesh.Trimesh, region, arch_plane: dict, setting
     use = settings.shape_model == "on" or (settings.shape_model == "auto" and kind in tol.PLANE_SHAPE_MODEL_KINDS)
     sig = tol.PLANE_SOURCE_SIGMA[kind]
     arch = {"source": "arch", "point": arch_plane["point"], "normal": arch_plane["normal"],
-            "sigma_deg": sig["arch"][0], "sigma_mm": sig["arch"][1], "method": arch_plane.get("method"),
-            "inlier_fraction": arch_plane.get("inlier_fraction"), "rms_mm": arch_plane.get("rms_mm")}
+            "sigma_deg": arch_sigma_deg(arch_plane, kind), "sigma_mm": sig["arch"][1],
+            "method": arch_plane.get("method"), "inlier_fraction": arch_plane.get("inlier_fraction"),
+            "rms_mm": arch_plane.get("rms_mm")}
     if not use:
         out = dict(arch_plane)
         out["sources"] = [{**arch, "weight_normal": 1.0, "weight_offset": 1.0,
@@ -279,6 +280,18 @@ def one_stump_plane(original: trimesh.Trimesh, region, arch_plane: dict, setting
     if w:
         out["warnings"] = list(out.get("warnings") or []) + [w]
     return out
+
+
+def arch_sigma_deg(arch_plane: dict, kind: str) -> float:
+    """The arch plane's angular spread (deg) for :func:`combine_planes`: for the kinds in
+    ``tol.PLANE_ARCH_SIGMA_ADAPTIVE`` ``hypot(s0, k * jackknife_deg)`` from its own jackknife (a plane
+    the arch left fixes firmly weighs more), else (or without a jackknife) the measured RMS of
+    ``tol.PLANE_SOURCE_SIGMA``."""
+    jk = arch_plane.get("jackknife_deg")
+    if kind in tol.PLANE_ARCH_SIGMA_ADAPTIVE and jk is not None and np.isfinite(jk):
+        s0, k = tol.PLANE_ARCH_SIGMA_ADAPTIVE[kind]
+        return float(np.hypot(s0, k * jk))
+    return float(tol.PLANE_SOURCE_SIGMA[kind]["arch"][0])
 
 
 def _mirrored_bone(original: trimesh.Trimesh, region, plane: dict, n: int = 4000) -> np.ndarray:
