@@ -757,3 +757,29 @@ POSTURE_MAX_ROLL_DEG = 7.0
 POSTURE_MAX_TURN_DEG = 10.0
 POSTURE_MAX_CONDYLE_HEIGHT_MM = 10.0
 POSTURE_MAX_CONDYLE_AP_MM = 15.0
+
+# --------------------------------------------------------------------------- one-stump plane sources (issue 28)
+#: Spread (one SD: angle of the normal, deg; offset at the reference point, mm) of each mid-sagittal
+#: plane source for a one-stump cut, by stump kind, against the intact mandible's own plane: the RMS
+#: over the 14 shared masks (benchmarks/eval_stump_plane.py, shape model leave one patient out; half:
+#: arch 2.75 deg / 1.24 mm, shape model 2.48 deg / 0.60 mm; ramus, one start from the arch plane: arch
+#: 0.89 / 0.30, shape model 0.76 / 0.29). The weights of repair.plane_sources.combine_planes (inverse
+#: variance) and its disagreement bound. Measured on the masks the combination is evaluated on (two
+#: numbers per source, not fitted to a case).
+PLANE_SOURCE_SIGMA = {"half": {"arch": (2.75, 1.24), "shape_model": (2.48, 0.60)},
+                      "ramus": {"arch": (0.89, 0.30), "shape_model": (0.76, 0.29)}}
+#: Per case, the arch plane's angular spread for the combination is hypot(s0, k * jackknife_deg) (its
+#: jackknife, repair.symmetry, sees how well the arch left fixes the plane: Spearman +0.57 with its error
+#: on the 14 half cuts), by stump kind: (s0 deg, k). On the 14 half cuts (benchmarks/eval_stump_plane.py,
+#: the combination recomputed from the stored planes) the combined plane's angle to the intact one was
+#: 1.82 deg median with the fixed spread, 1.06 with (1.5, 1.5), 0.99-1.41 over s0 0.5-2, k 1-2 (chosen in
+#: the middle of that grid, not at its best; in-sample).
+PLANE_ARCH_SIGMA_ADAPTIVE = {"half": (1.5, 1.5)}
+#: Two plane sources disagree (serious warning repair_plane_sources_disagree) beyond this many times the
+#: root sum of squares of their spreads, in angle or in offset.
+PLANE_DISAGREEMENT_SIGMAS = 3.0
+#: The shape model's fit to the bone left is started from its default placement and from the arch
+#: plane turned about the vertical by each of these (deg); the fit with the lowest RMS is kept.
+PLANE_SHAPE_MODEL_START_TURNS_DEG = (0.0, -4.0, 4.0)
+#: Stump kinds on which repair.plane_sources.shape_model = auto uses the shape model.
+PLANE_SHAPE_MODEL_KINDS = ("half",)
