@@ -3,7 +3,7 @@
 
 rule repair:
     input:
-        original="results/{case}/original.stl",
+        unpack(lambda w: STUDY.repair_inputs(w.case)),
     output:
         repair="results/{case}/repair.stl",
         mirror="results/{case}/mirror.stl",

@@ -596,6 +596,33 @@ class HoleFillSettings(StrictModel):
     poisson_depth: int = Field(9, ge=5, le=12)
 
 
+class SkullSettings(StrictModel):
+    """With a CT, one stump (issue #28): the skull's glenoid fossae fix the mid-sagittal plane
+    (:mod:`mandible_scaffold.repair.skull`). The intact side's fossa, reflected by the bone left's
+    plane, is registered onto the other side's skull; the plane is then the least-squares one that
+    reflects the intact condyle into the found fossa and keeps the arch's reflection."""
+
+    use: bool = Field(True, description="Use the CT's skull for one-stump defects when the case has a CT (a mask "
+                                        "or mesh input has none: then nothing changes).")
+    iso_hu: float = Field(tol.SKULL_ISO_HU, ge=100, le=1500, description="Iso-surface of the skull bone, HU.")
+    clearance_mm: float = Field(tol.SKULL_CLEARANCE_MM, ge=0.5, le=10,
+                                description="Skull points this close to the mandible are left out, mm.")
+    template_radius_mm: float = Field(25.0, ge=10, le=50,
+                                      description="Skull bone within this of the intact condyle is the fossa "
+                                                  "template, mm.")
+    max_shift_mm: float = Field(20.0, gt=0, le=40, description="The found fossa at most this far from the "
+                                                                "reflected one, mm (else not used).")
+    max_rms_mm: float = Field(3.0, gt=0, le=10, description="The fossa registration's trimmed RMS at most this, "
+                                                             "mm (else not used).")
+    fit: Literal["translation", "rigid"] = Field(
+        "translation", description="How the reflected fossa is registered onto the other side's skull: a "
+                                   "translation, or a rigid motion (turns too).")
+    icp_iterations: int = Field(40, ge=1, le=200, description="Iterations of the fossa registration.")
+    fossa_sigma_mm: float = Field(0.5, gt=0, le=20,
+                                  description="Uncertainty of the found fossa, mm: the weight of the condyle "
+                                              "against the arch in the plane.")
+
+
 class RepairSettings(StrictModel):
     """Repair model: mirror substitution (Positions 1, 2), hole filling (Position 3)."""
 
@@ -607,6 +634,7 @@ class RepairSettings(StrictModel):
                           "automatically. Checked against the bone left: the share of it that mirrors onto bone "
                           "must reach symmetry.min_inlier_fraction.")
     symmetry: SymmetrySettings = SymmetrySettings()
+    skull: SkullSettings = SkullSettings()
     hole_fill: HoleFillSettings = HoleFillSettings()
     local_registration_mm: float = Field(
         30.0, ge=0, le=200,

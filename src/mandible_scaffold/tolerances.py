@@ -724,3 +724,24 @@ POSTURE_MAX_ROLL_DEG = 7.0
 POSTURE_MAX_TURN_DEG = 10.0
 POSTURE_MAX_CONDYLE_HEIGHT_MM = 10.0
 POSTURE_MAX_CONDYLE_AP_MM = 15.0
+
+# --------------------------------------------------------------------------- the skull's fossae (#28, repair.skull)
+#: Skull surface (repair.skull.skull_surface): the CT's iso-surface at SKULL_ISO_HU (Gaussian half a voxel)
+#: in the mandible's box grown by SKULL_BOX_MARGIN_MM (its upper half), without points within
+#: SKULL_CLEARANCE_MM of the mandible's surface (sampled at SKULL_MANDIBLE_SAMPLES points).
+SKULL_ISO_HU = 300.0
+SKULL_BOX_MARGIN_MM = 30.0
+SKULL_CLEARANCE_MM = 2.5
+SKULL_MANDIBLE_SAMPLES = 40000
+#: Fossa match: template and target need SKULL_MIN_POINTS surface points; trimmed ICP keeps this share;
+#: a registration turning more than SKULL_MAX_ROTATION_DEG is no fossa match.
+SKULL_MIN_POINTS = 60
+SKULL_ICP_TRIM = 0.7
+SKULL_MAX_ROTATION_DEG = 20.0
+#: The plane's arch constraint: SKULL_ARCH_SAMPLES points of the bone left, outside the defect grown by
+#: SKULL_EXCLUDE_MARGIN_MM, at a sigma of the bone plane's RMS (at least SKULL_ARCH_SIGMA_MIN_MM).
+SKULL_ARCH_SAMPLES = 3000
+SKULL_EXCLUDE_MARGIN_MM = 3.0
+SKULL_ARCH_SIGMA_MIN_MM = 0.5
+#: After the repair: the rebuilt condyle farther than this from where the fossa puts it is warned of.
+SKULL_MAX_CONDYLE_FOSSA_MM = 3.0

@@ -737,12 +737,13 @@ def _check_inputs(original, defect_settings, rs) -> None:
                           "stumps); a one-stump defect or a box is repaired by mirroring (repair.method: mirror)")
 
 
-def _mid_sagittal_plane(original, region0: DefectRegion, rs) -> dict:
-    """The plane dict: ``repair.plane`` checked against the bone, or fitted with the region left out."""
+def _mid_sagittal_plane(original, region0: DefectRegion, rs, skull=None) -> dict:
+    """The plane dict: ``repair.plane`` checked against the bone, or fitted with the region left out
+    (and, with the CT's ``skull`` and one stump, corrected by its fossae: :mod:`repair.skull`)."""
     if rs.plane is not None:
         return _given_plane(original, region0, rs)
     try:
-        return find_symmetry_plane(original, exclude=region0, settings=rs.symmetry)
+        plane = find_symmetry_plane(original, exclude=region0, settings=rs.symmetry)
     except QAError as exc:
         if region0.kind != "one_stump":
             raise
@@ -750,6 +751,11 @@ def _mid_sagittal_plane(original, region0: DefectRegion, rs) -> dict:
                       "(the other half has no partner): give repair.plane (the mid-sagittal plane; "
                       f"e.g. {_PLANE_HINT}) or lower repair.symmetry.min_inlier_fraction after "
                       "checking plane.json and the repair.") from None
+    if skull is not None and rs.skull.use:
+        from mandible_scaffold.repair.skull import skull_plane
+
+        plane = skull_plane(original, skull, plane, region0, rs.skull)
+    return plane
 
 
 def _place_mirror(original, defect_settings, rs, plane: dict, region0: DefectRegion, report: dict):
@@ -949,7 +955,7 @@ def _smoothed_repair(shell, seams: list, rs, report: dict) -> tuple[trimesh.Trim
     return rep, nsm
 
 
-def repair_model(original: trimesh.Trimesh, defect_settings, repair_settings=None):
+def repair_model(original: trimesh.Trimesh, defect_settings, repair_settings=None, skull=None):
     """Repair model of a mandible with a defect.
 
     Parameters
@@ -958,6 +964,9 @@ def repair_model(original: trimesh.Trimesh, defect_settings, repair_settings=Non
         Closed mandible mesh, LPS mm, with the defect (bone may or may not be missing in it).
     defect_settings : config.DefectSettings
     repair_settings : config.RepairSettings
+    skull : ct.volume.Volume, optional
+        The case's CT (HU, LPS): for a one-stump defect its glenoid fossae correct the plane
+        (``repair.skull``, :mod:`repair.skull`). None (a mask or mesh input): the bone left alone.
 
     Returns
     -------
@@ -973,7 +982,7 @@ def repair_model(original: trimesh.Trimesh, defect_settings, repair_settings=Non
     # and must be reattached by the substitute (else _largest_shell stops with an error).
     report: dict = {"original_shells": int(len(original.split(only_watertight=False)))}
     region0 = build_region(original, defect_settings, None, hole_fill=rs.hole_fill)
-    plane = _mid_sagittal_plane(original, region0, rs)
+    plane = _mid_sagittal_plane(original, region0, rs, skull=skull)
     mirror, M, region = _place_mirror(original, defect_settings, rs, plane, region0, report)
     plane, method = _confidence_and_branch(original, M, region, plane, rs, report)
 

@@ -165,12 +165,15 @@ def _load_mesh(path: str | Path, stage: str):
 
 
 def run_repair(defect, repair, original_path: str | Path, out_repair: str | Path, out_mirror: str | Path,
-               out_plane: str | Path, out_qa: str | Path) -> None:
+               out_plane: str | Path, out_qa: str | Path, ct_path: str | Path | None = None) -> None:
     """Repair model (paper §3.2): mirror substitution or hole filling → ``repair.stl``.
 
     ``plane.json`` holds the mid-sagittal plane (LPS), its asymmetry and confidence, the defect
     position (1 left, 2 right, 3 across the midline) and the method chosen; for ``defect.arch`` also
     the cuts placed on the arch (``arch``, ``resection_planes``), which the prosthesis stage reads.
+    ``ct_path``: the case's CT (``ct.nrrd``; none for a mask or mesh input): for one stump its skull's
+    fossae correct the plane (``repair.skull``), and ``plane.json`` → ``skull`` reports them and the
+    rebuilt condyle's distance from where the fossa puts it.
     """
     from mandible_scaffold.meshqa import require_qa, snap_to_stl_precision, write_json, write_mesh
     from mandible_scaffold.repair.arch import resolve_arch_defect
@@ -178,7 +181,8 @@ def run_repair(defect, repair, original_path: str | Path, out_repair: str | Path
 
     original = _load_mesh(original_path, "repair")
     defect, arch = resolve_arch_defect(defect, original, repair)   # defect.arch: cuts on this mandible's arch
-    repaired, mirror, report = repair_model(original, defect, repair)
+    skull = load_nrrd(ct_path) if ct_path is not None and repair.skull.use else None
+    repaired, mirror, report = repair_model(original, defect, repair, skull=skull)
     repaired, mirror = snap_to_stl_precision(repaired), snap_to_stl_precision(mirror)
     qa = require_qa(repaired, stage="repair (repair.stl)")
     plane = dict(report["plane"])
@@ -190,6 +194,7 @@ def run_repair(defect, repair, original_path: str | Path, out_repair: str | Path
     plane["branch"] = report.get("branch")   # why mirror or hole filling, and by what margin (mm)
     plane["stump_misfit_mm"] = report.get("stump_misfit_mm")   # the placed mirror's misfit at the stumps
     _add_posture(plane, defect, original, repaired)
+    _add_fossa_check(plane, repaired)
     if arch is not None:
         plane.update(arch)
     log.info("defect position %s (%s), method %s; plane normal %s, RMS asymmetry %.2f mm",
@@ -227,6 +232,20 @@ def _add_posture(plane: dict, defect, original, repaired) -> None:
     post = posture(plane, original, repaired, side=plane.get("side"), one_stump=one_stump)
     plane["warnings"] = list(plane.get("warnings") or []) + post.pop("warnings")
     plane["posture"] = post
+
+
+def _add_fossa_check(plane: dict, repaired) -> None:
+    """plane.json's ``skull.fossa_check`` (#28: the rebuilt condyle against where the CT's fossa puts
+    it), its warning beside the plane's own; nothing when the skull was not used."""
+    from mandible_scaffold.repair.skull import fossa_check
+
+    check = fossa_check(plane, repaired, plane.get("side"))
+    if check is None:
+        return
+    plane["warnings"] = list(plane.get("warnings") or []) + check.pop("warnings")
+    plane["skull"] = {**plane["skull"], "fossa_check": check}
+    if check.get("distance_mm") is not None:
+        log.info("rebuilt condyle %.1f mm from where the CT's fossa puts it", check["distance_mm"])
 
 
 def run_prosthesis(defect, settings, repair_path: str | Path, plane_path: str | Path,

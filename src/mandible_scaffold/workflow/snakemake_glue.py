@@ -36,7 +36,8 @@ STAGE_MODULES: dict[str, tuple[str, ...]] = {
     "segment": ("segmentation.isolation", "ct.readers", "ct.volume"),
     "reconstruct": ("segmentation.surface", "meshqa", "ct.volume"),
     "import_mesh": ("repair.meshinput", "meshqa"),
-    "repair": ("repair.model", "repair.defect", "repair.symmetry", "segmentation.surface", "meshqa"),
+    "repair": ("repair.model", "repair.defect", "repair.symmetry", "repair.skull", "segmentation.surface", "meshqa",
+               "ct.volume"),
     "prosthesis": ("scaffold.prosthesis", "repair.defect", "repair.symmetry", "segmentation.surface", "meshqa",
                    "ct.volume"),
     "scaffold": ("scaffold.lattice", "meshqa"),
@@ -358,6 +359,16 @@ class Study:
             if self.has_defect(cid):
                 out += [f"{base}/metrics.json", f"{base}/scaffold.3mf"]
         return out
+
+    def repair_inputs(self, case_id: str) -> dict[str, str]:
+        """The original mandible, and the CT when the case has one and ``repair.skull.use`` (the skull's
+        fossae fix the plane of a one-stump defect); a mask or mesh input has no CT."""
+        case = self.cases[case_id]
+        base = f"results/{case_id}"
+        inputs = {"original": f"{base}/original.stl"}
+        if case.input.kind not in ("mask", "mesh") and case.repair.skull.use:
+            inputs["ct"] = f"{base}/ct.nrrd"
+        return inputs
 
     def prosthesis_inputs(self, case_id: str) -> dict[str, str]:
         """The repair model and plane, the original mandible (its stumps, for the cut-face check), and
