@@ -135,7 +135,7 @@ def chain(orig, ds, hu, truth, P0, side, prefix, out) -> dict:
     return row
 
 
-def one(ct_file: str, k: int, png: str | None = None, mask_only: bool = False) -> dict:
+def one(ct_file: str, k: int, png: str | None = None, mask_only: bool = False, ct_only: bool = False) -> dict:
     name = Path(ct_file).name.replace("_ct.nii.gz", "")
     t0 = time.time()
     ct = read_volume_file(ct_file)
@@ -158,8 +158,9 @@ def one(ct_file: str, k: int, png: str | None = None, mask_only: bool = False) -
     ds = DefectSettings(**defect)
     out = {}
     # the contour as the segmentation (the mask chain, with the CT beside it): the plane and the fossa alone
-    left = largest_shell(mask_to_mesh(lab.with_data(contour & ~gone)))
-    row.update(chain(left, ds, hu, truth, P0, side, "mask", out))
+    if not ct_only:
+        left = largest_shell(mask_to_mesh(lab.with_data(contour & ~gone)))
+        row.update(chain(left, ds, hu, truth, P0, side, "mask", out))
     if not mask_only:
         try:
             mask, _ = isolate_mandible(hu, SegmentationSettings(), exclude=exclusion(hu, pa, into))
@@ -184,7 +185,7 @@ def render(path: Path, cmesh, out: dict, truth, row: dict) -> None:
     import matplotlib.pyplot as plt
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig, axes = plt.subplots(1, 2, figsize=(12, 6))
+    fig, axes = plt.subplots(1, 2, figsize=(14, 7))
     for ax, (i, j, lab) in zip(axes, ((0, 2, "front (x L, z S)"), (0, 1, "top (x L, y P)"))):
         v = cmesh.vertices[::3]
         ax.scatter(v[:, i], v[:, j], s=1, c="0.75", label="contour")
@@ -199,12 +200,13 @@ def render(path: Path, cmesh, out: dict, truth, row: dict) -> None:
         ax.plot(truth[i], truth[j], "kx", ms=12, mew=3, label="contour condyle")
         ax.set_aspect("equal")
         ax.set_title(lab)
-    axes[0].legend(loc="lower left", fontsize=8, markerscale=6)
+    axes[0].legend(loc="lower left", fontsize=8, markerscale=3)
     fmt = lambda key: f"{row[key]:.1f}" if row.get(key) is not None else "-"   # noqa: E731
     fig.suptitle(f"{row['case']} ({row['side']} half removed): rebuilt condyle off by {fmt('mask_bone_condyle_mm')} mm "
-                 f"(contour left, bone's plane), {fmt('mask_skull_condyle_mm')} mm (with the fossae), "
+                 f"(contour left, bone's plane), {fmt('mask_skull_condyle_mm')} mm (with the fossae),\n"
                  f"{fmt('ct_skull_condyle_mm')} mm (from the CT, fossae); floor {row['floor_mm']:.1f}, "
-                 f"voxel diagonal {row['voxel_diagonal_mm']:.1f} mm\nOpenKBP (Babier et al., Med Phys 2021), CTs from TCIA")
+                 f"voxel diagonal {row['voxel_diagonal_mm']:.1f} mm. OpenKBP (Babier et al., Med Phys 2021), CTs from TCIA")
+    fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
 
@@ -243,6 +245,7 @@ def main(argv=None) -> int:
     ap.add_argument("--summary", default="", help="only summarise a JSONL written before")
     ap.add_argument("--skull", action="append", default=[], help="a repair.skull setting, KEY=VALUE")
     ap.add_argument("--mask-only", action="store_true", help="only the contour as the segmentation (no CT chain)")
+    ap.add_argument("--ct-only", action="store_true", help="only the chain from the CT (no contour chain)")
     args = ap.parse_args(argv)
     SKULL.update({k: (v if k == "fit" else float(v)) for k, v in (a.split("=") for a in args.skull)})
     if args.summary:
@@ -256,7 +259,7 @@ def main(argv=None) -> int:
     rows, failed = [], []
     for k, f in enumerate(files, start=args.start):
         try:
-            rows.append(one(f, k, args.png or None, args.mask_only))
+            rows.append(one(f, k, args.png or None, args.mask_only, args.ct_only))
             line = rows[-1]
         except (ScaffoldError, ValueError) as exc:
             failed.append((Path(f).name, f"{type(exc).__name__}: {str(exc)[:200]}"))

@@ -188,3 +188,33 @@ def test_run_repair_reads_the_ct_and_reports_the_skull(tmp_path):
     assert "repair_skull_not_used" in [w["code"] for w in out["ct"]["warnings"]]
     assert out["ct"]["normal"] == out["none"]["normal"]
     assert "skull" not in out["none"]
+
+
+def test_report_table_of_the_skull():
+    from mandible_scaffold.report.stump_tables import stump_tables
+
+    plane = {"skull": {"used": True, "fossa": {"intact_condyle_mm": [1, 2, 3], "reflected_condyle_mm": [4, 5, 6],
+                                               "expected_condyle_mm": [4, 5, 8], "shift_mm": 2.0, "rms_mm": 1.1},
+                       "candidate": {"angle_to_bone_plane_deg": 1.2},
+                       "fossa_check": {"distance_mm": 0.7, "bound_mm": 3.0}}}
+    table = stump_tables(plane, None)["skull"]
+    flat = [" ".join(r) for r in table["rows"]]
+    assert any("0.7" in r and "3.0" in r for r in flat) and any("[4.0, 5.0, 8.0]" in r for r in flat)
+    assert "skull" not in stump_tables({"posture": None}, None)
+
+
+def test_bounded_fossa_plane_keeps_the_mirror_on_the_stump():
+    """A fossa far from the reflection (12 mm) pulls a plane with a tight condyle sigma across the cut;
+    the bound loosens the sigma until the mirror's bone at the cut moves at most 4 mm."""
+    from mandible_scaffold import tolerances as tol
+    from mandible_scaffold.repair.skull import bounded_fossa_plane
+
+    plane0 = _plane(0.0)
+    c, f = np.array([50.0, 10.0, 0.0]), np.array([-50.0, 22.0, 0.0])
+    arch = np.c_[np.linspace(-30, 30, 200), -40 + 0.02 * np.linspace(-30, 30, 200) ** 2, np.zeros(200)]
+    cut = np.array([-20.0, -32.0, 0.0])
+    free = bounded_fossa_plane(plane0, c, f, arch, 0.1, 1.0, cut_point=None)
+    bound = bounded_fossa_plane(plane0, c, f, arch, 0.1, 1.0, cut_point=cut)
+    assert free["condyle_residual_mm"] < 1.0 and free["cut_shift_mm"] is None
+    assert bound["cut_shift_mm"] <= tol.SKULL_MAX_CUT_SHIFT_MM and bound["sigma_condyle_mm"] > 0.1
+    assert bound["condyle_residual_mm"] < 12.0

@@ -618,7 +618,7 @@ class SkullSettings(StrictModel):
         "translation", description="How the reflected fossa is registered onto the other side's skull: a "
                                    "translation, or a rigid motion (turns too).")
     icp_iterations: int = Field(40, ge=1, le=200, description="Iterations of the fossa registration.")
-    fossa_sigma_mm: float = Field(0.5, gt=0, le=20,
+    fossa_sigma_mm: float = Field(0.1, gt=0, le=20,
                                   description="Uncertainty of the found fossa, mm: the weight of the condyle "
                                               "against the arch in the plane.")
 

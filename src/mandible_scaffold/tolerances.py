@@ -743,5 +743,11 @@ SKULL_MAX_ROTATION_DEG = 20.0
 SKULL_ARCH_SAMPLES = 3000
 SKULL_EXCLUDE_MARGIN_MM = 3.0
 SKULL_ARCH_SIGMA_MIN_MM = 0.5
+#: The fossa plane may move the mirror's bone at the cut by at most SKULL_MAX_CUT_SHIFT_MM from the bone
+#: plane's (about half a body's height: the one-stump warp closes that; OpenKBP pt_9's 12.8 mm fossa
+#: shift at the condylar sigma 0.1 mm left the substitute apart from the stump); the condyle's sigma is
+#: doubled up to SKULL_MAX_SIGMA_MM to get there.
+SKULL_MAX_CUT_SHIFT_MM = 4.0
+SKULL_MAX_SIGMA_MM = 20.0
 #: After the repair: the rebuilt condyle farther than this from where the fossa puts it is warned of.
 SKULL_MAX_CONDYLE_FOSSA_MM = 3.0

@@ -17,7 +17,9 @@ keeps both joints when a condyle is gone. So, given the CT (``hu``, LPS) and the
    and keeps the reflection of the bone left (its partnered arch) where its own plane puts it: the
    least-squares plane of those two constraints (the condyle's at ``fossa_sigma_mm``, the arch's at
    its symmetry fit's RMS spread over its length), found as a rotation of the bone left's plane about
-   its point near the chin and a shift along its normal.
+   its point near the chin and a shift along its normal; the condyle's sigma is doubled until the
+   mirror's bone at the cut moves at most ``SKULL_MAX_CUT_SHIFT_MM`` (:func:`bounded_fossa_plane`),
+   so the mirrored half still meets the stump.
 4. **Check** (:func:`fossa_check`): after the repair, the rebuilt condyle against the expected one:
    the distance, a warning beyond ``SKULL_MAX_CONDYLE_FOSSA_MM``.
 
@@ -209,7 +211,31 @@ def _frame(n):
     return np.array([u, np.cross(n, u)])
 
 
-def skull_candidate(original: trimesh.Trimesh, hu, plane0: dict, side: str, exclude, settings) -> dict:
+def _cut_shift(plane0: dict, point, normal, cut_point) -> float:
+    """How far (mm) the plane (point, normal) moves the mirror's bone at the cut from where ``plane0``
+    puts it: the stump's partner on the intact side, reflected by both."""
+    partner = _apply(plane0["transform"], cut_point)       # a registered reflection is (almost) its own inverse
+    return float(np.linalg.norm(_apply(reflection_matrix(point, normal), partner) - cut_point))
+
+
+def bounded_fossa_plane(plane0: dict, c, f, arch, sigma_condyle_mm: float, sigma_arch_mm: float,
+                        cut_point=None) -> dict:
+    """:func:`fossa_plane`, its condyle sigma doubled until the plane moves the mirror's bone at the
+    cut (``cut_point``, the stump's section centroid) by at most ``SKULL_MAX_CUT_SHIFT_MM`` from where
+    the bone left's plane puts it: beyond, the mirrored half no longer meets the stump (OpenKBP pt_9, a
+    fossa 12.8 mm from the reflection: the substitute came apart from the stump). Adds
+    ``sigma_condyle_mm`` (used) and ``cut_shift_mm``."""
+    sigma = sigma_condyle_mm
+    while True:
+        fp = fossa_plane(plane0, c, f, arch, sigma, sigma_arch_mm)
+        shift = None if cut_point is None else _cut_shift(plane0, fp["point"], fp["normal"], cut_point)
+        if shift is None or shift <= tol.SKULL_MAX_CUT_SHIFT_MM or sigma > tol.SKULL_MAX_SIGMA_MM:
+            return {**fp, "sigma_condyle_mm": sigma, "cut_shift_mm": shift}
+        sigma *= 2.0
+
+
+def skull_candidate(original: trimesh.Trimesh, hu, plane0: dict, side: str, exclude, settings,
+                    cut_point=None) -> dict:
     """The skull's plane candidate for a one-stump repair (see the module).
 
     Parameters
@@ -243,7 +269,8 @@ def skull_candidate(original: trimesh.Trimesh, hu, plane0: dict, side: str, excl
         arch = arch[~exclude(arch)]
         arch = arch[~exclude(_apply(plane0["transform"], arch))]   # only bone with a partner
     sigma_arch = max(float(plane0.get("rms_mm") or 1.0), tol.SKULL_ARCH_SIGMA_MIN_MM)
-    fp = fossa_plane(plane0, c, fossa["expected_condyle_mm"], arch, settings.fossa_sigma_mm, sigma_arch)
+    fp = bounded_fossa_plane(plane0, c, fossa["expected_condyle_mm"], arch, settings.fossa_sigma_mm, sigma_arch,
+                             cut_point)
     n0 = unit(plane0["normal"])
     angle = float(np.degrees(np.arccos(min(1.0, abs(float(fp["normal"] @ n0))))))
     reach = float(np.linalg.norm(np.asarray(fossa["expected_condyle_mm"]) - c))
@@ -252,7 +279,8 @@ def skull_candidate(original: trimesh.Trimesh, hu, plane0: dict, side: str, excl
         # a condyle misplaced by sigma_mm turns the plane by about sigma_mm / (condyle to condyle)
         "sigma_mm": settings.fossa_sigma_mm, "sigma_deg": float(np.degrees(settings.fossa_sigma_mm / max(reach, 1.0))),
         "angle_to_bone_plane_deg": angle, "condyle_residual_mm": fp["condyle_residual_mm"],
-        "arch_shift_mm": fp["arch_shift_mm"], "arch_points": int(len(arch))})
+        "arch_shift_mm": fp["arch_shift_mm"], "arch_points": int(len(arch)),
+        "sigma_condyle_mm": fp["sigma_condyle_mm"], "cut_shift_mm": fp["cut_shift_mm"]})
     return rep
 
 
@@ -267,7 +295,8 @@ def skull_plane(original: trimesh.Trimesh, hu, plane0: dict, region, settings) -
     # before the plane is known the region has no side: its side plane's normal points into the defect
     side = region.side or ("left" if float(region.side_plane[1][0]) > 0 else "right")
     rep = skull_candidate(original, hu, plane0, side,
-                          lambda x: region.contains(x, margin=tol.SKULL_EXCLUDE_MARGIN_MM), settings)
+                          lambda x: region.contains(x, margin=tol.SKULL_EXCLUDE_MARGIN_MM), settings,
+                          cut_point=region.sections[0].centroid if region.sections else None)
     if not rep["used"]:
         plane["skull"] = rep
         plane["warnings"] = list(plane.get("warnings") or []) + [warning(

@@ -43,6 +43,34 @@ def posture_table(plane: Optional[Mapping]) -> Optional[dict]:
                     "one's height, is a tilted head or a drifted mandible; look before printing."}
 
 
+def skull_table(plane: Optional[Mapping]) -> Optional[dict]:
+    """With a CT, one stump: the skull's fossae and the plane they gave (``plane.json`` → ``skull``),
+    the rebuilt condyle's distance from where the fossa puts it; None without a ``skull`` record."""
+    sk = (plane or {}).get("skull")
+    if not isinstance(sk, Mapping):
+        return None
+    rows = [["skull's fossae used for the plane", _f(sk.get("used")), ""]]
+    if sk.get("reason"):
+        rows.append(["why not", str(sk["reason"]), ""])
+    fo = sk.get("fossa") or {}
+    if fo.get("expected_condyle_mm") is not None:
+        rows += [["intact condyle, LPS mm", _f(fo.get("intact_condyle_mm")), ""],
+                 ["its reflection by the bone left's plane, LPS mm", _f(fo.get("reflected_condyle_mm")), ""],
+                 ["where the fossa puts the lost condyle, LPS mm", _f(fo.get("expected_condyle_mm")), ""],
+                 ["fossa registration: shift (mm) / RMS (mm)", f"{_f(fo.get('shift_mm'))} / {_f(fo.get('rms_mm'))}", ""]]
+    cand = sk.get("candidate") or {}
+    if cand:
+        rows.append(["plane from the fossae against the bone left's (deg)", _f(cand.get("angle_to_bone_plane_deg")), ""])
+    chk = sk.get("fossa_check") or {}
+    if chk:
+        rows.append(["rebuilt condyle from where the fossa puts it (mm)", _f(chk.get("distance_mm")),
+                     f"≤ {_f(chk.get('bound_mm'))}"])
+    return {"title": "Skull and fossae (CT)", "columns": ["quantity", "value", "bound"], "rows": rows,
+            "note": "From plane.json (skull). The intact side's fossa, reflected by the bone left's plane and "
+                    "registered onto the other side's skull, shows where the lost condyle sat; the plane reflects "
+                    "the intact condyle there and keeps the arch's reflection."}
+
+
 def cut_face_table(prosthesis_qa: Optional[Mapping]) -> Optional[dict]:
     """One row per resection plane: the prosthesis's face against the stump's section there; None
     without a ``cut_faces`` record (or without planes)."""
@@ -62,6 +90,6 @@ def cut_face_table(prosthesis_qa: Optional[Mapping]) -> Optional[dict]:
 
 
 def stump_tables(plane: Optional[Mapping], prosthesis_qa: Optional[Mapping]) -> dict[str, dict]:
-    """``{"posture": ..., "cut_faces": ...}``, those that the case has."""
-    out = {"posture": posture_table(plane), "cut_faces": cut_face_table(prosthesis_qa)}
+    """``{"posture": ..., "skull": ..., "cut_faces": ...}``, those that the case has."""
+    out = {"posture": posture_table(plane), "skull": skull_table(plane), "cut_faces": cut_face_table(prosthesis_qa)}
     return {k: v for k, v in out.items() if v is not None}
