@@ -223,6 +223,19 @@ def summary(rows: list[dict], failed: list) -> None:
             print(f"{key:26s} n={len(v):3d} median {np.median(v):5.2f} P90 {np.percentile(v, 90):5.2f} "
                   f"max {v.max():5.2f}  within one voxel diagonal: {100 * within:.0f} %")
     for p in ("mask", "ct"):
+        pair = [r for r in rows if r.get(f"{p}_bone_condyle_mm") is not None and r.get(f"{p}_skull_condyle_mm") is not None]
+        if pair:
+            d = np.array([r[f"{p}_skull_condyle_mm"] - r[f"{p}_bone_condyle_mm"] for r in pair])
+            print(f"{p}: with the skull nearer the contour's condyle in {int((d < 0).sum())} of {len(pair)}, farther in "
+                  f"{int((d > 0).sum())}; change median {np.median(d):+.2f} mm (P10 {np.percentile(d, 10):+.2f}, "
+                  f"P90 {np.percentile(d, 90):+.2f})")
+            sym = [r for r in pair if r["floor_mm"] <= r["voxel_diagonal_mm"]]
+            for key in ("bone", "skull"):
+                v = np.array([r[f"{p}_{key}_condyle_mm"] for r in sym])
+                if len(v):
+                    print(f"  {p} {key}, the {len(sym)} CTs whose floor is within a voxel diagonal: median {np.median(v):.2f} "
+                          f"P90 {np.percentile(v, 90):.2f}, within one voxel diagonal "
+                          f"{100 * np.mean([r[f'{p}_{key}_condyle_mm'] <= r['voxel_diagonal_mm'] for r in sym]):.0f} %")
         ran = [r for r in rows if f"{p}_skull_used" in r]
         print(f"{p}: skull used in {sum(bool(r[f'{p}_skull_used']) for r in ran)} of {len(ran)}")
         for r in ran:
