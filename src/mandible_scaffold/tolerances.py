@@ -783,3 +783,30 @@ PLANE_DISAGREEMENT_SIGMAS = 3.0
 PLANE_SHAPE_MODEL_START_TURNS_DEG = (0.0, -4.0, 4.0)
 #: Stump kinds on which repair.plane_sources.shape_model = auto uses the shape model.
 PLANE_SHAPE_MODEL_KINDS = ("half",)
+
+# --------------------------------------------------------------------------- the skull's fossae (#28, repair.skull)
+#: Skull surface (repair.skull.skull_surface): the CT's iso-surface at SKULL_ISO_HU (Gaussian half a voxel)
+#: in the mandible's box grown by SKULL_BOX_MARGIN_MM (its upper half), without points within
+#: SKULL_CLEARANCE_MM of the mandible's surface (sampled at SKULL_MANDIBLE_SAMPLES points).
+SKULL_ISO_HU = 300.0
+SKULL_BOX_MARGIN_MM = 30.0
+SKULL_CLEARANCE_MM = 2.5
+SKULL_MANDIBLE_SAMPLES = 40000
+#: Fossa match: template and target need SKULL_MIN_POINTS surface points; trimmed ICP keeps this share;
+#: a registration turning more than SKULL_MAX_ROTATION_DEG is no fossa match.
+SKULL_MIN_POINTS = 60
+SKULL_ICP_TRIM = 0.7
+SKULL_MAX_ROTATION_DEG = 20.0
+#: The plane's arch constraint: SKULL_ARCH_SAMPLES points of the bone left, outside the defect grown by
+#: SKULL_EXCLUDE_MARGIN_MM, at a sigma of the bone plane's RMS (at least SKULL_ARCH_SIGMA_MIN_MM).
+SKULL_ARCH_SAMPLES = 3000
+SKULL_EXCLUDE_MARGIN_MM = 3.0
+SKULL_ARCH_SIGMA_MIN_MM = 0.5
+#: The fossa plane may move the mirror's bone at the cut by at most SKULL_MAX_CUT_SHIFT_MM from the bone
+#: plane's (about half a body's height: the one-stump warp closes that; OpenKBP pt_9's 12.8 mm fossa
+#: shift at the condylar sigma 0.1 mm left the substitute apart from the stump); the condyle's sigma is
+#: doubled up to SKULL_MAX_SIGMA_MM to get there.
+SKULL_MAX_CUT_SHIFT_MM = 4.0
+SKULL_MAX_SIGMA_MM = 20.0
+#: After the repair: the rebuilt condyle farther than this from where the fossa puts it is warned of.
+SKULL_MAX_CONDYLE_FOSSA_MM = 3.0

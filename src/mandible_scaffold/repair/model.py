@@ -737,10 +737,11 @@ def _check_inputs(original, defect_settings, rs) -> None:
                           "stumps); a one-stump defect or a box is repaired by mirroring (repair.method: mirror)")
 
 
-def _mid_sagittal_plane(original, region0: DefectRegion, rs) -> dict:
+def _mid_sagittal_plane(original, region0: DefectRegion, rs, skull=None) -> dict:
     """The plane dict: ``repair.plane`` checked against the bone, or fitted with the region left out;
     for one stump that fit (the arch left) combined with the shape model's plane where
-    ``repair.symmetry.shape_model`` asks for it (:func:`repair.plane_sources.one_stump_plane`)."""
+    ``repair.symmetry.shape_model`` asks for it (:func:`repair.plane_sources.one_stump_plane`), then,
+    with the CT's ``skull``, corrected by its fossae (:mod:`repair.skull`)."""
     if rs.plane is not None:
         return _given_plane(original, region0, rs)
     try:
@@ -757,6 +758,11 @@ def _mid_sagittal_plane(original, region0: DefectRegion, rs) -> dict:
         from mandible_scaffold.repair.plane_sources import one_stump_plane
 
         plane = one_stump_plane(original, region0, plane, rs.symmetry)
+    if skull is not None and rs.skull.use:
+        # the fossa match starts from the combined plane: the better it is, the nearer the template
+        from mandible_scaffold.repair.skull import skull_plane
+
+        plane = skull_plane(original, skull, plane, region0, rs.skull)
     return plane
 
 
@@ -957,7 +963,7 @@ def _smoothed_repair(shell, seams: list, rs, report: dict) -> tuple[trimesh.Trim
     return rep, nsm
 
 
-def repair_model(original: trimesh.Trimesh, defect_settings, repair_settings=None):
+def repair_model(original: trimesh.Trimesh, defect_settings, repair_settings=None, skull=None):
     """Repair model of a mandible with a defect.
 
     Parameters
@@ -966,6 +972,9 @@ def repair_model(original: trimesh.Trimesh, defect_settings, repair_settings=Non
         Closed mandible mesh, LPS mm, with the defect (bone may or may not be missing in it).
     defect_settings : config.DefectSettings
     repair_settings : config.RepairSettings
+    skull : ct.volume.Volume, optional
+        The case's CT (HU, LPS): for a one-stump defect its glenoid fossae correct the plane
+        (``repair.skull``, :mod:`repair.skull`). None (a mask or mesh input): the bone left alone.
 
     Returns
     -------
@@ -981,7 +990,7 @@ def repair_model(original: trimesh.Trimesh, defect_settings, repair_settings=Non
     # and must be reattached by the substitute (else _largest_shell stops with an error).
     report: dict = {"original_shells": int(len(original.split(only_watertight=False)))}
     region0 = build_region(original, defect_settings, None, hole_fill=rs.hole_fill)
-    plane = _mid_sagittal_plane(original, region0, rs)
+    plane = _mid_sagittal_plane(original, region0, rs, skull=skull)
     mirror, M, region = _place_mirror(original, defect_settings, rs, plane, region0, report)
     plane, method = _confidence_and_branch(original, M, region, plane, rs, report)
 
