@@ -561,6 +561,8 @@ def main(argv=None):
                     help="compare the poisson hole filling on the first N masks only (it is slow)")
     ap.add_argument("--open-midline", default="", help="only the BoneReconstructionPlanner-like case of issue 27 on this "
                                                         "mask (e.g. oncologist_0522c0519): 45 mm midline cut, open mesh")
+    ap.add_argument("--midline-widths", default="", help="comma list of midline cut widths, mm of arch centred on the "
+                                                          "mid-sagittal plane (e.g. 30,35,40,45; default: the one 34 mm cut)")
     args = ap.parse_args(argv)
     if args.open_midline:
         rows = open_midline_case(args.open_midline, png=args.png)
@@ -591,8 +593,8 @@ def main(argv=None):
         print(f"# {name}: {len(intact.faces)} faces, {intact.volume / 1000:.1f} cm3, plane rms "
               f"{plane0['rms_mm']:.2f} mm, inliers {plane0['inlier_fraction']:.2f} ({time.time() - t0:.0f} s)",
               flush=True)
-        for kind in kinds:
-            if kind not in defs:
+        for kind, key, width in midline_jobs(kinds, args.midline_widths, defs, arch_):
+            if key not in defs:
                 rows.append(dict(case=name, defect=kind, error="could not place the planes"))
                 continue
             variants = [("mirror", None)]
@@ -604,7 +606,7 @@ def main(argv=None):
             if kind in ONE_STUMP and args.given_plane:
                 variants.append(("given-plane", None))
             try:
-                ds = DefectSettings(**defs[kind])
+                ds = DefectSettings(**defs[key])
                 region = defect_region(intact, ds, plane0)
                 cut = to_trimesh(to_manifold(intact, "intact") - region.manifold)
             except ScaffoldError as e:
@@ -661,14 +663,17 @@ def main(argv=None):
                                    seam_jump_mm=border_step(rep, intact, ds, plane0, kind, half_width=1.0))
                         if args.withheld and label != "given-plane":
                             row.update(withheld_plane(intact, region, plane0, rpt["plane"]["transform"]))
-                    if kind == "midline":    # the gap (+-17 mm of arch) and 5 mm of each stump
-                        row.update(shape_measures(rep, intact, plane0, arch_, -22.0, 22.0))
+                    if kind == "midline":    # the gap (+-17 mm of arch by default) and 5 mm of each stump
+                        half = 17.0 if width is None else width / 2
+                        row.update(width_mm=2 * half, **shape_measures(rep, intact, plane0, arch_, -half - 5.0, half + 5.0),
+                                   stump_steps_mm=stump_steps(rep, intact, arch_, half, e_si0))
                         if "shape_model" in rpt:
                             row.update(fit_seconds=rpt["shape_model"]["seconds"], fit_rms_mm=rpt["shape_model"]["rms_mm"],
-                                       fit_mahalanobis=rpt["shape_model"]["mahalanobis"])
-                    if wanted or ci < 2 or kind == "midline" and ci < 4:   # masks asked for by name: always
+                                       fit_mahalanobis=rpt["shape_model"]["mahalanobis"],
+                                       residual_max_mm=rpt["shape_model"].get("residual_max_mm"))
+                    if wanted or ci < 2 or kind == "midline":   # masks asked for by name and every midline: always
                         render([cut, mir, rep, intact], ["cut + region", "mirror", f"repair ({label})", "intact"],
-                               Path(args.png) / f"eval_{name}_{kind}_{label}.png", region=region.mesh)
+                               Path(args.png) / f"eval_{name}_{key}_{label}.png", region=region.mesh)
                 except ScaffoldError as e:
                     row = dict(case=name, defect=kind, method=label, error=str(e)[:160])
                 rows.append(row)
@@ -712,6 +717,23 @@ def main(argv=None):
     return 0
 
 
+def midline_jobs(kinds, widths: str, defs: dict, arch_):
+    """(kind, key into ``defs``, width mm or None) to run: every kind as it is, the midline once per width
+    of ``widths`` (comma list, mm of arch centred on the mid-sagittal plane: vertical cuts at +-width/2,
+    normals along the axial arch tangent as in :func:`defects_for`), their planes added to ``defs``."""
+    out = []
+    for kind in kinds:
+        if kind != "midline" or not widths:
+            out.append((kind, kind, None))
+            continue
+        for w in (float(x) for x in widths.split(",") if x):
+            key = f"midline_{w:g}mm"
+            defs[key] = dict(planes=[dict(zip(("point", "normal"), (x.tolist() for x in at(*arch_, s0))))
+                                     for s0 in (-w / 2, w / 2)], side="midline")
+            out.append((kind, key, w))
+    return out
+
+
 def loo_shape_model(name: str) -> Path:
     """The shape model without this mask's patient (leave-one-patient-out: both annotators and the
     mirror images; 0522c0727a and b count as one), built from the cached correspondences and made the
@@ -728,6 +750,17 @@ def loo_shape_model(name: str) -> Path:
         print(f"# shape model without {patient}: {info['shapes']} shapes, {info['modes']} modes", flush=True)
     sm.MODEL_FILE = out
     return out
+
+
+def stump_steps(rep, intact, arch_, half: float, e_si) -> list[float]:
+    """The lower border's step at each stump of a midline gap (cuts at +-``half`` mm of arch): its
+    difference to the intact mandible 1 mm inside the gap minus 1 mm on the stump, mm (one per cut)."""
+    steps = []
+    for s0, into in ((-half, 1.0), (half, -1.0)):
+        diff = [_lower_border(rep, *at(*arch_, s0 + o), e_si) - _lower_border(intact, *at(*arch_, s0 + o), e_si)
+                for o in (-into, into)]
+        steps.append(abs(diff[1] - diff[0]))
+    return steps
 
 
 def open_midline_case(name: str, length_mm: float = 45.0, png: str = "/tmp/repair_png") -> list[dict]:
@@ -762,12 +795,8 @@ def open_midline_case(name: str, length_mm: float = 45.0, png: str = "/tmp/repai
         rep, _, rpt = repair_model(original, ds, RepairSettings(hole_fill=HoleFillSettings(method=meth)))
         row = dict(case=name, defect=f"open midline {length_mm:g} mm", method=meth, **surface_metrics(rep, intact, region),
                    **shape_measures(rep, intact, plane0, arch_, -half - 5.0, half + 5.0))
-        steps = []
-        for s0, into in ((-half, 1.0), (half, -1.0)):
-            diff = [_lower_border(rep, *at(*arch_, s0 + o), e_si) - _lower_border(intact, *at(*arch_, s0 + o), e_si)
-                    for o in (-into, into)]
-            steps.append(abs(diff[1] - diff[0]))
-        row.update(stump_steps_mm=steps, fit_seconds=(rpt.get("shape_model") or {}).get("seconds"))
+        row.update(stump_steps_mm=stump_steps(rep, intact, arch_, half, e_si),
+                   fit_seconds=(rpt.get("shape_model") or {}).get("seconds"))
         rows.append(row)
         render([original, rep, intact], ["open mesh, imported", f"repair ({meth})", "intact"],
                Path(png) / f"open_midline_{name}_{meth}.png", region=region.mesh)
@@ -780,11 +809,15 @@ def print_shape_table(rows, within_mm: float = 2.0):
     absolute errors, and the share within ``within_mm``), beside the surface distances' target."""
     print("\n| midline method | n | errors | mean med | within 1.5 / 3.5 mm | symphysis height err med | "
           f"within {within_mm:g} mm | chin projection err med | within {within_mm:g} mm | lower border dev max med | "
-          "lower border step med / max | all four |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "lower border step med / max | stump step max med, <= 1 mm | all four |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     mine = [r for r in rows if r["defect"] == "midline"]
-    for meth in sorted({r.get("method", "") for r in mine}):
-        sel = [r for r in mine if r.get("method", "") == meth]
+    widths = sorted({r["width_mm"] for r in mine if r.get("width_mm") is not None})
+    groups = [(m, w) for m in sorted({r.get("method", "") for r in mine}) for w in ([None] + widths if len(widths) > 1
+                                                                                       else [None])]
+    for meth, w in groups:
+        sel = [r for r in mine if r.get("method", "") == meth and (w is None or r.get("width_mm") == w)]
+        meth = meth if w is None else f"{meth} {w:g} mm"
         ok = [r for r in sel if "error" not in r and "symphysis_height_err_mm" in r]
         if not ok:
             continue
@@ -794,10 +827,13 @@ def print_shape_table(rows, within_mm: float = 2.0):
         st = np.array([r["lower_border_step_mm"] for r in ok])
         surf = np.array([r["mean_mm"] <= 1.5 and r["hd95_mm"] <= 3.5 for r in ok])
         allf = surf & (h <= within_mm) & (c <= within_mm)
+        ss = np.array([max(r["stump_steps_mm"]) if r.get("stump_steps_mm") else np.nan for r in ok])
         print(f"| {meth} | {len(sel)} | {len(sel) - len(ok)} | {np.median([r['mean_mm'] for r in ok]):.2f} | "
               f"{100 * surf.mean():.0f} % | {np.nanmedian(h):.2f} | {100 * np.mean(h <= within_mm):.0f} % | "
               f"{np.nanmedian(c):.2f} | {100 * np.mean(c <= within_mm):.0f} % | {np.nanmedian(lb):.2f} | "
-              f"{np.nanmedian(st):.2f} / {np.nanmax(st):.2f} | {100 * allf.mean():.0f} % |")
+              f"{np.nanmedian(st):.2f} / {np.nanmax(st):.2f} | "
+              f"{np.nanmedian(ss) if np.isfinite(ss).any() else float('nan'):.2f}, {int(np.sum(ss <= 1.0))} / {len(ok)} | "
+              f"{100 * allf.mean():.0f} % |")
 
 
 def print_withheld(rows):

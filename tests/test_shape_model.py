@@ -110,3 +110,44 @@ def test_real_midline_gap_filled_by_the_shape_model():
     assert info["hole_fill_method"] == "shape_model" and info["shape_model"]["rms_mm"] < 2.0
     met = ev.surface_metrics(rep, intact, region)
     assert met["mean_mm"] <= 1.5 and met["hd95_mm"] <= 3.5
+
+
+def test_model_residual_puts_back_a_chin_the_loft_lacks():
+    """The model-guided loft's mechanism (repair.model._model_residual): a mandible-like tube whose
+    symphysis is 30 % taller than its body (a chin the stumps' loft cannot know), cut 30 mm across
+    the midline. Its own residual (its sections minus the loft between its stumps) added to that
+    loft rebuilds the middle section's height within 0.75 mm (the plain loft misses it by 6 mm) and
+    is exactly zero at both cuts (no step at a stump)."""
+    from mandible_scaffold.config import DefectSettings, HoleFillSettings
+    from mandible_scaffold.repair.defect import (_point_loop_distance, loop_area, pick_loop, section_loops,
+                                                 stump_section, sweep_sections)
+    from mandible_scaffold.repair.model import _model_residual, _ring_frames, synthetic_mandible
+
+    m = synthetic_mandible()
+    v = np.asarray(m.vertices, float).copy()
+    zc = 0.0
+    v[:, 2] = zc + (v[:, 2] - zc) * (1 + 0.3 * np.exp(-(v[:, 0] / 9.0) ** 2) * (v[:, 1] < -30))
+    chin = trimesh.Trimesh(v, m.faces, process=False)
+    assert chin.is_volume
+    ds = DefectSettings(planes=[dict(point=[15, -41.6, 0], normal=[1, 0.35, 0]),
+                                dict(point=[-15, -41.6, 0], normal=[-1, 0.35, 0])])
+    hf = HoleFillSettings()
+    secs = [stump_section(chin, p.point, p.normal, k, ds) for k, p in enumerate(ds.planes)]
+    sw = sweep_sections(secs[0], secs[1], n_sections=hf.n_sections, n_points=hf.n_points, extend=(1.5, 1.5),
+                        shrink_ends=0.2, plane_frames=True)
+    res, info = _model_residual(chin, sw, secs)
+    u, w = _ring_frames(secs[0], secs[1], sw.params)
+    inner = np.flatnonzero((sw.params >= 0) & (sw.params <= 1))
+    assert np.abs(res[inner[0]]).max() < 1e-9 and np.abs(res[inner[-1]]).max() < 1e-9
+    assert np.abs(res[sw.params < 0]).max() == 0 and np.abs(res[sw.params > 1]).max() == 0
+    km = inner[len(inner) // 2]
+    n = np.cross(u[km], w[km])
+    ring = sw.rings[km] + res[km, :, :1] * u[km] + res[km, :, 1:2] * w[km]
+    truth = pick_loop(section_loops(chin, sw.curve[km], n), sw.curve[km], n, 30.0)
+    loft_h, h, true_h = (np.ptp(x[:, 2]) for x in (sw.rings[km], ring, truth))
+    assert true_h - loft_h > 4.0                 # the loft alone misses the chin (measured 5.5 mm)
+    # measured 0.51 mm short: the residual's smoothing (tol.SHAPE_MODEL_RESIDUAL_SMOOTH) rounds it; 0.11 mm without
+    assert abs(h - true_h) < 0.75, (h, true_h)
+    d = np.array([_point_loop_distance(truth, q) for q in ring])
+    assert np.percentile(d, 95) < 0.5, np.percentile(d, 95)       # measured 0.21 mm
+    assert abs(loop_area(ring, n) / loop_area(truth, n) - 1) < 0.03      # measured -1.2 %

@@ -571,6 +571,12 @@ SHAPE_MODEL_FIT_EXCLUDE_EVERY = 10
 #: region left out of them and of the instance's pairs (the cut faces lie on the region's border).
 SHAPE_MODEL_FIT_POINTS = 8000
 SHAPE_MODEL_FIT_MARGIN_MM = 3.0
+#: The model-guided loft (repair.model._shape_model_patch): Loop subdivisions of the fitted instance
+#: before it is cut into sections (its vertices lie ~2.8 mm apart: its sections are polygons), and the
+#: Gaussian smoothing (sigma, in sections along the curve and in points around each section) of the
+#: residual that the instance adds to the loft.
+SHAPE_MODEL_SUBDIVISIONS = 2
+SHAPE_MODEL_RESIDUAL_SMOOTH = (1.5, 2.0)
 #: Most local smoothing passes over a warp or morph's displacement where it turns faces over
 #: (repair.unfold); each pass moves the fold's vertices and their neighbours to their neighbourhood mean.
 REPAIR_UNFOLD_ITERATIONS = 200

@@ -23,8 +23,8 @@ from scipy.spatial import cKDTree
 
 from mandible_scaffold import tolerances as tol
 from mandible_scaffold.repair.defect import (DefectRegion, _plane_basis, _point_loop_distance, build_region, check_manifold,
-                     classify_position, loft_mesh, mirror_margin, stump_section, sweep_sections, to_manifold,
-                     to_trimesh, unit)
+                     classify_position, loft_mesh, mirror_margin, section_loops, stump_section, sweep_sections,
+                     to_manifold, to_trimesh, unit)
 from mandible_scaffold.errors import ConfigError, InputError, QAError
 from mandible_scaffold.meshqa import self_intersecting_faces, shells
 from mandible_scaffold.repair.symmetry import find_symmetry_plane, jackknife_spread, plane_agreement, plane_dict, trimmed_icp
@@ -883,7 +883,7 @@ def _hole_fill_union(A, mm, grown, region: DefectRegion, M, defect_settings, rs,
                       "sections?); try fewer repair.hole_fill.n_points or check the planes")
     patch = to_manifold(loft, "loft")
     if hf.method == "shape_model":
-        patch = _shape_model_patch(base, region, secs, grown, rs, report)
+        patch = _shape_model_patch(base, region, secs, sw, defect_settings, rs, report)
         if patch.volume() < 0.5 * loft.volume:
             raise QAError(f"hole filling (shape_model): the fitted mandible fills only {patch.volume():.0f} mm³ of the "
                           f"gap (the loft: {loft.volume:.0f} mm³); use repair.hole_fill.method = loft")
@@ -903,14 +903,20 @@ def _hole_fill_union(A, mm, grown, region: DefectRegion, M, defect_settings, rs,
     return shell, lost, ncomp
 
 
-def _shape_model_patch(base: trimesh.Trimesh, region: DefectRegion, secs, grown, rs, report: dict):
-    """The gap filled by the statistical shape model (:mod:`repair.shape_model`) fitted to the bone
-    left (the stumps and the mirror's cover, without the region and ``tol.SHAPE_MODEL_FIT_MARGIN_MM``
-    around it, so no cut face), its section at each gap stump morphed onto the stump's
-    (:func:`_morph_at_both_cuts`, fading out half way across), inside the grown region (Manifold)."""
-    from types import SimpleNamespace
+def _shape_model_patch(base: trimesh.Trimesh, region: DefectRegion, secs, sw, defect_settings, rs, report: dict):
+    """The gap filled by the loft between the patient's stumps plus the shape model's residual.
 
+    The statistical shape model (:mod:`repair.shape_model`) is fitted to the bone left (the stumps
+    and the mirror's cover, without the region and ``tol.SHAPE_MODEL_FIT_MARGIN_MM`` around it, so
+    no cut face). The fitted instance is cut by the same gap planes and lofted between its own
+    stump sections exactly as the patient's are (:func:`defect.sweep_sections`); what the instance
+    has and its own loft lacks, section by section (the symphysis's height, the mental
+    protuberance, the lingual contour), is the residual (:func:`_model_residual`). Added to the
+    patient's loft ``sw`` in each section's own frame, it gives the chin relative to the stumps,
+    while the sections at the cuts stay the stumps' own (the residual is zero there): no step.
+    Returns the patch (Manifold, closed)."""
     from mandible_scaffold.repair import shape_model as sm
+    from mandible_scaffold.repair.defect import Sweep
 
     model = sm.load_model()
     margin = tol.SHAPE_MODEL_FIT_MARGIN_MM
@@ -921,12 +927,88 @@ def _shape_model_patch(base: trimesh.Trimesh, region: DefectRegion, secs, grown,
     if not inst.is_volume:
         raise QAError("hole filling (shape_model): the fitted mandible is not a closed volume; use "
                       "repair.hole_fill.method = loft")
-    gap = SimpleNamespace(sections=secs, contains=region.contains)
-    inst, morph = _morph_at_both_cuts(inst, gap, rs)
-    patch = check_manifold(to_manifold(inst, "shape model instance") ^ grown, "shape model patch")
-    report["shape_model"] = {**info, "section_morph": morph, "fit_points": int(len(pts)),
-                             "volume_in_region_mm3": float(patch.volume())}
+    # the model's vertices lie ~2.8 mm apart: its sections are polygons whose corners would print as
+    # facets; the residual is taken on the Loop-subdivided instance (both its sections and its own
+    # loft, so what subdivision shrinks cancels)
+    v, f = trimesh.remesh.subdivide_loop(inst.vertices, inst.faces, iterations=tol.SHAPE_MODEL_SUBDIVISIONS)
+    inst = trimesh.Trimesh(v, f, process=False)
+    hf = rs.hole_fill
+    isecs = [stump_section(inst, s.point, s.normal, k, defect_settings, tangent_length=hf.tangent_length_mm,
+                           what="hole filling (shape_model): the fitted mandible's section at gap stump")
+             for k, s in enumerate(secs)]
+    isw = sweep_sections(isecs[0], isecs[1], n_sections=hf.n_sections, n_points=hf.n_points,
+                         extend=(1.5, 1.5), shrink_ends=0.2, plane_frames=True)
+    res, rinfo = _model_residual(inst, isw, isecs)
+    fa, fb = _ring_frames(secs[0], secs[1], sw.params)
+    rings = sw.rings + res[:, :, :1] * fa[:, None, :] + res[:, :, 1:2] * fb[:, None, :]
+    fill = loft_mesh(Sweep(rings, sw.curve, sw.params))
+    if not fill.is_volume:
+        raise QAError("hole filling (shape_model): the loft with the shape model's residual is not a closed volume "
+                      "(its sections cross); use repair.hole_fill.method = loft")
+    patch = to_manifold(fill, "shape model loft")
+    report["shape_model"] = {**info, **rinfo, "fit_points": int(len(pts)), "volume_mm3": float(patch.volume())}
     return patch
+
+
+def _ring_frames(sec_a, sec_b, params) -> tuple[np.ndarray, np.ndarray]:
+    """The in-plane axes (u "up", w) (n, 3) of the planar sections of :func:`defect.sweep_sections`
+    with ``plane_frames`` at curve parameters ``params`` (n,): the normal turns from the first cut's
+    to the second's by the sweep's smoothstep, u is superior projected into the section's plane."""
+    sc = np.clip(np.asarray(params, float), 0, 1)
+    h = 3 * sc ** 2 - 2 * sc ** 3
+    N = unit((1 - h)[:, None] * unit(sec_a.normal) - h[:, None] * unit(sec_b.normal))
+    zup = np.array([0.0, 0.0, 1.0])
+    ref = np.where(np.abs(N @ zup)[:, None] > 0.9, np.array([0.0, -1.0, 0.0]), zup)
+    u = unit(ref - np.sum(ref * N, axis=1, keepdims=True) * N)
+    return u, np.cross(N, u)
+
+
+def _model_residual(inst: trimesh.Trimesh, isw, isecs) -> tuple[np.ndarray, dict]:
+    """What the fitted instance has and its own loft ``isw`` lacks, per section: (n_sections,
+    n_points, 2) in-plane offsets (u, w; mm) of the instance's section in each of the loft's section
+    planes from the loft's ring there, both resampled alike (start on the +u ray, by arc length).
+    Zero beyond the stumps and, by a correction linear along the curve, at both cuts; smoothed
+    along and around the sections (``tol.SHAPE_MODEL_RESIDUAL_SMOOTH``) so no facet of the model's
+    mesh remains. A section the instance lacks (a plane that misses it) takes its neighbours'."""
+    from scipy.ndimage import gaussian_filter1d
+
+    from mandible_scaffold.repair.defect import _local_coords, pick_loop
+
+    u, w = _ring_frames(isecs[0], isecs[1], isw.params)
+    N = np.cross(u, w)
+    ns, npnt, _ = isw.rings.shape
+    res = np.zeros((ns, npnt, 2))
+    inner = np.flatnonzero((isw.params >= 0) & (isw.params <= 1))
+    found = np.zeros(ns, bool)
+    for k in inner:
+        c = isw.curve[k]
+        loops = section_loops(inst, c, N[k])
+        lp = pick_loop(loops, c, N[k], 2.0 * max(s.radius for s in isecs)) if loops else None
+        if lp is None:
+            continue
+        loft = isw.rings[k] - c
+        own = _local_coords(lp, c, N[k], u[k], w[k], npnt)[:, :2]
+        res[k] = own - np.c_[loft @ u[k], loft @ w[k]]
+        found[k] = True
+    if not found[inner].any():
+        raise QAError("hole filling (shape_model): the fitted mandible has no section in the gap; use "
+                      "repair.hole_fill.method = loft")
+    missing = inner[~found[inner]]
+    for k in missing:          # a plane that misses the instance: its nearest found neighbours
+        near = inner[found[inner]]
+        res[k] = res[near[np.argmin(np.abs(near - k))]]
+    s = isw.params[inner]
+    r0, r1 = res[inner[0]].copy(), res[inner[-1]].copy()
+    res[inner] -= (1 - s)[:, None, None] * r0 + s[:, None, None] * r1
+    along, around = tol.SHAPE_MODEL_RESIDUAL_SMOOTH
+    sm_ = gaussian_filter1d(gaussian_filter1d(res[inner], around, axis=1, mode="wrap"), along, axis=0,
+                            mode="constant")          # zero beyond the cuts, as the residual is
+    sm_ -= (1 - s)[:, None, None] * sm_[0] + s[:, None, None] * sm_[-1]
+    res[inner] = sm_
+    mag = np.linalg.norm(res, axis=2)
+    return res, {"residual_max_mm": float(mag.max()), "residual_mean_mm": float(mag[inner].mean()),
+                 "sections_missed": int(len(missing)), "end_mismatch_mm": float(max(np.abs(r0).max(),
+                                                                                    np.abs(r1).max()))}
 
 
 def _smoothed_repair(shell, seams: list, rs, report: dict) -> tuple[trimesh.Trimesh, int]:
