@@ -561,6 +561,7 @@ def main(argv=None):
                     help="compare the poisson hole filling on the first N masks only (it is slow)")
     ap.add_argument("--open-midline", default="", help="only the BoneReconstructionPlanner-like case of issue 27 on this "
                                                         "mask (e.g. oncologist_0522c0519): 45 mm midline cut, open mesh")
+    ap.add_argument("--skip-loft", action="store_true", help="midline: not the loft (with --shape-model: only the model)")
     ap.add_argument("--midline-widths", default="", help="comma list of midline cut widths, mm of arch centred on the "
                                                           "mid-sagittal plane (e.g. 30,35,40,45; default: the one 34 mm cut)")
     args = ap.parse_args(argv)
@@ -599,7 +600,8 @@ def main(argv=None):
                 continue
             variants = [("mirror", None)]
             if kind == "midline":
-                variants = [("loft", "loft")] + ([("poisson", "poisson")] if ci < args.poisson_cases else [])
+                variants = ([] if args.skip_loft else [("loft", "loft")]) + (
+                    [("poisson", "poisson")] if ci < args.poisson_cases else [])
                 if args.shape_model:
                     loo_shape_model(name)
                     variants.append(("shape_model", "shape_model"))

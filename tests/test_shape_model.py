@@ -89,9 +89,10 @@ def test_fit_rebuilds_the_part_left_out_from_the_bone_left(ref):
 def test_real_midline_gap_filled_by_the_shape_model():
     """repair.hole_fill.method: shape_model on a real 34 mm symphysis cut (radiographer 0522c0519,
     Nikolov et al., CC BY 4.0, cut as benchmarks/eval_repair.py places it): one closed shell, the
-    fit's report, the gap's surface within the midline target. The packaged model holds this patient
-    (leave-one-patient-out figures: eval_repair.py --shape-model; there this case measured mean
-    0.78 mm, HD95 2.27 mm, against the loft's 0.99 / 2.50)."""
+    fit's report, the gap's surface within the midline target (measured 0.78 / 2.00 mm, the loft 0.99 /
+    2.50), no fold, no step of its own at the stumps. The packaged model holds this patient, so this is
+    not a leave-one-patient-out figure (those: eval_repair.py --shape-model, docs/repair.md); its
+    symphysis height measured +2.98 mm here (the loft +1.30 mm), so it is not asserted."""
     from conftest import shared_path
 
     from test_repair import _eval_module
@@ -108,8 +109,20 @@ def test_real_midline_gap_filled_by_the_shape_model():
     rep, _, info = repair_model(cut, ds, RepairSettings(hole_fill=HoleFillSettings(method="shape_model")))
     assert rep.is_volume and len(rep.split(only_watertight=False)) == 1
     assert info["hole_fill_method"] == "shape_model" and info["shape_model"]["rms_mm"] < 2.0
+    # the model-guided loft does not cross itself (the unfold rounds) and neither does the repair
+    assert info["shape_model"]["crossing_faces"] == 0 and info["self_intersecting_faces"] == 0
     met = ev.surface_metrics(rep, intact, region)
     assert met["mean_mm"] <= 1.5 and met["hd95_mm"] <= 3.5
+    # no step of its own at the stumps: its sections at the cuts are the stumps', so the lower border's
+    # step there (1 mm on the stump to 1 mm into the gap, against the intact mask) is the loft's (both
+    # measured 1.59 mm at the first cut, where the patient's border bends, and 0.02-0.03 mm at the other)
+    loft, _, _ = repair_model(cut, ds, RepairSettings(hole_fill=HoleFillSettings(method="loft")))
+    s_a, c_a, t_a = ev.arch_centreline(intact, plane0)
+    e_si = ev.frame(plane0)[2]
+    arch_ = (s_a, c_a, ev.unit(t_a - (t_a @ e_si)[:, None] * e_si))
+    steps, loft_steps = (ev.stump_steps(m, intact, arch_, 17.0, e_si) for m in (rep, loft))
+    assert all(st <= ls + 0.25 for st, ls in zip(steps, loft_steps)), (steps, loft_steps)
+    assert min(steps) < 1.0
 
 
 def test_model_residual_puts_back_a_chin_the_loft_lacks():

@@ -586,9 +586,10 @@ class HoleFillSettings(StrictModel):
 
     method: Literal["loft", "poisson", "shape_model"] = Field(
         "loft", description="loft: cross-sections of the stumps lofted along a C1 spline of the arch; "
-                            "poisson: screened Poisson surface on stump and loft points; shape_model: the packaged "
-                            "statistical shape model of the mandible fitted to the bone left, its sections morphed onto "
-                            "the stumps' (see benchmarks/eval_repair.py for all three).")
+                            "poisson: screened Poisson surface on stump and loft points; shape_model: the loft plus what "
+                            "the packaged statistical shape model of the mandible, fitted to the bone left, has beyond a "
+                            "loft through its own sections (the chin relative to the stumps; zero at the cuts). On the 14 "
+                            "shared masks the loft measures better (docs/repair.md), so it stays the default.")
     n_sections: int = Field(40, ge=4, le=400, description="Cross-sections of the loft.")
     n_points: int = Field(96, ge=16, le=1024, description="Points per loft cross-section.")
     tangent_length_mm: float = Field(12.0, gt=0, le=40,

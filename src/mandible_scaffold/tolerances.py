@@ -577,6 +577,9 @@ SHAPE_MODEL_FIT_MARGIN_MM = 3.0
 #: residual that the instance adds to the loft.
 SHAPE_MODEL_SUBDIVISIONS = 2
 SHAPE_MODEL_RESIDUAL_SMOOTH = (1.5, 2.0)
+#: Rounds against a fill that crosses itself: the first half double the smoothing around the
+#: sections each round, the next also halve the residual each round, the last drops it (the loft alone).
+SHAPE_MODEL_UNFOLD_ROUNDS = 4
 #: Most local smoothing passes over a warp or morph's displacement where it turns faces over
 #: (repair.unfold); each pass moves the fold's vertices and their neighbours to their neighbourhood mean.
 REPAIR_UNFOLD_ITERATIONS = 200

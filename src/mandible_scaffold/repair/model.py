@@ -938,10 +938,26 @@ def _shape_model_patch(base: trimesh.Trimesh, region: DefectRegion, secs, sw, de
              for k, s in enumerate(secs)]
     isw = sweep_sections(isecs[0], isecs[1], n_sections=hf.n_sections, n_points=hf.n_points,
                          extend=(1.5, 1.5), shrink_ends=0.2, plane_frames=True)
-    res, rinfo = _model_residual(inst, isw, isecs)
+    if not tol.LOFT_PLANE_FRAMES:      # the residual is carried in the planar sections' frames
+        sw = sweep_sections(secs[0], secs[1], n_sections=hf.n_sections, n_points=hf.n_points, extend=(1.5, 1.5),
+                            shrink_ends=0.2, plane_frames=True)
     fa, fb = _ring_frames(secs[0], secs[1], sw.params)
-    rings = sw.rings + res[:, :, :1] * fa[:, None, :] + res[:, :, 1:2] * fb[:, None, :]
-    fill = loft_mesh(Sweep(rings, sw.curve, sw.params))
+    # carried onto the patient's rings, a residual matched by arc length on the instance can slide
+    # round a ring of another shape and fold it (a crossing sheet over a dozen sections in 13 of 56
+    # real-mask repairs): smoothed more around the sections, then damped, until the fill does not cross
+    smooth = tol.SHAPE_MODEL_RESIDUAL_SMOOTH
+    for attempt in range(tol.SHAPE_MODEL_UNFOLD_ROUNDS + 1):
+        res, rinfo = _model_residual(inst, isw, isecs, smooth)
+        half = tol.SHAPE_MODEL_UNFOLD_ROUNDS // 2
+        damp = 0.0 if attempt == tol.SHAPE_MODEL_UNFOLD_ROUNDS else 0.5 ** max(0, attempt - half)
+        rings = sw.rings + damp * (res[:, :, :1] * fa[:, None, :] + res[:, :, 1:2] * fb[:, None, :])
+        fill = loft_mesh(Sweep(rings, sw.curve, sw.params))
+        crossing = int(self_intersecting_faces(fill.vertices, fill.faces).sum()) if fill.is_volume else -1
+        if crossing == 0:
+            break
+        smooth = (smooth[0], 2.0 * smooth[1])
+    rinfo.update(crossing_faces=crossing, around_smoothing_points=smooth[1], residual_damping=damp,
+                 unfold_attempts=attempt)
     if not fill.is_volume:
         raise QAError("hole filling (shape_model): the loft with the shape model's residual is not a closed volume "
                       "(its sections cross); use repair.hole_fill.method = loft")
@@ -963,12 +979,12 @@ def _ring_frames(sec_a, sec_b, params) -> tuple[np.ndarray, np.ndarray]:
     return u, np.cross(N, u)
 
 
-def _model_residual(inst: trimesh.Trimesh, isw, isecs) -> tuple[np.ndarray, dict]:
+def _model_residual(inst: trimesh.Trimesh, isw, isecs, smooth=tol.SHAPE_MODEL_RESIDUAL_SMOOTH) -> tuple[np.ndarray, dict]:
     """What the fitted instance has and its own loft ``isw`` lacks, per section: (n_sections,
     n_points, 2) in-plane offsets (u, w; mm) of the instance's section in each of the loft's section
     planes from the loft's ring there, both resampled alike (start on the +u ray, by arc length).
     Zero beyond the stumps and, by a correction linear along the curve, at both cuts; smoothed
-    along and around the sections (``tol.SHAPE_MODEL_RESIDUAL_SMOOTH``) so no facet of the model's
+    along and around the sections (``smooth``: sigmas, sections and points) so no facet of the model's
     mesh remains. A section the instance lacks (a plane that misses it) takes its neighbours'."""
     from scipy.ndimage import gaussian_filter1d
 
@@ -1000,7 +1016,7 @@ def _model_residual(inst: trimesh.Trimesh, isw, isecs) -> tuple[np.ndarray, dict
     s = isw.params[inner]
     r0, r1 = res[inner[0]].copy(), res[inner[-1]].copy()
     res[inner] -= (1 - s)[:, None, None] * r0 + s[:, None, None] * r1
-    along, around = tol.SHAPE_MODEL_RESIDUAL_SMOOTH
+    along, around = smooth
     sm_ = gaussian_filter1d(gaussian_filter1d(res[inner], around, axis=1, mode="wrap"), along, axis=0,
                             mode="constant")          # zero beyond the cuts, as the residual is
     sm_ -= (1 - s)[:, None, None] * sm_[0] + s[:, None, None] * sm_[-1]
