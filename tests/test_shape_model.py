@@ -89,9 +89,10 @@ def test_fit_rebuilds_the_part_left_out_from_the_bone_left(ref):
 def test_real_midline_gap_filled_by_the_shape_model():
     """repair.hole_fill.method: shape_model on a real 34 mm symphysis cut (radiographer 0522c0519,
     Nikolov et al., CC BY 4.0, cut as benchmarks/eval_repair.py places it): one closed shell, the
-    fit's report, the gap's surface within the midline target. The packaged model holds this patient
-    (leave-one-patient-out figures: eval_repair.py --shape-model; there this case measured mean
-    0.78 mm, HD95 2.27 mm, against the loft's 0.99 / 2.50)."""
+    fit's report, the gap's surface within the midline target (measured 0.78 / 2.00 mm, the loft 0.99 /
+    2.50), no fold, no step of its own at the stumps. The packaged model holds this patient, so this is
+    not a leave-one-patient-out figure (those: eval_repair.py --shape-model, docs/repair.md); its
+    symphysis height measured +2.98 mm here (the loft +1.30 mm), so it is not asserted."""
     from conftest import shared_path
 
     from test_repair import _eval_module
@@ -108,5 +109,58 @@ def test_real_midline_gap_filled_by_the_shape_model():
     rep, _, info = repair_model(cut, ds, RepairSettings(hole_fill=HoleFillSettings(method="shape_model")))
     assert rep.is_volume and len(rep.split(only_watertight=False)) == 1
     assert info["hole_fill_method"] == "shape_model" and info["shape_model"]["rms_mm"] < 2.0
+    # the model-guided loft does not cross itself (the unfold rounds) and neither does the repair
+    assert info["shape_model"]["crossing_faces"] == 0 and info["self_intersecting_faces"] == 0
     met = ev.surface_metrics(rep, intact, region)
     assert met["mean_mm"] <= 1.5 and met["hd95_mm"] <= 3.5
+    # no step of its own at the stumps: its sections at the cuts are the stumps', so the lower border's
+    # step there (1 mm on the stump to 1 mm into the gap, against the intact mask) is the loft's (both
+    # measured 1.59 mm at the first cut, where the patient's border bends, and 0.02-0.03 mm at the other)
+    loft, _, _ = repair_model(cut, ds, RepairSettings(hole_fill=HoleFillSettings(method="loft")))
+    s_a, c_a, t_a = ev.arch_centreline(intact, plane0)
+    e_si = ev.frame(plane0)[2]
+    arch_ = (s_a, c_a, ev.unit(t_a - (t_a @ e_si)[:, None] * e_si))
+    steps, loft_steps = (ev.stump_steps(m, intact, arch_, 17.0, e_si) for m in (rep, loft))
+    assert all(st <= ls + 0.25 for st, ls in zip(steps, loft_steps)), (steps, loft_steps)
+    assert min(steps) < 1.0
+
+
+def test_model_residual_puts_back_a_chin_the_loft_lacks():
+    """The model-guided loft's mechanism (repair.model._model_residual): a mandible-like tube whose
+    symphysis is 30 % taller than its body (a chin the stumps' loft cannot know), cut 30 mm across
+    the midline. Its own residual (its sections minus the loft between its stumps) added to that
+    loft rebuilds the middle section's height within 0.75 mm (the plain loft misses it by 6 mm) and
+    is exactly zero at both cuts (no step at a stump)."""
+    from mandible_scaffold.config import DefectSettings, HoleFillSettings
+    from mandible_scaffold.repair.defect import (_point_loop_distance, loop_area, pick_loop, section_loops,
+                                                 stump_section, sweep_sections)
+    from mandible_scaffold.repair.model import _model_residual, _ring_frames, synthetic_mandible
+
+    m = synthetic_mandible()
+    v = np.asarray(m.vertices, float).copy()
+    zc = 0.0
+    v[:, 2] = zc + (v[:, 2] - zc) * (1 + 0.3 * np.exp(-(v[:, 0] / 9.0) ** 2) * (v[:, 1] < -30))
+    chin = trimesh.Trimesh(v, m.faces, process=False)
+    assert chin.is_volume
+    ds = DefectSettings(planes=[dict(point=[15, -41.6, 0], normal=[1, 0.35, 0]),
+                                dict(point=[-15, -41.6, 0], normal=[-1, 0.35, 0])])
+    hf = HoleFillSettings()
+    secs = [stump_section(chin, p.point, p.normal, k, ds) for k, p in enumerate(ds.planes)]
+    sw = sweep_sections(secs[0], secs[1], n_sections=hf.n_sections, n_points=hf.n_points, extend=(1.5, 1.5),
+                        shrink_ends=0.2, plane_frames=True)
+    res, info = _model_residual(chin, sw, secs)
+    u, w = _ring_frames(secs[0], secs[1], sw.params)
+    inner = np.flatnonzero((sw.params >= 0) & (sw.params <= 1))
+    assert np.abs(res[inner[0]]).max() < 1e-9 and np.abs(res[inner[-1]]).max() < 1e-9
+    assert np.abs(res[sw.params < 0]).max() == 0 and np.abs(res[sw.params > 1]).max() == 0
+    km = inner[len(inner) // 2]
+    n = np.cross(u[km], w[km])
+    ring = sw.rings[km] + res[km, :, :1] * u[km] + res[km, :, 1:2] * w[km]
+    truth = pick_loop(section_loops(chin, sw.curve[km], n), sw.curve[km], n, 30.0)
+    loft_h, h, true_h = (np.ptp(x[:, 2]) for x in (sw.rings[km], ring, truth))
+    assert true_h - loft_h > 4.0                 # the loft alone misses the chin (measured 5.5 mm)
+    # measured 0.51 mm short: the residual's smoothing (tol.SHAPE_MODEL_RESIDUAL_SMOOTH) rounds it; 0.11 mm without
+    assert abs(h - true_h) < 0.75, (h, true_h)
+    d = np.array([_point_loop_distance(truth, q) for q in ring])
+    assert np.percentile(d, 95) < 0.5, np.percentile(d, 95)       # measured 0.21 mm
+    assert abs(loop_area(ring, n) / loop_area(truth, n) - 1) < 0.03      # measured -1.2 %
