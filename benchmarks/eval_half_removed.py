@@ -259,6 +259,9 @@ def main(argv=None) -> int:
     ap.add_argument("--skull", action="append", default=[], help="a repair.skull setting, KEY=VALUE")
     ap.add_argument("--mask-only", action="store_true", help="only the contour as the segmentation (no CT chain)")
     ap.add_argument("--ct-only", action="store_true", help="only the chain from the CT (no contour chain)")
+    ap.add_argument("--loo-shape-model", action="store_true",
+                    help="the one-stump plane's shape model without the CT's patient (the packaged model holds "
+                         "every OpenKBP contour, so without this flag its plane is an in-sample figure)")
     args = ap.parse_args(argv)
     SKULL.update({k: (v if k == "fit" else float(v)) for k, v in (a.split("=") for a in args.skull)})
     if args.summary:
@@ -272,6 +275,8 @@ def main(argv=None) -> int:
     rows, failed = [], []
     for k, f in enumerate(files, start=args.start):
         try:
+            if args.loo_shape_model:
+                loo_shape_model(f)
             rows.append(one(f, k, args.png or None, args.mask_only, args.ct_only))
             line = rows[-1]
         except (ScaffoldError, ValueError) as exc:
@@ -283,6 +288,20 @@ def main(argv=None) -> int:
                 fh.write(json.dumps(line) + "\n")
     summary(rows, failed)
     return 0
+
+
+def loo_shape_model(ct_file: str) -> Path:
+    """The shape model without this CT's patient (its contour and its mirror image), built from the
+    correspondences cached by ``shape_model build --cache`` and made the one the repair loads."""
+    from mandible_scaffold.repair import shape_model as sm
+
+    patient = "openkbp_" + "_".join(Path(ct_file).name.split("_")[1:3])
+    cache = ROOT / "benchmarks" / "out" / "shape_model"
+    out = cache / f"loo_{patient}.npz"
+    if not out.exists():
+        sm.build_model(ROOT.parent / "shared" / "data", out, cache, exclude_patients=(patient,), cached_only=True)
+    sm.MODEL_FILE = out
+    return out
 
 
 if __name__ == "__main__":
