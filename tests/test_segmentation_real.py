@@ -217,3 +217,31 @@ def test_defect_exclusion_is_the_plane_geometry():
     one = defect_exclusion(v, {"planes": [{"point": list(p1), "normal": [1.0, 0.0, 0.0]}]}, 2.0).ravel()
     cen = v.index_to_world(np.argwhere(v.data).mean(axis=0)[None])[0]
     assert np.array_equal(one, ((xyz - p1) @ [1, 0, 0]) * -np.sign((cen - p1) @ [1, 0, 0]) >= -2) and one.any()
+
+
+def test_one_stump_exclusion_takes_the_far_end_of_the_side_not_the_centroid():
+    """A half cut in a CT: every voxel is non-zero and the head's centre lies behind a body cut, so the
+    centroid rule excluded the front (98 % of the bone left on OpenKBP pt_1). With the side, the
+    excluded half-space is the one towards that half's condyle, whichever way the normal is given."""
+    from mandible_scaffold.segmentation.quality import defect_exclusion
+    from mandible_scaffold.ct.volume import affine_from
+
+    v = Volume(np.full((60, 60, 40), 40.0, np.float32), affine_from([1.0, 1.0, 1.0], [-30, -30, -20], np.eye(3)))
+    xyz = v.index_to_world(np.argwhere(np.ones(v.shape, bool)).astype(float))
+    p = np.array([12.0, -8.0, -5.0])                        # a left body cut, 25 mm along the arch
+    n = np.array([0.5, 0.85, 0.0]) / np.hypot(0.5, 0.85)     # the arch's tangent: back and out
+    for normal in (n, -n):
+        ex = defect_exclusion(v, {"planes": [{"point": p.tolist(), "normal": normal.tolist()}], "side": "left"},
+                              2.0).ravel()
+        assert np.array_equal(ex, (xyz - p) @ n >= -2.0)
+    behind = xyz[ex]
+    assert behind[:, 1].mean() > p[1]                          # posterior (LPS +y) of the cut
+    # a right half cut (the mirror image) excludes the mirror image
+    pr, nr = p * [-1, 1, 1], n * [-1, 1, 1]
+    exr = defect_exclusion(v, {"planes": [{"point": pr.tolist(), "normal": (-nr).tolist()}], "side": "right"},
+                           2.0).ravel()
+    assert np.array_equal(exr, (xyz - pr) @ nr >= -2.0)
+    # a ramus cut (horizontal) excludes what lies above it
+    up = defect_exclusion(v, {"planes": [{"point": [20.0, 10.0, 0.0], "normal": [0.0, 0.0, -1.0]}],
+                              "side": "left"}, 0.0).ravel()
+    assert np.array_equal(up, xyz[:, 2] >= 0.0)

@@ -793,6 +793,13 @@ PLANE_SHAPE_MODEL_START_TURNS_DEG = (0.0, -4.0, 4.0)
 #: Stump kinds on which repair.plane_sources.shape_model = auto uses the shape model.
 PLANE_SHAPE_MODEL_KINDS = ("half",)
 
+#: One-stump defect, before any mesh exists (segmentation.quality.defect_exclusion): the direction
+#: (LPS, x for a left defect; mirrored for a right one) from any body, angle or ramus cut to the far
+#: end of the lost half, the condyle: lateral, posterior and superior of the cut in a head scanned
+#: upright. Only its sign against the cut's normal is used, so a head turned or tilted by tens of
+#: degrees still gets the right side.
+DEFECT_ONE_STUMP_FAR_END_LPS = (1.0, 1.0, 1.0)
+
 # --------------------------------------------------------------------------- the skull's fossae (#28, repair.skull)
 #: Skull surface (repair.skull.skull_surface): the CT's iso-surface at SKULL_ISO_HU (Gaussian half a voxel)
 #: in the mandible's box grown by SKULL_BOX_MARGIN_MM (its upper half), without points within

@@ -330,8 +330,9 @@ def defect_exclusion(vol: Volume, defect, margin_mm: float = tol.QUALITY_DEFECT_
     """Voxels of ``vol`` in a case's defect region (``DefectSettings`` or its dict), grown by a margin.
 
     Two planes: the slab between them (on the side of each plane where the other plane's point
-    lies). One plane: the half-space beyond the cut away from the bone's centroid (the rebuilt
-    ramus, angle or half). A box: the box. ``None`` without a region.
+    lies). One plane with ``side``: the half-space beyond the cut towards that half's far end
+    (``tol.DEFECT_ONE_STUMP_FAR_END_LPS``: the rebuilt ramus, angle or half); without a side, the
+    half-space away from the bone's centroid (a mask). A box: the box. ``None`` without a region.
     """
     if defect is None:
         return None
@@ -365,6 +366,13 @@ def defect_exclusion(vol: Volume, defect, margin_mm: float = tol.QUALITY_DEFECT_
             sgn = np.sign((pts[j] - pts[i]) @ nrm[i]) or 1.0
             inside &= along(nrm[i] * sgn, pts[i]) >= -margin_mm
         return inside
+    if d.get("side") in ("left", "right"):
+        # one stump: the defect is the far end of that half (its condyle lies lateral, behind and
+        # above any cut of body, angle or ramus). The bone's centroid cannot tell: in a CT every voxel
+        # is non-zero and the head's centre lies behind a body cut, on the defect's side.
+        far = np.asarray(tol.DEFECT_ONE_STUMP_FAR_END_LPS, float) * [1.0 if d["side"] == "left" else -1.0, 1.0, 1.0]
+        sgn = np.sign(far @ nrm[0]) or 1.0
+        return along(nrm[0] * sgn, pts[0]) >= -margin_mm
     m = np.asarray(vol.data, bool)
     centroid = vol.index_to_world(np.argwhere(m).mean(axis=0)[None])[0] if m.any() else pts[0]
     sgn = -(np.sign((centroid - pts[0]) @ nrm[0]) or 1.0)
