@@ -121,3 +121,27 @@ def test_real_half_cut_with_a_wrong_arch_plane_raises_the_disagreement():
     assert ev.plane_angle_deg(sm_src["normal"], plane0["normal"]) < 6.0
     (w,) = [w for w in out["warnings"] if w["code"] == "repair_plane_sources_disagree"]
     assert w["serious"] and "arch and shape_model" in w["message"]
+
+
+def test_a_failed_shape_model_fit_is_a_warning_not_only_a_note(monkeypatch):
+    """A half cut asks the shape model for the plane (auto); when its fit fails the plane is the arch's
+    and the user is told so by a coded warning, not only by a note in plane.json's sources."""
+    from types import SimpleNamespace
+
+    from mandible_scaffold.config import SymmetrySettings
+    from mandible_scaffold.errors import QAError
+    from mandible_scaffold.repair import plane_sources as ps
+
+    def fail(*args, **kwargs):
+        raise QAError("shape model fit: 12 % of the model's points paired (too little bone)")
+
+    monkeypatch.setattr(ps, "shape_model_plane", fail)
+    monkeypatch.setattr(ps, "stump_kind", lambda region, plane: "half")
+    arch = {"point": [0.0, 0.0, 0.0], "normal": [1.0, 0.0, 0.0], "transform": np.diag([-1.0, 1, 1, 1]).tolist(),
+            "method": "symmetry fit", "jackknife_deg": 0.5}
+    out = ps.one_stump_plane(None, SimpleNamespace(), arch, SymmetrySettings())
+    assert out["normal"] == arch["normal"] and "failed" in out["sources"][0]["note"]
+    (w,) = out["warnings"]
+    assert w["code"] == "repair_plane_shape_model_failed" and not w["serious"] and "too little bone" in w["message"]
+    off = ps.one_stump_plane(None, SimpleNamespace(), arch, SymmetrySettings(shape_model="off"))
+    assert not off.get("warnings")                 # not asked for: nothing to warn of

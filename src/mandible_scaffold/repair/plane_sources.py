@@ -258,10 +258,18 @@ def one_stump_plane(original: trimesh.Trimesh, region, arch_plane: dict, setting
     try:
         sm_plane = shape_model_plane(original, region, init_plane=arch_plane, seed=settings.seed)
     except (QAError, InputError) as exc:
+        from mandible_scaffold.checks import warning
+
         out = dict(arch_plane)
         out["sources"] = [{**arch, "weight_normal": 1.0, "weight_offset": 1.0,
                            "note": f"shape model failed: {exc}"}]
         out["stump_kind"] = kind
+        # the user asked for (or the defect kind calls for) a second opinion on the plane and got none
+        out["warnings"] = list(out.get("warnings") or []) + [warning(
+            "repair_plane_shape_model_failed",
+            f"the shape model could not be fitted to the bone left ({exc}); the mid-sagittal plane is the "
+            f"arch's alone (stump kind {kind}), whose turn a one-stump cut fixes weakly. Check the rebuilt "
+            "half against the joint, or give repair.plane.", serious=False)]
         return out
     sm_c = {**{k: v for k, v in sm_plane.items() if k != "instance"}, "sigma_deg": sig["shape_model"][0],
             "sigma_mm": sig["shape_model"][1], "method": "shape model fitted to the bone left, the symmetry "
