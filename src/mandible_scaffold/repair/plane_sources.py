@@ -24,12 +24,8 @@ import trimesh
 
 from mandible_scaffold import tolerances as tol
 from mandible_scaffold.errors import InputError, QAError
+from mandible_scaffold.repair.defect import unit
 from mandible_scaffold.repair.symmetry import plane_dict, reflection_matrix
-
-
-def unit(v) -> np.ndarray:
-    v = np.asarray(v, float)
-    return v / np.linalg.norm(v)
 
 
 def _plus_x(n) -> np.ndarray:
