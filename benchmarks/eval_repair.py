@@ -677,7 +677,9 @@ def main(argv=None):
                     if kind == "midline":    # the gap (+-17 mm of arch by default) and 5 mm of each stump
                         half = 17.0 if width is None else width / 2
                         row.update(width_mm=2 * half, **shape_measures(rep, intact, plane0, arch_, -half - 5.0, half + 5.0),
-                                   stump_steps_mm=stump_steps(rep, intact, arch_, half, e_si0))
+                                   stump_steps_mm=stump_steps(rep, intact, arch_, half, e_si0),
+                                   seam_steps=seam_steps(rep, intact, arch_, half),
+                                   mirror_cover=(rpt.get("cover_morph") or {}).get("covered_cuts", []))
                         if "shape_model" in rpt:
                             row.update(fit_seconds=rpt["shape_model"]["seconds"], fit_rms_mm=rpt["shape_model"]["rms_mm"],
                                        fit_mahalanobis=rpt["shape_model"]["mahalanobis"],
@@ -776,6 +778,51 @@ def stump_steps(rep, intact, arch_, half: float, e_si) -> list[float]:
     return steps
 
 
+def _seam_loop(mesh, p, n, onto, reach_mm: float = 25.0):
+    """The largest section loop of ``mesh`` in the plane (p, n) centred within ``reach_mm`` of ``p``,
+    projected into the parallel plane through ``onto`` (m, 3); None when there is none."""
+    from mandible_scaffold.repair.defect import loop_area
+
+    loops = [q for q in section_loops(mesh, p, n) if np.linalg.norm(q.mean(axis=0) - p) < reach_mm]
+    if not loops:
+        return None
+    lp = max(loops, key=lambda q: loop_area(q, n))
+    return lp - np.outer((lp - onto) @ n, n)
+
+
+def _loop_gap(a, b, spacing_mm: float = 0.1):
+    """Distances (mm) from the vertices of loop ``a`` to the polyline of loop ``b`` (densified)."""
+    from scipy.spatial import cKDTree
+
+    seg = np.roll(b, -1, axis=0) - b
+    k = np.maximum(1, np.ceil(np.linalg.norm(seg, axis=1) / spacing_mm).astype(int))
+    dense = np.concatenate([b[i] + np.linspace(0, 1, k[i], endpoint=False)[:, None] * seg[i] for i in range(len(b))])
+    return cKDTree(dense).query(a)[0]
+
+
+def seam_steps(rep, intact, arch_, half: float, across_mm: float = 1.0) -> list[dict]:
+    """The step of the surface where a midline fill meets each stump (issue 27's sense: the fill's end
+    against the stump's face): the repair's cross-sections ``across_mm`` apart, centred on each cut
+    (vertical cuts at +-``half`` mm of arch, normals along the arch), projected into the cut's plane;
+    ``max_mm`` / ``mean_mm``: the largest and the mean distance of either loop to the other (symmetric),
+    and ``intact_max_mm``: the same for the intact mandible at the same two planes (how much the bone
+    itself changes over that distance). One dict per cut; NaNs where a section is missing."""
+    out = []
+    for s0 in (-half, half):
+        p, t = at(*arch_, s0)
+        row = {}
+        for key, mesh in (("", rep), ("intact_", intact)):
+            a = _seam_loop(mesh, p - 0.5 * across_mm * t, t, p)
+            b = _seam_loop(mesh, p + 0.5 * across_mm * t, t, p)
+            if a is None or b is None:
+                row.update({key + "max_mm": float("nan"), key + "mean_mm": float("nan")})
+                continue
+            d = np.r_[_loop_gap(a, b), _loop_gap(b, a)]
+            row.update({key + "max_mm": float(d.max()), key + "mean_mm": float(d.mean())})
+        out.append(row)
+    return out
+
+
 def open_midline_case(name: str, length_mm: float = 45.0, png: str = "/tmp/repair_png") -> list[dict]:
     """The BoneReconstructionPlanner-like case of issue 27: a shared mask (``name``, e.g.
     oncologist_0522c0519) cut ``length_mm`` across the midline (vertical cuts at +-length/2 of arch),
@@ -809,6 +856,7 @@ def open_midline_case(name: str, length_mm: float = 45.0, png: str = "/tmp/repai
         row = dict(case=name, defect=f"open midline {length_mm:g} mm", method=meth, **surface_metrics(rep, intact, region),
                    **shape_measures(rep, intact, plane0, arch_, -half - 5.0, half + 5.0))
         row.update(stump_steps_mm=stump_steps(rep, intact, arch_, half, e_si),
+                   seam_steps=seam_steps(rep, intact, arch_, half),
                    fit_seconds=(rpt.get("shape_model") or {}).get("seconds"))
         rows.append(row)
         render([original, rep, intact], ["open mesh, imported", f"repair ({meth})", "intact"],
@@ -822,8 +870,8 @@ def print_shape_table(rows, within_mm: float = 2.0):
     absolute errors, and the share within ``within_mm``), beside the surface distances' target."""
     print("\n| midline method | n | errors | mean med | within 1.5 / 3.5 mm | symphysis height err med | "
           f"within {within_mm:g} mm | chin projection err med | within {within_mm:g} mm | lower border dev max med | "
-          "lower border step med / max | stump step max med, <= 1 mm | all four |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "lower border step med / max | stump step max med, <= 1 mm | seam step max med, <= 1 mm (intact med) | all four |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     mine = [r for r in rows if r["defect"] == "midline"]
     widths = sorted({r["width_mm"] for r in mine if r.get("width_mm") is not None})
     groups = [(m, w) for m in sorted({r.get("method", "") for r in mine}) for w in ([None] + widths if len(widths) > 1
@@ -841,12 +889,17 @@ def print_shape_table(rows, within_mm: float = 2.0):
         surf = np.array([r["mean_mm"] <= 1.5 and r["hd95_mm"] <= 3.5 for r in ok])
         allf = surf & (h <= within_mm) & (c <= within_mm)
         ss = np.array([max(r["stump_steps_mm"]) if r.get("stump_steps_mm") else np.nan for r in ok])
+        sm = np.array([np.nanmax([c["max_mm"] for c in r["seam_steps"]]) if r.get("seam_steps") else np.nan for r in ok])
+        si = np.array([np.nanmax([c["intact_max_mm"] for c in r["seam_steps"]]) if r.get("seam_steps") else np.nan
+                       for r in ok])
+        seam = (f"{np.nanmedian(sm):.2f}, {int(np.sum(sm <= 1.0))} / {len(ok)} ({np.nanmedian(si):.2f})"
+                if np.isfinite(sm).any() else "-")
         print(f"| {meth} | {len(sel)} | {len(sel) - len(ok)} | {np.median([r['mean_mm'] for r in ok]):.2f} | "
               f"{100 * surf.mean():.0f} % | {np.nanmedian(h):.2f} | {100 * np.mean(h <= within_mm):.0f} % | "
               f"{np.nanmedian(c):.2f} | {100 * np.mean(c <= within_mm):.0f} % | {np.nanmedian(lb):.2f} | "
               f"{np.nanmedian(st):.2f} / {np.nanmax(st):.2f} | "
               f"{np.nanmedian(ss) if np.isfinite(ss).any() else float('nan'):.2f}, {int(np.sum(ss <= 1.0))} / {len(ok)} | "
-              f"{100 * allf.mean():.0f} % |")
+              f"{seam} | {100 * allf.mean():.0f} % |")
 
 
 def print_withheld(rows):
