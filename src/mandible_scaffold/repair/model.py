@@ -652,18 +652,17 @@ def _seam(section):
 # --------------------------------------------------------------------------- hole filling
 
 
-def _gap_planes(region: DefectRegion, M, uncovered=()):
+def _gap_planes(region: DefectRegion, M):
     """The two faces bounding what the mirror cannot cover, as (point, normal into gap,
-    covered_by_mirror, depth mm); a cut in ``uncovered`` (indices) is left to the loft whatever the
-    mirror reaches there."""
+    covered_by_mirror, depth mm)."""
     (pa, na), (pb, nb) = region.planes()
     A, t = np.asarray(M)[:3, :3], np.asarray(M)[:3, 3]
     out = []
-    for k, ((p, n), (q, m)) in enumerate((((pa, na), (pb, nb)), ((pb, nb), (pa, na)))):
+    for (p, n), (q, m) in (((pa, na), (pb, nb)), ((pb, nb), (pa, na))):
         mq = A @ q + t           # the other plane, reflected onto this side
         mm = A @ m
         depth = (mq - p) @ n     # how far into the region the mirror's healthy bone reaches
-        if k not in uncovered and depth > tol.MIRROR_COVER_MIN_DEPTH_MM and (mq - q) @ m > tol.MIRROR_COVER_MIN_DEPTH_MM:
+        if depth > tol.MIRROR_COVER_MIN_DEPTH_MM and (mq - q) @ m > tol.MIRROR_COVER_MIN_DEPTH_MM:
             mm = mm if (q - mq) @ mm > 0 else -mm
             out.append((mq, unit(mm), True, float(depth)))
         else:
@@ -873,33 +872,38 @@ def _morph_mirror_cover(mirror, region: DefectRegion, M, rs, report: dict):
     reflection), that cover is the other side's bone and its section differs from this stump's: the
     seam would step by that difference (2.3 mm on a real 45 mm symphysis gap). So the mirror is
     morphed onto the stump's section at every covered cut (:func:`_morph_at_both_cuts`, fading out as
-    for a lateral segment) and the loft starts from the morphed cover; where the morph is refused the
-    cut is left uncovered (the loft from the stump's own section). Returns (mirror, uncovered cut
-    indices); ``report["cover_morph"]`` says what was done at each cut."""
+    for a lateral segment) and the loft starts from the morphed cover. Where the morph is refused
+    (the mirror's section has a part the stump lacks: teeth or a crest the other side keeps) the
+    cover stays as it is, as the mirror path keeps it, and the note ``repair_seam_not_morphed``
+    says the seam may step there: left to the loft from the stump's own lower section, a real
+    symphysis that is as tall as the other side came out 4 mm short (HD95 3.2 -> 6.2 mm).
+    Returns the mirror; ``report["cover_morph"]`` says what was done at each cut."""
     if region.kind != "planes" or rs.fit == "none":
-        return mirror, ()
+        return mirror
     covered = [k for k, g in enumerate(_gap_planes(region, M)) if g[2]]
     if not covered:
-        return mirror, ()
+        return mirror
     out, info = _morph_at_both_cuts(mirror, region, rs, cuts=covered)
     per_cut = info["sections"]
-    uncovered = tuple(k for k in covered if not (info.get("applied") and per_cut[k].get("applied")))
     report["cover_morph"] = {"covered_cuts": covered, "applied": bool(info.get("applied")),
-                             "left_to_the_loft": list(uncovered), "sections": per_cut,
-                             **({"why": info["why"]} if "why" in info else {})}
-    return (out if info.get("applied") else mirror), uncovered
+                             "morphed_cuts": [k for k in covered if info.get("applied") and per_cut[k].get("applied")],
+                             "sections": per_cut, **({"why": info["why"]} if "why" in info else {})}
+    refused = {"sections": [per_cut[k] if k in covered else {} for k in range(len(per_cut))],
+               **({"why": info["why"]} if "why" in info else {})}
+    warns = _morph_warnings({"section_morph": refused, "stumps": (report.get("warp") or {}).get("stumps") or []})
+    if warns:
+        report["plane"]["warnings"] = list(report["plane"].get("warnings") or []) + warns
+    return out if info.get("applied") else mirror
 
 
-def _hole_fill_union(A, mm, grown, region: DefectRegion, M, defect_settings, rs, seams: list, report: dict,
-                     uncovered=()):
+def _hole_fill_union(A, mm, grown, region: DefectRegion, M, defect_settings, rs, seams: list, report: dict):
     """Position 3: the mirror where it covers, the rest bridged between the gap's stumps (loft, or a
-    Poisson surface on it); appends the covered gaps' seams to ``seams``; (shell, lost mm³, pieces).
-    ``uncovered``: cuts where the mirror's cover is not used (:func:`_morph_mirror_cover`)."""
+    Poisson surface on it); appends the covered gaps' seams to ``seams``; (shell, lost mm³, pieces)."""
     if region.kind != "planes":
         raise ConfigError("repair.method = hole_fill needs two defect.planes (the loft runs between two "
                           "stumps); a one-stump defect or a box is repaired by mirroring (repair.method: mirror)")
     # 1. what the mirror covers: mirrored bone whose source is healthy
-    gaps = _gap_planes(region, M, uncovered)
+    gaps = _gap_planes(region, M)
     pieces = [A]
     if sum(g[2] for g in gaps) > 0:
         Mr = _manifold_transform(region.manifold, M)
@@ -1122,9 +1126,8 @@ def repair_model(original: trimesh.Trimesh, defect_settings, repair_settings=Non
     mirror, M, region = _place_mirror(original, defect_settings, rs, plane, region0, report)
     plane, method = _confidence_and_branch(original, M, region, plane, rs, report)
 
-    uncovered = ()
     if method != "mirror":
-        mirror, uncovered = _morph_mirror_cover(mirror, region, M, rs, report)
+        mirror = _morph_mirror_cover(mirror, region, M, rs, report)
     om = to_manifold(original, "original mesh")
     mm = to_manifold(mirror, "mirror model")
     A = om - region.manifold
@@ -1134,8 +1137,7 @@ def repair_model(original: trimesh.Trimesh, defect_settings, repair_settings=Non
     if method == "mirror":
         shell, lost, ncomp = _mirror_union(A, mm, grown, report)
     else:
-        shell, lost, ncomp = _hole_fill_union(A, mm, grown, region, M, defect_settings, rs, seams, report,
-                                               uncovered)
+        shell, lost, ncomp = _hole_fill_union(A, mm, grown, region, M, defect_settings, rs, seams, report)
     rep, nsm = _smoothed_repair(shell, seams, rs, report)
     report.update(repair_volume_mm3=float(rep.volume), original_volume_mm3=float(original.volume),
                   discarded_volume_mm3=lost, n_components_before_keep=ncomp, seam_vertices_smoothed=nsm,
