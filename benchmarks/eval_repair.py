@@ -567,7 +567,16 @@ def main(argv=None):
     ap.add_argument("--skip-loft", action="store_true", help="midline: not the loft (with --shape-model: only the model)")
     ap.add_argument("--midline-widths", default="", help="comma list of midline cut widths, mm of arch centred on the "
                                                           "mid-sagittal plane (e.g. 30,35,40,45; default: the one 34 mm cut)")
+    ap.add_argument("--annotator-floor", action="store_true",
+                    help="midline: only the ground truth's own agreement: each mask's other annotator taken as the "
+                         "'repair' over the same gaps (--midline-widths, default 30,35,40,45), the same measures")
     args = ap.parse_args(argv)
+    if args.annotator_floor:
+        rows = annotator_floor([float(w) for w in (args.midline_widths or "30,35,40,45").split(",") if w])
+        print_shape_table(rows)
+        if args.json:
+            Path(args.json).write_text(json.dumps(rows, indent=1))
+        return 0
     if args.open_midline:
         rows = open_midline_case(args.open_midline, png=args.png)
         if args.json:
@@ -862,6 +871,40 @@ def open_midline_case(name: str, length_mm: float = 45.0, png: str = "/tmp/repai
         render([original, rep, intact], ["open mesh, imported", f"repair ({meth})", "intact"],
                Path(png) / f"open_midline_{name}_{meth}.png", region=region.mesh)
         print({k: (round(v, 2) if isinstance(v, float) else v) for k, v in row.items()}, flush=True)
+    return rows
+
+
+def annotator_floor(widths) -> list[dict]:
+    """The midline measures of the ground truth against itself: for every mask, the other annotator's
+    mask of the same patient (both drew each CT independently) taken as the 'repair' over gaps of
+    ``widths`` mm across the symphysis, placed as for the repairs, with the same measures (surface
+    distances over the region, symphysis height, chin projection, lower border). What no repair can be
+    measured to beat on these masks: the masks are ~1 x 1 x 2.5 mm, so a height is read on 2.5 mm slices,
+    and the two annotators differ by a slice or two at the symphysis of some patients."""
+    files = sorted(glob.glob(str(MASKS / "*.nrrd")))
+    meshes = {Path(f).stem.replace("validation_", ""): mask_mesh(f) for f in files}
+    rows = []
+    for name, intact in meshes.items():
+        ann, case = name.split("_", 1)
+        other = meshes.get(("radiographer" if ann == "oncologist" else "oncologist") + "_" + case)
+        if other is None:
+            continue
+        plane0 = find_symmetry_plane(intact)
+        s_a, c_a, t_a = arch_centreline(intact, plane0)
+        e_si = frame(plane0)[2]
+        arch_ = (s_a, c_a, unit(t_a - (t_a @ e_si)[:, None] * e_si))
+        for w in widths:
+            half = w / 2
+            planes = [dict(zip(("point", "normal"), (x.tolist() for x in at(*arch_, s0)))) for s0 in (-half, half)]
+            region = defect_region(intact, DefectSettings(planes=planes, side="midline"), plane0)
+            row = dict(case=name, defect="midline", method="other annotator", width_mm=w,
+                       **surface_metrics(other, intact, region),
+                       **shape_measures(other, intact, plane0, arch_, -half - 5.0, half + 5.0),
+                       stump_steps_mm=stump_steps(other, intact, arch_, half, e_si),
+                       seam_steps=seam_steps(other, intact, arch_, half))
+            rows.append(row)
+            print({k: (round(v, 2) if isinstance(v, float) else v) for k, v in row.items()
+                   if k not in ("seam_steps", "stump_steps_mm")}, flush=True)
     return rows
 
 
