@@ -567,6 +567,9 @@ def main(argv=None):
     ap.add_argument("--skip-loft", action="store_true", help="midline: not the loft (with --shape-model: only the model)")
     ap.add_argument("--midline-widths", default="", help="comma list of midline cut widths, mm of arch centred on the "
                                                           "mid-sagittal plane (e.g. 30,35,40,45; default: the one 34 mm cut)")
+    ap.add_argument("--shape-model-fit", choices=["modes", "mean"], default="modes",
+                    help="with --shape-model: repair.hole_fill.shape_model_fit (modes: fitted; mean: the mean shape "
+                         "posed and scaled, no modes)")
     ap.add_argument("--annotator-floor", action="store_true",
                     help="midline: only the ground truth's own agreement: each mask's other annotator taken as the "
                          "'repair' over the same gaps (--midline-widths, default 30,35,40,45), the same measures")
@@ -641,7 +644,8 @@ def main(argv=None):
                 t1 = time.time()
                 try:
                     sym = {"shape_model": args.shape_model_plane}
-                    rs = RepairSettings(hole_fill=HoleFillSettings(method=hf), fit=args.fit, symmetry=sym) if hf else \
+                    hfs = HoleFillSettings(method=hf, shape_model_fit=args.shape_model_fit) if hf else None
+                    rs = RepairSettings(hole_fill=hfs, fit=args.fit, symmetry=sym) if hf else \
                         RepairSettings(fit=args.fit, symmetry=sym)
                     if label == "given-plane":
                         rs = RepairSettings(fit=args.fit, plane={"point": plane0["point"], "normal": plane0["normal"]})
@@ -860,16 +864,18 @@ def open_midline_case(name: str, length_mm: float = 45.0, png: str = "/tmp/repai
     loo_shape_model(name)
     region = defect_region(intact, ds, plane0)
     rows = []
-    for meth in ("loft", "shape_model"):
-        rep, _, rpt = repair_model(original, ds, RepairSettings(hole_fill=HoleFillSettings(method=meth)))
-        row = dict(case=name, defect=f"open midline {length_mm:g} mm", method=meth, **surface_metrics(rep, intact, region),
+    for label, meth, fit in (("loft", "loft", "modes"), ("shape_model", "shape_model", "modes"),
+                             ("shape_model_mean", "shape_model", "mean")):
+        rep, _, rpt = repair_model(original, ds, RepairSettings(hole_fill=HoleFillSettings(method=meth,
+                                                                                          shape_model_fit=fit)))
+        row = dict(case=name, defect=f"open midline {length_mm:g} mm", method=label, **surface_metrics(rep, intact, region),
                    **shape_measures(rep, intact, plane0, arch_, -half - 5.0, half + 5.0))
         row.update(stump_steps_mm=stump_steps(rep, intact, arch_, half, e_si),
                    seam_steps=seam_steps(rep, intact, arch_, half),
                    fit_seconds=(rpt.get("shape_model") or {}).get("seconds"))
         rows.append(row)
-        render([original, rep, intact], ["open mesh, imported", f"repair ({meth})", "intact"],
-               Path(png) / f"open_midline_{name}_{meth}.png", region=region.mesh)
+        render([original, rep, intact], ["open mesh, imported", f"repair ({label})", "intact"],
+               Path(png) / f"open_midline_{name}_{label}.png", region=region.mesh)
         print({k: (round(v, 2) if isinstance(v, float) else v) for k, v in row.items()}, flush=True)
     return rows
 

@@ -84,6 +84,13 @@ def test_fit_rebuilds_the_part_left_out_from_the_bone_left(ref):
     assert info["seconds"] < 10.0
     with pytest.raises(QAError, match="points of bone left"):
         sm.fit_model(model, pts[:50])
+    # fit_modes False (repair.hole_fill.shape_model_fit: mean): the weights stay zero, the instance is
+    # the mean shape posed and scaled onto the bone; it misses the member's own shape by more
+    Xm, im = sm.fit_model(model, pts[~front_pts], excluded=excluded, fit_modes=False)
+    assert im["mahalanobis"] == 0.0 and not any(im["weights_sd"])
+    s, R, t = sm._umeyama(model.mean, Xm)
+    assert np.abs(s * model.mean @ R.T + t - Xm).max() < 1e-6
+    assert np.median(np.linalg.norm(Xm - truth, axis=1)[chin]) > np.median(err[chin]) + 0.2
 
 
 def test_real_midline_gap_filled_by_the_shape_model():

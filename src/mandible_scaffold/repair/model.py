@@ -970,7 +970,8 @@ def _shape_model_patch(base: trimesh.Trimesh, region: DefectRegion, secs, sw, de
     margin = tol.SHAPE_MODEL_FIT_MARGIN_MM
     pts, _ = trimesh.sample.sample_surface(base, tol.SHAPE_MODEL_FIT_POINTS, seed=rs.symmetry.seed + 21)
     pts = pts[~region.contains(pts, margin=margin)]
-    X, info = sm.fit_model(model, pts, excluded=lambda x: region.contains(x, margin=margin))
+    X, info = sm.fit_model(model, pts, excluded=lambda x: region.contains(x, margin=margin),
+                           fit_modes=rs.hole_fill.shape_model_fit == "modes")
     inst = trimesh.Trimesh(X, model.faces, process=False)
     if not inst.is_volume:
         raise QAError("hole filling (shape_model): the fitted mandible is not a closed volume; use "

@@ -232,7 +232,7 @@ def _pairs(X: np.ndarray, valid: np.ndarray, target: np.ndarray, tree_t, trim: f
 
 
 def fit_model(model: ShapeModel, target: np.ndarray, excluded=None, init=None,
-              iterations: int = tol.SHAPE_MODEL_FIT_ITERATIONS) -> tuple[np.ndarray, dict]:
+              iterations: int = tol.SHAPE_MODEL_FIT_ITERATIONS, fit_modes: bool = True) -> tuple[np.ndarray, dict]:
     """Fit the model to points of the bone left: similarity (rotation, scale, translation) and mode
     weights with a Mahalanobis prior (a Gaussian on the weights in standard deviations).
 
@@ -244,6 +244,7 @@ def fit_model(model: ShapeModel, target: np.ndarray, excluded=None, init=None,
     ``tol.SHAPE_MODEL_FIT_TRIM`` (robust to what the model has and the bone lacks), the similarity by
     Umeyama, then the weights by ridge least squares in the model frame, each pair weighted so the
     data count as one observation per vertex with noise ``tol.SHAPE_MODEL_FIT_NOISE_MM``.
+    ``fit_modes`` False: the weights stay zero (the mean shape, posed and scaled onto the bone).
 
     Returns (vertices (p, 3) LPS mm, info: weights b, scale, RMS of the pairs, rounds, seconds)."""
     import time
@@ -276,7 +277,7 @@ def fit_model(model: ShapeModel, target: np.ndarray, excluded=None, init=None,
                           "defect planes or use repair.hole_fill.method: loft")
         vi, y = _pairs(X, valid, target, tree_t, tol.SHAPE_MODEL_FIT_TRIM)
         s, R, t = _umeyama(Y[vi], y)
-        if it >= tol.SHAPE_MODEL_FIT_RIGID_ROUNDS:
+        if fit_modes and it >= tol.SHAPE_MODEL_FIT_RIGID_ROUNDS:
             yl = (y - t) @ R / s                                                 # model frame
             rows = (3 * vi[:, None] + np.arange(3)[None, :]).ravel()
             A = Phi[rows]
