@@ -42,22 +42,32 @@ np.savez(sys.argv[4], v=np.asarray(r.v), f=np.asarray(r.f), porosity=r.porosity)
 '''
 
 OURS = r'''
-import sys, json, numpy as np, trimesh
+import sys, time
+t0 = time.perf_counter()
+import json, numpy as np
+from mandible_scaffold.meshqa import read_stl_solid
 from mandible_scaffold.scaffold import lattice as L
-m = trimesh.load(sys.argv[1])
+t1 = time.perf_counter()
+m = read_stl_solid(sys.argv[1], "scaffold")          # the scaffold stage's reader (pipeline.run_scaffold)
+t2 = time.perf_counter()
 s = {"kind": "gyroid", "tpms": {"form": sys.argv[3], "period_mm": float(sys.argv[2]), "porosity": float(sys.argv[4])}}
 if sys.argv[6] != "default":
     s["tpms"]["chord_tolerance_mm"] = float(sys.argv[6])
-sc, _, rep = L.make_scaffold(m, s, with_negative=False)
+sc, _, rep = L.make_scaffold(m, s, with_negative=False, as_arrays=True)
+rep["process_s"] = {"imports": round(t1 - t0, 4), "read_stl": round(t2 - t1, 4),
+                    "make_scaffold": round(time.perf_counter() - t2, 4)}
+rep["modules_imported"] = sorted(k for k in ("trimesh", "scipy.ndimage", "scipy.spatial", "scipy.sparse", "pymeshlab")
+                                 if k in sys.modules)
 np.savez(sys.argv[5], v=sc.vertices, f=sc.faces, c=rep["unit_cell"]["isovalue"], origin=rep["origin_lattice_mm"],
          form=sys.argv[3], report=json.dumps({k: rep[k] for k in ("method", "porosity_mesh", "shells", "timings_s",
-                                                                   "unit_cell", "cells", "memory_estimate")}))
+                                                                   "unit_cell", "cells", "memory_estimate",
+                                                                   "process_s", "modules_imported")}))
 '''
 
 
-def run(cmd: list[str]) -> dict:
+def run(cmd: list[str], env: dict | None = None) -> dict:
     t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd)
+    proc = subprocess.Popen(cmd, env=None if env is None else {**os.environ, **env})
     _, status, usage = os.wait4(proc.pid, 0)
     if os.waitstatus_to_exitcode(status) != 0:
         raise SystemExit(f"{cmd[0]} failed ({status})")
@@ -153,15 +163,22 @@ def main(argv=None) -> None:
     res["ours"] = []
     for ct in a.chord_tolerance:
         tag = "default" if ct is None else f"{ct:g}"
-        npz = out / ("ours.npz" if ct is None else f"ours_ct{tag}.npz")
-        r = run([sys.executable, "-c", OURS, a.prosthesis, str(a.period), a.form, str(porosity), str(npz), tag])
-        r["report"] = json.loads(str(np.load(npz)["report"]))
-        r["chord_tolerance_mm"] = r["report"]["unit_cell"].get("chord_tolerance_mm", ct)
-        r["surface_error"] = surface_error(prosthesis, npz, a.period)
-        r["speedup_whole_process"] = round(res["pyscaffolder"]["wall_s"] / r["wall_s"], 2)
-        res["ours"].append(r)
-        print(json.dumps({k: r[k] for k in ("chord_tolerance_mm", "wall_s", "peak_mb", "speedup_whole_process",
-                                            "surface_error")}), flush=True)
+        # the unit-cell cache (scaffold/cell_cache.py) in a fresh folder: the first run solves and
+        # stores the cell (cold), the second reads it (warm), as every later case of a study does
+        cache = Path(tempfile.mkdtemp(prefix=f"cells_{tag}_", dir=out))
+        for state in ("cold", "warm"):
+            npz = out / (f"ours_{state}.npz" if ct is None else f"ours_ct{tag}_{state}.npz")
+            r = run([sys.executable, "-c", OURS, a.prosthesis, str(a.period), a.form, str(porosity), str(npz), tag],
+                    env={"MANDIBLE_SCAFFOLD_CELL_CACHE": str(cache)})
+            r["cache"] = state
+            r["report"] = json.loads(str(np.load(npz)["report"]))
+            r["cache_status"] = r["report"]["unit_cell"]["isovalue_solve"].get("cache", {}).get("status")
+            r["chord_tolerance_mm"] = r["report"]["unit_cell"].get("chord_tolerance_mm", ct)
+            r["surface_error"] = surface_error(prosthesis, npz, a.period)
+            r["speedup_whole_process"] = round(res["pyscaffolder"]["wall_s"] / r["wall_s"], 2)
+            res["ours"].append(r)
+            print(json.dumps({k: r[k] for k in ("chord_tolerance_mm", "cache", "cache_status", "wall_s", "peak_mb",
+                                                "speedup_whole_process", "surface_error")}), flush=True)
     print(json.dumps(res, indent=1))
     (out / "bench_tpms.json").write_text(json.dumps(res, indent=1))
 

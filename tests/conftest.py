@@ -45,3 +45,17 @@ def cthead_array(cthead_dir) -> np.ndarray:
     assert len(files) == 113
     slices = [np.fromfile(f, dtype=">i2").reshape(256, 256).T for f in files]
     return np.stack(slices, axis=2).astype(np.int16)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _tpms_cell_cache(tmp_path_factory):
+    """The persistent TPMS cell cache in a session folder, never the user's (tests stay hermetic)."""
+    import os
+
+    old = os.environ.get("MANDIBLE_SCAFFOLD_CELL_CACHE")
+    os.environ["MANDIBLE_SCAFFOLD_CELL_CACHE"] = str(tmp_path_factory.mktemp("tpms_cells"))
+    yield
+    if old is None:
+        os.environ.pop("MANDIBLE_SCAFFOLD_CELL_CACHE", None)
+    else:
+        os.environ["MANDIBLE_SCAFFOLD_CELL_CACHE"] = old

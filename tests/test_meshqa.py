@@ -332,3 +332,24 @@ def test_vertices_an_stl_would_weld_are_moved_apart():
     # nothing to weld: the same array back
     V3, moved = separate_float32_coincident(np.asarray(a.vertices), np.asarray(a.faces))
     assert moved == 0 and np.array_equal(V3, a.vertices)
+
+
+
+def test_read_stl_solid_gives_trimesh_load_s_arrays(tmp_path):
+    """The scaffold stage reads its prosthesis without trimesh: the same arrays trimesh.load gives."""
+    import trimesh
+
+    from mandible_scaffold.meshqa import read_stl_solid, write_mesh
+    from mandible_scaffold.scaffold.lattice import bone_like_solid
+
+    mesh = bone_like_solid(subdivisions=4)
+    stl = tmp_path / "p.stl"
+    write_mesh(mesh, stl)
+    V, F = read_stl_solid(stl, "scaffold")
+    ref = trimesh.load(stl, force="mesh", process=True)
+    assert V.dtype == np.float64 and F.dtype == np.int64
+    assert np.array_equal(V, ref.vertices) and np.array_equal(F, ref.faces)
+    ascii_stl = tmp_path / "a.stl"
+    ascii_stl.write_text(trimesh.exchange.stl.export_stl_ascii(ref))     # not binary: through trimesh
+    V2, F2 = read_stl_solid(ascii_stl, "scaffold")
+    assert len(F2) == len(F) and np.allclose(V2[F2], V[F], atol=1e-5)

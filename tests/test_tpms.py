@@ -140,6 +140,52 @@ def test_tpms_scaffold_is_the_exact_boolean_and_hits_the_porosity():
     assert scaffold.volume == pytest.approx(plain.volume(), rel=1e-9)
 
 
+def test_arrays_in_and_out_give_the_trimesh_path_s_scaffold():
+    P = L.bone_like_solid(subdivisions=4)
+    settings = {"kind": "gyroid", "tpms": {"form": "skeletal", "period_mm": 3.0, "porosity": 0.5}}
+    sc, _, rep = L.make_scaffold(P, settings, with_negative=False)
+    arr, _, rep2 = L.make_scaffold((P.vertices, P.faces), settings, with_negative=False, as_arrays=True)
+    assert isinstance(arr, L.MeshArrays)
+    assert np.array_equal(arr.vertices, sc.vertices) and np.array_equal(arr.faces, sc.faces)
+    assert rep2["porosity_mesh"] == rep["porosity_mesh"]
+    # the prosthesis check: edge pairing, volume, manifold3d status (trimesh's is_volume, not rerun)
+    assert "trimesh is_volume" not in rep["checks"]["prosthesis"]["checks"]
+    assert rep["checks"]["prosthesis"]["manifold_status"] == "NoError"
+    with pytest.raises(L.InputError, match="expected a non-empty triangle mesh"):
+        L.make_scaffold((P.vertices, np.zeros((0, 3), int)), settings)
+    bad = P.faces.copy()
+    bad[0] = bad[0][::-1]                                   # one triangle turned over
+    with pytest.raises(L.InputError, match="prosthesis"):
+        L.make_scaffold((P.vertices, bad), settings)
+
+
+def test_a_warm_tpms_process_imports_neither_trimesh_nor_scipy_ndimage_or_spatial(tmp_path):
+    """The bench's whole-process path (stage reader, arrays in and out, cached cell) stays lean:
+    trimesh (0.5-0.9 s), scipy.ndimage (0.2-0.4 s), scipy.spatial (0.2 s) are not imported."""
+    import subprocess
+    import sys
+
+    from mandible_scaffold.meshqa import write_mesh
+
+    P = L.bone_like_solid(subdivisions=4)
+    stl = tmp_path / "p.stl"
+    write_mesh(P, stl)
+    code = ("import sys\nfrom mandible_scaffold.meshqa import read_stl_solid\n"
+            "from mandible_scaffold.scaffold import lattice as L\n"
+            "s = {'kind': 'gyroid', 'tpms': {'form': 'skeletal', 'period_mm': 3.0, 'porosity': None, 'isovalue': 0.1}}\n"
+            f"sc, _, rep = L.make_scaffold(read_stl_solid({str(stl)!r}, 'scaffold'), s, with_negative=False, "
+            "as_arrays=True)\n"
+            "print(rep['unit_cell']['isovalue_solve']['cache']['status'], len(sc.faces), "
+            "*[m for m in ('trimesh', 'scipy.ndimage', 'scipy.spatial') if m in sys.modules])\n")
+    env = {**__import__("os").environ, "MANDIBLE_SCAFFOLD_CELL_CACHE": str(tmp_path / "cells")}
+    out = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+           for _ in range(2)]
+    assert all(o.returncode == 0 for o in out), out[-1].stderr
+    cold, warm = (o.stdout.split() for o in out)
+    assert cold[0] == "miss" and warm[0] == "hit" and cold[1] == warm[1]
+    assert warm[2:] == [], warm        # nothing heavy imported on the warm path
+
+
 @pytest.fixture(scope="module")
 def sample_prosthesis(tmp_path_factory):
     """The phantom_left prosthesis (phantom_left_gyroid has the same anatomy, defect and planes):

@@ -15,7 +15,6 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-import trimesh
 from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import connected_components
 
@@ -563,6 +562,8 @@ def snap_to_stl_precision(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     QA written next to an STL is true of the STL (its volume to the last bit). Returns ``mesh``
     itself when nothing changes.
     """
+    import trimesh      # imported where used: a process reading STLs as arrays needs none of it
+
     uniq, inverse = weld_float32(mesh.vertices)
     if len(uniq) == len(mesh.vertices):
         V = np.asarray(mesh.vertices)
@@ -656,6 +657,27 @@ def read_stl_arrays(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, by
     return uniq, inverse.reshape(-1, 3), raw
 
 
+def read_stl_solid(path: str | os.PathLike, stage: str) -> tuple[np.ndarray, np.ndarray]:
+    """A stage's input mesh as ``(vertices (n, 3) float64, faces (m, 3) int64)``: a binary STL by
+    :func:`read_stl_arrays` (bit-identical corners welded in order of first use, which for the
+    float32 STLs the stages write are the arrays ``trimesh.load(path, process=True)`` gives, without
+    importing trimesh), any other file by trimesh."""
+    from mandible_scaffold.errors import InputError
+
+    try:
+        v, f, _ = read_stl_arrays(path)
+    except InputError:
+        import trimesh
+
+        mesh = trimesh.load(path, force="mesh", process=True)
+        if not isinstance(mesh, trimesh.Trimesh):
+            raise InputError(f"{path}: no triangle mesh in the file ({stage} input)") from None
+        v, f = mesh.vertices, mesh.faces
+    if len(f) == 0:
+        raise InputError(f"{path}: no triangle mesh in the file ({stage} input)")
+    return np.asarray(v, np.float64), np.asarray(f, np.int64)
+
+
 def read_stl_welded(path: str | os.PathLike, arrays: str | os.PathLike | None = None
                     ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`read_stl_arrays` without the bytes, remembered per file (path, size, mtime) for the
@@ -738,6 +760,8 @@ def stl_read_order(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     """The mesh with its vertices renumbered in the order of first use by the faces: the order in
     which :func:`read_stl_arrays` welds the STL :func:`write_mesh` writes of it (the triangle
     records, and so the STL bytes, do not change). The mesh itself when already in that order."""
+    import trimesh
+
     F = np.asarray(mesh.faces, np.int64)
     nv = len(mesh.vertices)
     perm = np.argsort(first_use(F.ravel(), nv), kind="stable")

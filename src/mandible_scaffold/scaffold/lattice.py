@@ -44,11 +44,8 @@ from typing import Any, Optional, Union
 
 import manifold3d as m3d
 import numpy as np
-import scipy.ndimage as ndi
-import trimesh
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
-from scipy.spatial.transform import Rotation
 
 from mandible_scaffold import tolerances as tol
 from mandible_scaffold.errors import ConfigError, InputError, QAError
@@ -70,7 +67,7 @@ def _to_manifold(vertices: np.ndarray, faces: np.ndarray, error=QAError) -> m3d.
         raise error(f"manifold3d refuses the mesh ({len(faces)} triangles): {exc}") from None
 
 
-def checked_solid(vertices: np.ndarray, faces: np.ndarray, name: str, *, error=InputError):
+def checked_solid(vertices: np.ndarray, faces: np.ndarray, name: str, *, error=InputError, use_trimesh: bool = True):
     """``(Manifold, check_solid info)`` of an input solid; a mesh manifold3d refuses raises ``error``
     naming what is wrong with it (open edges, winding: :func:`check_solid`'s words) before
     manifold3d's own terse reason (4.0 refuses in the constructor)."""
@@ -79,7 +76,7 @@ def checked_solid(vertices: np.ndarray, faces: np.ndarray, name: str, *, error=I
     except error as refused:
         check_solid(vertices, faces, name, error=error, use_trimesh=True)
         raise error(f"{name}: {refused}") from None
-    return man, check_solid(vertices, faces, name, error=error, manifold=man, use_trimesh=True)
+    return man, check_solid(vertices, faces, name, error=error, manifold=man, use_trimesh=use_trimesh)
 
 
 def _from_manifold(man: m3d.Manifold) -> tuple[np.ndarray, np.ndarray]:
@@ -131,6 +128,8 @@ def check_solid(vertices: np.ndarray, faces: np.ndarray, name: str, *, error=QAE
         problems.append("non-finite vertex coordinates")
     checks = ["edge pairing (watertight + winding consistent)", "volume > 0"]
     if use_trimesh and nf <= tol.LATTICE_FULL_CHECK_MAX_TRIANGLES:
+        import trimesh
+
         checks.append("trimesh is_volume")
         tm = trimesh.Trimesh(vertices, faces, process=False)
         if not tm.is_watertight:
@@ -199,6 +198,8 @@ def bone_like_solid(size_mm=(50.0, 30.0, 20.0), exponent: float = SAMPLE_EXPONEN
     manifold); ``subdivisions=6`` gives 81 920 triangles and 12.797 cm^3.
     """
     a, b, c = (0.5 * float(s) for s in size_mm)
+    import trimesh
+
     ico = trimesh.creation.icosphere(subdivisions=subdivisions)
     u = ico.vertices
     p = float(exponent)
@@ -573,6 +574,8 @@ class NegativeCells:
         else:
             cell = unit_cell(s.radius_mm, s.spacing_mm, s.segments)
             til = tile_cells(cell, np.asarray(self.cells, np.int64), np.asarray(self.origin, float), caps=True)
+        import trimesh
+
         R = np.asarray(self.frame_axes, float)
         V = til.vertices @ R.T if not np.array_equal(R, np.eye(3)) else til.vertices
         return trimesh.Trimesh(V, til.faces, process=False)
@@ -640,10 +643,16 @@ def lattice_rotation(settings: LatticeSettings, prosthesis: Optional[trimesh.Tri
     if settings.frame == "world":
         return np.eye(3)
     if settings.frame == "rotation":
+        from scipy.spatial.transform import Rotation
+
         return Rotation.from_euler("xyz", settings.rotation_deg, degrees=True).as_matrix()
     if prosthesis is None:
         raise ConfigError("lattice.frame 'principal' needs the prosthesis (its principal axes of inertia); "
                           "use make_scaffold, or frame 'world' / 'rotation' for a bare negative")
+    if not hasattr(prosthesis, "principal_inertia_vectors"):     # arrays: trimesh's inertia all the same
+        import trimesh
+
+        prosthesis = trimesh.Trimesh(*_mesh_arrays(prosthesis, "prosthesis"), process=False)
     vecs = np.asarray(prosthesis.principal_inertia_vectors, float)   # rows, ascending moments
     R = vecs.T.copy()
     if np.linalg.det(R) < 0:
@@ -709,6 +718,41 @@ def _surface_cell_mask(tri: np.ndarray, origin: np.ndarray, t: float, margin: fl
     return surf
 
 
+def label6(mask: np.ndarray) -> tuple[np.ndarray, int]:
+    """6-connected components of a 3-D bool grid, as ``scipy.ndimage.label`` gives them (labels
+    1..n numbered in C order of each component's first cell, 0 off the mask).
+
+    Minimum-index propagation to the six neighbours with pointer jumping, on the cell grid (10^3 to
+    10^5 cells here): no scipy.ndimage import (0.2-0.4 s) in a process that needs nothing else of it."""
+    m = np.asarray(mask, bool)
+    n = m.size
+    lab = np.where(m.ravel(), np.arange(n), n)
+    idx = np.arange(n).reshape(m.shape)
+    pairs = []
+    for ax in range(3):                     # face-adjacent pairs inside the mask, as flat indices
+        a = np.take(idx, range(m.shape[ax] - 1), axis=ax).ravel()
+        b = np.take(idx, range(1, m.shape[ax]), axis=ax).ravel()
+        both = m.ravel()[a] & m.ravel()[b]
+        pairs.append((a[both], b[both]))
+    a = np.concatenate([p[0] for p in pairs])
+    b = np.concatenate([p[1] for p in pairs])
+    while True:
+        lo = np.minimum(lab[a], lab[b])
+        new = lab.copy()
+        np.minimum.at(new, a, lo)
+        np.minimum.at(new, b, lo)
+        on = new < n
+        new[on] = new[new[on]]              # pointer jumping: a root's label is its own index
+        if np.array_equal(new, lab):
+            break
+        lab = new
+    roots = lab < n
+    first = np.unique(lab[roots])           # each component's smallest (first in C order) cell
+    out = np.zeros(n, np.int64)
+    out[roots] = np.searchsorted(first, lab[roots]) + 1
+    return out.reshape(m.shape), int(len(first))
+
+
 def classify_cells(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray, t: float) -> dict:
     """Surface and interior cells of a closed mesh given in the lattice frame.
 
@@ -724,17 +768,18 @@ def classify_cells(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray, 
     i0, i1 = i0 - 1, i1 + 1                       # one layer of outside cells all round
     shape = i1 - i0 + 1
     surf = _surface_cell_mask(vertices[faces], origin, t, margin, i0, shape)
-    lab, nlab = ndi.label(~surf)
+    lab, nlab = label6(~surf)
     inside = np.zeros(nlab + 1, bool)
     border = np.unique(np.concatenate([lab[0].ravel(), lab[-1].ravel(), lab[:, 0].ravel(), lab[:, -1].ravel(),
                                        lab[:, :, 0].ravel(), lab[:, :, -1].ravel()]))
     enclosed = [L for L in range(1, nlab + 1) if L not in set(border.tolist())]
     if enclosed:                      # regions touching the padded border are outside for sure
         probes, owners = [], []
-        slices = ndi.find_objects(lab)
+        cells_of = np.argwhere(lab > 0)           # C order, as each region's own argwhere gives them
+        by_label = np.argsort(lab[tuple(cells_of.T)], kind="stable")
+        starts = np.searchsorted(lab[tuple(cells_of[by_label].T)], np.arange(1, nlab + 2))
         for L in enclosed:
-            sl = slices[L - 1]
-            idx = np.argwhere(lab[sl] == L) + np.array([s.start for s in sl])
+            idx = cells_of[by_label[starts[L - 1]:starts[L]]]
             pick = idx[np.linspace(0, len(idx) - 1, min(len(idx), tol.LATTICE_INSIDE_PROBES)).astype(int)]
             probes.append(pick)
             owners.append(np.full(len(pick), L))
@@ -884,6 +929,8 @@ def build_negative(bounds_min, bounds_max, settings: SettingsLike) -> trimesh.Tr
     cells = np.stack(np.meshgrid(*[np.arange(a, b + 1) for a, b in zip(i0, i1)], indexing="ij"), -1).reshape(-1, 3)
     til = tile_cells(cell, cells, origin, caps=True)
     V = til.vertices @ lattice_rotation(s).T if s.frame == "rotation" else til.vertices
+    import trimesh
+
     return trimesh.Trimesh(V, til.faces, process=False)
 
 
@@ -912,7 +959,7 @@ def build_negative_plain(bounds_min, bounds_max, settings: SettingsLike) -> m3d.
     return m3d.Manifold.batch_boolean(plain_prisms(i0, i1, origin, s), m3d.OpType.Add)
 
 
-def make_scaffold_plain(prosthesis: trimesh.Trimesh, settings: SettingsLike) -> m3d.Manifold:
+def make_scaffold_plain(prosthesis, settings: SettingsLike) -> m3d.Manifold:
     """Reference: prosthesis minus every long channel over its bounding box, one manifold3d batch
     subtraction (the plain method the tiling is measured against). World frame only."""
     s = parse_lattice(settings)
@@ -1061,15 +1108,37 @@ class _Laps:
         self.t0 = time.perf_counter()
 
 
-def _prepare(prosthesis, s: LatticeSettings, name: str, laps: _Laps) -> dict:
+def _mesh_arrays(mesh, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(vertices (n, 3) float64, faces (m, 3) int64)`` of a mesh given as a trimesh.Trimesh (or any
+    object with ``vertices`` and ``faces``) or a ``(vertices, faces)`` pair; InputError otherwise."""
+    try:
+        V, F = (mesh.vertices, mesh.faces) if hasattr(mesh, "faces") else mesh
+        V, F = np.asarray(V, np.float64), np.asarray(F, np.int64)
+    except (TypeError, ValueError):
+        V = F = None
+    if V is None or V.ndim != 2 or V.shape[1:] != (3,) or F.ndim != 2 or F.shape[1:] != (3,) or len(F) == 0:
+        raise InputError(f"{name}: expected a non-empty triangle mesh (a trimesh.Trimesh or (vertices (n, 3), "
+                         f"faces (m, 3))), got {type(mesh).__name__}")
+    return V, F
+
+
+@dataclass
+class MeshArrays:
+    """A scaffold as its arrays (``make_scaffold(..., as_arrays=True)``): ``vertices`` (n, 3) mm,
+    ``faces`` (m, 3), outward; the same mesh the trimesh.Trimesh of the default return holds."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+
+
+def _prepare(prosthesis, s: LatticeSettings, name: str, laps: _Laps, use_trimesh: bool = True) -> dict:
     """Check the prosthesis and place the lattice: its mesh arrays, Manifold and check record, the
-    lattice frame R (columns: axes in world), the vertices in that frame and the node origin."""
-    if not isinstance(prosthesis, trimesh.Trimesh) or len(prosthesis.faces) == 0:
-        raise InputError(f"{name}: expected a non-empty trimesh.Trimesh, got {type(prosthesis).__name__}")
-    Pv = np.asarray(prosthesis.vertices, np.float64)
-    Pf = np.asarray(prosthesis.faces, np.int64)
+    lattice frame R (columns: axes in world), the vertices in that frame and the node origin.
+    ``use_trimesh``: :func:`checked_solid` also runs trimesh's ``is_volume`` (the same predicate as
+    its own checks, a second implementation)."""
+    Pv, Pf = _mesh_arrays(prosthesis, name)
     laps.t0 = time.perf_counter()
-    pm, p_info = checked_solid(Pv, Pf, name)
+    pm, p_info = checked_solid(Pv, Pf, name, use_trimesh=use_trimesh)
     laps.lap("check_prosthesis")
     R = lattice_rotation(s, prosthesis)
     rotated = not np.array_equal(R, np.eye(3))
@@ -1129,7 +1198,7 @@ def _cartesian_interior(S_v, S_f, r_info, Lm, cell, cls, surf_cells, int_cells, 
             inner = None
     if glued is not None:
         verts, faces, n_res_faces, iface = glued
-        lab, _ = ndi.label(cls["interior"])
+        lab, _ = label6(cls["interior"])
         inner_cluster = lab[tuple((int_cells - cls["offset"]).T)] - 1
     else:
         verts, faces, n_res_faces, iface, inner_cluster = S_v, S_f, len(S_f), None, np.zeros(0, np.int64)
@@ -1166,14 +1235,19 @@ def _drop_shells(verts, faces, face_shell, shell_vol, p_solids: int):
                           "slivers": int(len(slivers)), "slivers_volume_mm3": sliver_vol}
 
 
-def _final_solid(verts, faces, name: str, check_result: bool, laps: _Laps):
-    """The scaffold trimesh and its check record (closedness left to the caller's QA without ``check_result``)."""
+def _final_solid(verts, faces, name: str, check_result: bool, laps: _Laps, as_arrays: bool = False):
+    """The scaffold trimesh (:class:`MeshArrays` with ``as_arrays``) and its check record (closedness
+    left to the caller's QA without ``check_result``)."""
     if check_result:
         s_info = check_solid(verts, faces, f"scaffold of {name}")
     else:   # the caller's mesh QA checks closedness; the volume is still needed here
         s_info = {"triangles": int(len(faces)), "volume_mm3": signed_volume(verts, faces),
                   "checks": ["volume (closedness left to the caller's mesh QA)"]}
     laps.lap("check_scaffold")
+    if as_arrays:
+        return MeshArrays(verts, faces), s_info
+    import trimesh
+
     return trimesh.Trimesh(verts, faces, process=False), s_info
 
 
@@ -1200,9 +1274,9 @@ def _common_report(s, prep, name, p_info, s_info, sh, p_solids, p_cavities, laps
     return out, warnings
 
 
-def make_scaffold(prosthesis: trimesh.Trimesh, settings: SettingsLike, *, with_negative: Union[bool, str] = True,
+def make_scaffold(prosthesis, settings: SettingsLike, *, with_negative: Union[bool, str] = True,
                   name: str = "prosthesis", check_result: bool = True, memory_limit_gb: Optional[float] = None,
-                  memory_limit_source: str = "memory_limit_gb"):
+                  memory_limit_source: str = "memory_limit_gb", as_arrays: bool = False):
     """Scaffold = prosthesis − lattice negative; returns ``(scaffold, negative, report)``.
 
     ``negative``: with ``with_negative=True`` the tiled union of the channels over every cell
@@ -1217,11 +1291,16 @@ def make_scaffold(prosthesis: trimesh.Trimesh, settings: SettingsLike, *, with_n
     memory is estimated (:func:`estimate_memory`) and, when above ``memory_limit_gb`` (default:
     ``lattice.max_memory_gb``, or no limit), refused with a :class:`ConfigError` that names the
     estimate, the limit (``memory_limit_source``) and what to change.
+
+    ``prosthesis``: a trimesh.Trimesh or a ``(vertices, faces)`` pair. ``as_arrays``: the scaffold as
+    :class:`MeshArrays` instead of a trimesh.Trimesh (the same arrays; a TPMS lattice then runs
+    without importing trimesh, 0.5-0.9 s of a process's start).
     """
     s = parse_lattice(settings)
     if s.kind != "cartesian":
         return make_tpms_scaffold(prosthesis, s, with_negative=with_negative, name=name, check_result=check_result,
-                                  memory_limit_gb=memory_limit_gb, memory_limit_source=memory_limit_source)
+                                  memory_limit_gb=memory_limit_gb, memory_limit_source=memory_limit_source,
+                                  as_arrays=as_arrays)
     laps = _Laps()
     r, t, n = s.radius_mm, s.spacing_mm, s.segments
     prep = _prepare(prosthesis, s, name, laps)
@@ -1250,7 +1329,7 @@ def make_scaffold(prosthesis: trimesh.Trimesh, settings: SettingsLike, *, with_n
     if rotated:
         verts = verts @ R.T
     laps.lap("shells")
-    scaffold, s_info = _final_solid(verts, faces, name, check_result, laps)
+    scaffold, s_info = _final_solid(verts, faces, name, check_result, laps, as_arrays)
     negative = None
     allc = np.concatenate([surf_cells, int_cells]) if len(int_cells) else surf_cells
     neg_volume = len(allc) * cell.volume      # cells' solids have disjoint interiors
@@ -1271,7 +1350,7 @@ def make_scaffold(prosthesis: trimesh.Trimesh, settings: SettingsLike, *, with_n
                   "bounding_box": int(np.prod(cls["shape"] - 2))},
         "estimate": est, "memory_estimate": mem,
         "triangles": {"prosthesis": int(len(Pf)), "boolean_negative": int(len(til_s.faces)),
-                      "negative": int(len(negative.faces)) if isinstance(negative, trimesh.Trimesh) else None,
+                      "negative": None if negative is None or isinstance(negative, NegativeCells) else int(len(negative.faces)),
                       "scaffold": int(len(faces))},
         **common, "volume_negative_mm3": neg_volume,
         "checks": {"prosthesis": prep["p_info"], "negative": n_info, "boolean_result": asm["r_info"],
@@ -1284,9 +1363,11 @@ def make_scaffold(prosthesis: trimesh.Trimesh, settings: SettingsLike, *, with_n
 
 
 def _tpms_cell(s: LatticeSettings):
-    from mandible_scaffold.scaffold import tpms
+    """The solved unit cell and its isovalue record, through the persistent cell cache
+    (:mod:`mandible_scaffold.scaffold.cell_cache`: ``solve["cache"]`` says hit, miss or recomputed)."""
+    from mandible_scaffold.scaffold import cell_cache
 
-    return tpms.cell_for_settings(s)
+    return cell_cache.cell_for_settings(s)
 
 
 def _tpms_plan(s: LatticeSettings, cell, cls: dict, n_prosthesis_faces: int) -> tuple:
@@ -1441,9 +1522,21 @@ def _tpms_assemble(S_v, S_f, r_info, Lm, cell, surf_cells, int_cells, surface, i
     return verts, faces, method, r_info
 
 
-def make_tpms_scaffold(prosthesis: trimesh.Trimesh, settings: SettingsLike, *, with_negative: Union[bool, str] = True,
+def _cell_cache_warnings(record: dict) -> list:
+    """A cache entry that could not be used (it was recomputed, never trusted): the warning."""
+    if record.get("status") != "recomputed":
+        return []
+    from mandible_scaffold.checks import warning
+
+    return [warning("tpms_cell_cache_unreadable",
+                    f"the cached TPMS unit cell {record.get('path')} could not be used ({record.get('reason')}); it "
+                    f"was recomputed and the entry rewritten. Nothing to do unless it recurs: then check the disk, "
+                    f"or set MANDIBLE_SCAFFOLD_CELL_CACHE to another directory (or off)")]
+
+
+def make_tpms_scaffold(prosthesis, settings: SettingsLike, *, with_negative: Union[bool, str] = True,
                        name: str = "prosthesis", check_result: bool = True, memory_limit_gb: Optional[float] = None,
-                       memory_limit_source: str = "memory_limit_gb"):
+                       memory_limit_source: str = "memory_limit_gb", as_arrays: bool = False):
     """Scaffold = prosthesis − TPMS pore phase, as :func:`make_scaffold` builds the Cartesian one.
 
     The unit cell (:mod:`mandible_scaffold.scaffold.tpms`) is meshed once to the chord tolerance,
@@ -1458,9 +1551,12 @@ def make_tpms_scaffold(prosthesis: trimesh.Trimesh, settings: SettingsLike, *, w
     if s.tpms.grading is not None:
         return make_graded_tpms_scaffold(prosthesis, s, with_negative=with_negative, name=name,
                                          check_result=check_result, memory_limit_gb=memory_limit_gb,
-                                         memory_limit_source=memory_limit_source)
+                                         memory_limit_source=memory_limit_source, as_arrays=as_arrays)
     laps = _Laps()
-    prep = _prepare(prosthesis, s, name, laps)
+    # the prosthesis is checked by edge pairing, signed volume, finiteness and manifold3d status():
+    # together trimesh's is_volume (watertight, winding consistent, finite, volume > 0), so its second
+    # implementation is not run (nor trimesh imported) here
+    prep = _prepare(prosthesis, s, name, laps, use_trimesh=False)
     Pf, pm, R, rotated, Lv, origin = (prep[k] for k in ("Pf", "pm", "R", "rotated", "Lv", "origin"))
     cell, solve = _tpms_cell(s)
     laps.lap("unit_cell")
@@ -1481,7 +1577,7 @@ def make_tpms_scaffold(prosthesis: trimesh.Trimesh, settings: SettingsLike, *, w
     if rotated:
         verts = verts @ R.T
     laps.lap("shells")
-    scaffold, s_info = _final_solid(verts, faces, name, check_result, laps)
+    scaffold, s_info = _final_solid(verts, faces, name, check_result, laps, as_arrays)
     allc = np.concatenate([surf_cells, int_cells]) if len(int_cells) else surf_cells
     negative = None
     if with_negative:
@@ -1492,6 +1588,7 @@ def make_tpms_scaffold(prosthesis: trimesh.Trimesh, settings: SettingsLike, *, w
             laps.lap("negative")
     common, warnings = _common_report(s, prep, name, prep["p_info"], s_info, sh, p_solids, p_cavities, laps,
                                       f"{s.kind} pores (period {a} mm)")
+    warnings += _cell_cache_warnings(solve.get("cache") or {})
     report = {
         "method": method, "settings": s.design_dump(), "frame_axes": R.T.round(12).tolist(),
         "origin_lattice_mm": origin.tolist(),
@@ -1506,7 +1603,7 @@ def make_tpms_scaffold(prosthesis: trimesh.Trimesh, settings: SettingsLike, *, w
                   "bounding_box": int(np.prod(cls["shape"] - 2))},
         "estimate": est, "memory_estimate": mem,
         "triangles": {"prosthesis": int(len(Pf)), "boolean_negative": int(len(til_s.faces)),
-                      "negative": int(len(negative.faces)) if isinstance(negative, trimesh.Trimesh) else None,
+                      "negative": None if negative is None or isinstance(negative, NegativeCells) else int(len(negative.faces)),
                       "scaffold": int(len(faces))},
         **common, "volume_negative_mm3": len(allc) * cell.volume,
         "checks": {"prosthesis": prep["p_info"], "negative": n_info, "boolean_result": r_info, "scaffold": s_info},
@@ -1539,10 +1636,10 @@ def porosity_map(scaffold: m3d.Manifold, prosthesis: m3d.Manifold, field, edges_
     return out
 
 
-def make_graded_tpms_scaffold(prosthesis: trimesh.Trimesh, settings: SettingsLike, *,
+def make_graded_tpms_scaffold(prosthesis, settings: SettingsLike, *,
                               with_negative: Union[bool, str] = True, name: str = "prosthesis",
                               check_result: bool = True, memory_limit_gb: Optional[float] = None,
-                              memory_limit_source: str = "memory_limit_gb"):
+                              memory_limit_source: str = "memory_limit_gb", as_arrays: bool = False):
     """A TPMS scaffold whose porosity is graded with the distance from the cut faces
     (``lattice.tpms.grading``, :class:`mandible_scaffold.scaffold.tpms.GradedField`).
 
@@ -1555,9 +1652,9 @@ def make_graded_tpms_scaffold(prosthesis: trimesh.Trimesh, settings: SettingsLik
 
     s = parse_lattice(settings)
     laps = _Laps()
-    prep = _prepare(prosthesis, s, name, laps)
+    prep = _prepare(prosthesis, s, name, laps, use_trimesh=False)    # as make_tpms_scaffold's
     Pf, pm, R, rotated, Lv, origin = (prep[k] for k in ("Pf", "pm", "R", "rotated", "Lv", "origin"))
-    field = tpms.graded_field(s, origin, R, np.asarray(prosthesis.vertices, float).mean(axis=0))
+    field = tpms.graded_field(s, origin, R, prep["Pv"].mean(axis=0))
     laps.lap("unit_cell")
     lo, hi = Lv.min(axis=0), Lv.max(axis=0)
     steps = np.ceil((hi - lo) / (field.period / field.divisions)) + 5
@@ -1590,7 +1687,7 @@ def make_graded_tpms_scaffold(prosthesis: trimesh.Trimesh, settings: SettingsLik
     if rotated:
         verts = verts @ R.T
     laps.lap("shells")
-    scaffold, s_info = _final_solid(verts, faces, name, check_result, laps)
+    scaffold, s_info = _final_solid(verts, faces, name, check_result, laps, as_arrays)
     common, warnings = _common_report(s, prep, name, prep["p_info"], s_info, sh, p_solids, p_cavities, laps,
                                       f"graded {s.kind} pores (period {field.period} mm)")
     if mesh_info["chord_error_mm"] > mesh_info["chord_tolerance_mm"]:

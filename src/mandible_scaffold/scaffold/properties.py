@@ -294,15 +294,15 @@ def lattice_geometry(settings) -> LatticeGeometry:
     TPMS from its solved unit cell (graded: the cells at porosity_near and porosity_far)."""
     if settings.kind == "cartesian":
         return cartesian_geometry(float(settings.radius_mm), float(settings.spacing_mm))
-    from mandible_scaffold.scaffold import tpms
+    from mandible_scaffold.scaffold import cell_cache
 
     tp = settings.tpms
     if tp.grading is None:
-        return tpms_geometry([tpms.cell_for_settings(settings)[0]])
+        return tpms_geometry([cell_cache.cell_for_settings(settings)[0]])
     ends = [settings.model_copy(update={"tpms": tp.model_copy(update={"grading": None, "porosity": p,
                                                                       "isovalue": None})})
             for p in (tp.grading.porosity_near, tp.grading.porosity_far)]
-    return tpms_geometry([tpms.cell_for_settings(e)[0] for e in ends])
+    return tpms_geometry([cell_cache.cell_for_settings(e)[0] for e in ends])
 
 
 def voxel_size_mm(lattice, t: Optional[float], max_voxels: int, volume_mm3: float) -> tuple[float, str]:

@@ -39,8 +39,6 @@ from typing import Optional
 
 import manifold3d as m3d
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.spatial import cKDTree
 
 from mandible_scaffold import tolerances as tol
 from mandible_scaffold.errors import ConfigError, QAError
@@ -220,6 +218,8 @@ def _periodic_map(V: np.ndarray, F: np.ndarray, a: float, what: str):
     moved = np.nonzero(plus.any(axis=1))[0]
     base = np.nonzero(~plus.any(axis=1))[0]
     if len(moved):
+        from scipy.spatial import cKDTree     # only when a cell is meshed (a cached cell needs no scipy.spatial)
+
         target = V[moved] - a * shift[moved]
         d, j = cKDTree(V[base]).query(target)
         cand = base[j]
@@ -380,6 +380,8 @@ def _collapse_candidates(cell_args, V, F, is_cap, flags, tol_mm, chord_of, activ
     (core and cap both hold it) to a neighbour on that wall; vertices on two or three walls stay.
     The link condition (exactly two common neighbours) keeps the mesh a 2-manifold. Only vertices
     in ``active`` (n,) are tried."""
+    from scipy.sparse import coo_matrix
+
     n, m = len(V), len(F)
     nw = flags.sum(axis=1)
     v, u = F.ravel(), F[:, [1, 2, 0]].ravel()                 # every directed edge once (closed mesh)
@@ -490,6 +492,8 @@ def decimate_cell(kind: str, form: str, c: float, period: float, V: np.ndarray, 
     Rounds of edge flips (:func:`_flip_edges`) and independent half-edge collapses
     (:func:`_collapse_candidates`, :func:`_select_collapses`) until none is left. The result's
     vertices are a subset of the input's."""
+    from scipy.sparse import coo_matrix
+
     cell_args = (kind, form, float(c), float(period))
     V = np.asarray(V, np.float64)
     F = np.array(F, np.int64)

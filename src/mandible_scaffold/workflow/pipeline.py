@@ -299,7 +299,9 @@ def run_scaffold(settings, prosthesis_path: str | Path, out_negative: str | Path
     from mandible_scaffold.scaffold.lattice import make_scaffold
     from mandible_scaffold.meshqa import require_qa, snap_to_stl_precision, stl_read_order, write_json, write_mesh, write_mesh_arrays
 
-    prosthesis = _load_mesh(prosthesis_path, "scaffold")
+    from mandible_scaffold.meshqa import read_stl_solid
+
+    prosthesis = read_stl_solid(prosthesis_path, "scaffold")
     limit, source = None, "resources.mem_mb of the scaffold rule"
     if settings.max_memory_gb is None and mem_mb:
         limit = float(mem_mb) / 1000.0
