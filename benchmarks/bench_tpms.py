@@ -11,8 +11,13 @@ triangles, factor, chord error, porosity, seconds), as a markdown table.
 PyScaffolder (pip install PyScaffolder==1.5.4) goes into a separate venv: it is not a dependency.
 Each tool runs in its own process (wall time and peak RSS of the process, /usr/bin/time -v style
 via os.wait4); PyScaffolder first, at its default isolevel, then this project's gyroid at the
-porosity PyScaffolder reports, once per ``--chord-tolerance`` (mm; default: the project's default,
-max(0.006 a, 0.02 mm)), each against the same PyScaffolder run. Surface error is measured the same way on both meshes: ten fixed
+porosity PyScaffolder reports, twice per ``--chord-tolerance`` (mm; default: the project's default,
+max(0.006 a, 0.02 mm)): with an empty unit-cell cache (``cold``: the cell is solved and stored) and
+again with it filled (``warm``: the cell is read, as every later case of a study does), each against
+the same PyScaffolder run. This project's process is the scaffold stage's library path:
+``meshqa.read_stl_solid`` (the stage's reader) and ``lattice.make_scaffold`` with the same checks
+(``check_result`` on), its scaffold returned as arrays (``as_arrays``), so trimesh is not imported;
+PyScaffolder's script reads the STL with trimesh (its binding takes arrays). Surface error is measured the same way on both meshes: ten fixed
 barycentric points per triangle (of 100 000 triangles drawn with a fixed seed) farther than 0.3 mm
 from the prosthesis surface (the TPMS
 surface, not the part's skin), first-order distance |g - c| / |grad g| to the gyroid; for
@@ -34,11 +39,17 @@ from pathlib import Path
 import numpy as np
 
 PYSC = r'''
-import sys, math, numpy as np, trimesh, PyScaffolder as ps
+import sys, time
+t0 = time.perf_counter()
+import math, numpy as np, trimesh, PyScaffolder as ps
+t1 = time.perf_counter()
 m = trimesh.load(sys.argv[1]); p = ps.Parameter(); p.surface_name = "gyroid"
 p.coff = 2 * math.pi / float(sys.argv[2]); p.grid_size = int(sys.argv[3])
+t2 = time.perf_counter()
 r = ps.generate_scaffold(np.asarray(m.vertices, float), np.asarray(m.faces, np.int32), p)
-np.savez(sys.argv[4], v=np.asarray(r.v), f=np.asarray(r.f), porosity=r.porosity)
+t3 = time.perf_counter()
+np.savez(sys.argv[4], v=np.asarray(r.v), f=np.asarray(r.f), porosity=r.porosity,
+         process_s=np.array([t1 - t0, t2 - t1, t3 - t2]))
 '''
 
 OURS = r'''
@@ -158,7 +169,9 @@ def main(argv=None) -> None:
     res["pyscaffolder"] = run([a.pyscaffolder_python, "-c", PYSC, a.prosthesis, str(a.period), str(a.grid),
                                str(out / "pysc.npz")])
     porosity = float(np.load(out / "pysc.npz")["porosity"])
-    res["pyscaffolder"].update(grid=a.grid, porosity_own=porosity)
+    ps_s = np.load(out / "pysc.npz")["process_s"].round(4).tolist()
+    res["pyscaffolder"].update(grid=a.grid, porosity_own=porosity,
+                               process_s={"imports": ps_s[0], "read_stl": ps_s[1], "generate_scaffold": ps_s[2]})
     res["pyscaffolder"]["surface_error"] = surface_error(prosthesis, out / "pysc.npz", a.period)
     res["ours"] = []
     for ct in a.chord_tolerance:

@@ -48,15 +48,22 @@ def _self_intersecting_faces(V, F) -> int:
 @pytest.mark.parametrize("kind,form", FORMS)
 def test_decimated_cell_meets_the_tolerance_keeps_its_walls_and_has_fewer_triangles(kind, form):
     c = tpms.quadrature_isovalue(kind, form, 0.6)
-    grid = tpms.tpms_cell(kind, form, 3.0, c, 0.03, False)
+    coarse = tpms.tpms_cell(kind, form, 3.0, c, 0.03, False)
     cell = tpms.tpms_cell(kind, form, 3.0, c, 0.03, True)
     assert cell.decimation["applied"], cell.decimation
-    assert grid.decimation is None and cell.triangles_grid == len(grid.faces)
+    assert coarse.decimation is None
+    # decimated from a level set at least as fine as the tolerance asks (TPMS_LEVEL_SET_TOL_FRACTION)
+    assert cell.divisions >= coarse.divisions
+    V, F, _ = tpms._mesh_pore_cell(kind, form, c, 3.0, cell.divisions)
+    grid_v, wall_of_face, _, _ = tpms._periodic_map(V, F, 3.0, "test")
+    assert cell.triangles_grid == len(F)
+    assert (tpms.chord_error(kind, form, c, 3.0, grid_v, F[wall_of_face < 0])
+            <= 0.03 * (tol.TPMS_LEVEL_SET_TOL_FRACTION if cell.divisions > coarse.divisions else 1.0))
     # the same ten-point measure, taken again on the decimated surface triangles
     assert tpms.chord_error(kind, form, c, 3.0, cell.verts, cell.core_faces) <= 0.03
-    assert len(cell.faces) <= DECIMATED_SHARE_MAX * len(grid.faces)
+    assert len(cell.faces) <= DECIMATED_SHARE_MAX * len(coarse.faces)
     # every vertex is a vertex of the level set's cell (none moved)
-    assert np.all(L.match_rows(grid.verts, cell.verts) >= 0)
+    assert np.all(L.match_rows(grid_v, cell.verts) >= 0)
     # opposite walls hold the same polygon, bit for bit
     for ax in range(3):
         lo = cell.verts[cell.verts[:, ax] == -1.5]
@@ -282,10 +289,10 @@ def test_scaffold_memory_ask_follows_the_tpms_period_and_keeps_the_cartesian_for
         return Study({"c": base.model_copy(update={"lattice": L.parse_lattice(lattice)})}).scaffold_mem_mb("c")
 
     gyroid = {"kind": "gyroid", "tpms": {"form": "sheet", "period_mm": 3.0, "porosity": 0.6}}
-    fine = {"kind": "gyroid", "tpms": {"form": "sheet", "period_mm": 1.2, "porosity": 0.6}}
+    fine = {"kind": "gyroid", "tpms": {"form": "sheet", "period_mm": 1.5, "porosity": 0.6}}
     finest = {"kind": "gyroid", "tpms": {"form": "sheet", "period_mm": 1.0, "porosity": 0.6}}
-    a3, a12, a1 = ask(gyroid), ask(fine), ask(finest)
-    assert 4000 < a3 < a12 < a1 <= 16000
+    a3, a15, a1 = ask(gyroid), ask(fine), ask(finest)
+    assert 4000 < a3 < a15 < a1 <= 16000
     # the period, not spacing_mm, sets it: the TPMS ask does not move with the unused spacing_mm
     assert ask({**gyroid, "spacing_mm": 1.0, "radius_mm": 0.25}) == a3
     # a finer chord tolerance means more triangles per cell, so more memory

@@ -197,6 +197,12 @@ TPMS_CHORD_TOL_MIN_MM = 0.02
 #: Decimation of the unit cell (tpms.decimate_cell): a collapse or flip is refused when a changed
 #: triangle's normal turns more than this from its old normal or from the implicit surface's.
 TPMS_DECIMATE_MAX_TURN_DEG = 60.0
+#: The level set a decimated cell starts from meets this share of the chord tolerance (the coarsest
+#: such grid of TPMS_CELL_DIVISIONS; the finest grid within the tolerance when none does). 1.0: the
+#: coarsest grid within the tolerance (before). Measured, skeletal gyroid 3 mm, 50.8 %, decimated to
+#: 14 um: 12 grid steps 1,238 core triangles and a median ten-point error of 4.33 um, 20 steps 1,236
+#: and 3.72 um, 24-32 steps 1,220-1,266 and 3.83-3.92 um (docs/tpms.md).
+TPMS_LEVEL_SET_TOL_FRACTION = 1.0 / 3.0
 #: At most this many rounds of flips and independent collapses (each round removes roughly a
 #: sixth of what is left; seen: 15-25 rounds to a standstill).
 TPMS_DECIMATE_MAX_ROUNDS = 100
@@ -206,13 +212,14 @@ TPMS_CELL_DIVISIONS = (8, 9, 10, 11, 12, 13, 14, 16, 18, 20, 24, 28, 32)
 #: Triangles of one unit cell before it is meshed (tpms.estimate_cell_triangles, for the scaffold
 #: rule's resources.mem_mb): about K x period / chord tolerance, since a triangle within a chord
 #: error e of a surface curved as 1/a covers about e x a. K of the decimated cell by kind and form:
-#: the larger of the two measured by `bench_tpms.py --cells` (periods 3 and 1 mm at 20 um, 60 %;
-#: gyroid sheet 13.1/15.3, skeletal 7.1/8.2, Schwarz P 6.9/8.7 and 3.8/4.6, diamond 22.0/22.8 and
-#: 11.1/11.7), rounded up. The level set (not decimated; graded lattices): K 12.5-47.4 over the
-#: twelve cells, and at least the coarsest grid's 7,104 (diamond sheet at 8 steps).
-TPMS_MEM_CELL_TRIANGLES_K_DECIMATED = {("gyroid", "sheet"): 16.0, ("gyroid", "skeletal"): 9.0,
-                                       ("schwarz_p", "sheet"): 9.0, ("schwarz_p", "skeletal"): 5.0,
-                                       ("diamond", "sheet"): 24.0, ("diamond", "skeletal"): 12.0}
+#: the larger of the two measured by `bench_tpms.py --cells` (periods 3 and 1 mm at 20 um, 60 %, level
+#: set at TPMS_LEVEL_SET_TOL_FRACTION of the tolerance: gyroid sheet 13.4/16.1, skeletal 7.0/8.6,
+#: Schwarz P 7.2/8.2 and 4.0/5.1, diamond 19.8/22.8 and 10.1/12.3), rounded up. The level set (not
+#: decimated; graded lattices): K 12.5-47.4 over the twelve cells, and at least the coarsest grid's
+#: 7,104 (diamond sheet at 8 steps).
+TPMS_MEM_CELL_TRIANGLES_K_DECIMATED = {("gyroid", "sheet"): 17.0, ("gyroid", "skeletal"): 9.0,
+                                       ("schwarz_p", "sheet"): 9.0, ("schwarz_p", "skeletal"): 6.0,
+                                       ("diamond", "sheet"): 24.0, ("diamond", "skeletal"): 13.0}
 TPMS_MEM_CELL_TRIANGLES_K_LEVEL_SET = 48.0
 TPMS_MEM_CELL_TRIANGLES_MIN_LEVEL_SET = 7_200
 #: The isovalue solved for a target porosity is refined until the meshed cell's exact porosity is

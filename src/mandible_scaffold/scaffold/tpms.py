@@ -536,14 +536,19 @@ def decimate_cell(kind: str, form: str, c: float, period: float, V: np.ndarray, 
 def tpms_cell(kind: str, form: str, period: float, isovalue: float, chord_tolerance_mm: float,
               decimate: bool = True) -> TpmsCell:
     """The unit cell at a given isovalue: the coarsest grid of ``tol.TPMS_CELL_DIVISIONS`` whose
-    chord error is within ``chord_tolerance_mm``, then (``decimate``) thinned to the same tolerance
-    by :func:`decimate_cell`; raises ConfigError when no grid meets it."""
+    chord error is within ``chord_tolerance_mm`` (with ``decimate``: within
+    ``TPMS_LEVEL_SET_TOL_FRACTION`` of it, or the finest grid within it when none is), then
+    (``decimate``) thinned to the tolerance by :func:`decimate_cell`; raises ConfigError when no
+    grid meets it."""
     lo, hi = isovalue_range(kind, form)
     if not lo < isovalue < hi:
         raise ConfigError(f"lattice.tpms.isovalue {isovalue} is outside ({lo:g}, {hi:g}) for a {form} {kind}: "
                           f"one phase would vanish")
     what = f"TPMS {kind} {form} cell (period {period} mm, isovalue {isovalue:.6g})"
-    err, not_periodic = float("inf"), []
+    err, not_periodic, met = float("inf"), [], None
+    # the decimation picks its vertices among the level set's: a grid finer than the tolerance needs
+    # leaves it better ones (fewer triangles and a lower typical error at the same tolerance)
+    target = chord_tolerance_mm * (tol.TPMS_LEVEL_SET_TOL_FRACTION if decimate else 1.0)
     for nd in tol.TPMS_CELL_DIVISIONS:
         V, F, vol = _mesh_pore_cell(kind, form, isovalue, period, nd)
         try:
@@ -553,11 +558,14 @@ def tpms_cell(kind: str, form: str, period: float, isovalue: float, chord_tolera
             continue
         err = chord_error(kind, form, isovalue, period, V, F[wall_of_face < 0])
         if err <= chord_tolerance_mm:
-            cell = TpmsCell(kind=kind, form=form, period=float(period), isovalue=float(isovalue), divisions=nd,
-                            verts=V, faces=F, wall_of_face=wall_of_face, canon=canon, shift=shift, volume=vol,
-                            chord_error_mm=err, chord_tolerance_mm=float(chord_tolerance_mm),
-                            triangles_grid=int(len(F)))
-            return _decimated(cell, what) if decimate else cell
+            met = TpmsCell(kind=kind, form=form, period=float(period), isovalue=float(isovalue), divisions=nd,
+                           verts=V, faces=F, wall_of_face=wall_of_face, canon=canon, shift=shift, volume=vol,
+                           chord_error_mm=err, chord_tolerance_mm=float(chord_tolerance_mm),
+                           triangles_grid=int(len(F)))
+            if err <= target:
+                break
+    if met is not None:         # the grid that met the target, else the finest that met the tolerance
+        return _decimated(met, what) if decimate else met
     raise ConfigError(f"{what}: chord error {err:.3g} mm at up to {tol.TPMS_CELL_DIVISIONS[-1]} divisions per period "
                       f"(not periodic at {not_periodic}) is above lattice.tpms.chord_tolerance_mm = "
                       f"{chord_tolerance_mm:g}; raise the tolerance or the period")
