@@ -166,9 +166,9 @@ def test_arrays_in_and_out_give_the_trimesh_path_s_scaffold():
         L.make_scaffold((P.vertices, bad), settings)
 
 
-def test_a_warm_tpms_process_imports_neither_trimesh_nor_scipy_ndimage_or_spatial(tmp_path):
+def test_a_warm_tpms_process_imports_neither_trimesh_nor_scipy_ndimage_spatial_or_sparse(tmp_path):
     """The bench's whole-process path (stage reader, arrays in and out, cached cell) stays lean:
-    trimesh (0.5-0.9 s), scipy.ndimage (0.2-0.4 s), scipy.spatial (0.2 s) are not imported."""
+    trimesh (0.5-0.9 s), scipy.ndimage (0.2-0.4 s), scipy.spatial (0.2 s), scipy.sparse (0.2-0.4 s) are not imported."""
     import subprocess
     import sys
 
@@ -183,7 +183,7 @@ def test_a_warm_tpms_process_imports_neither_trimesh_nor_scipy_ndimage_or_spatia
             f"sc, _, rep = L.make_scaffold(read_stl_solid({str(stl)!r}, 'scaffold'), s, with_negative=False, "
             "as_arrays=True)\n"
             "print(rep['unit_cell']['isovalue_solve']['cache']['status'], len(sc.faces), "
-            "*[m for m in ('trimesh', 'scipy.ndimage', 'scipy.spatial') if m in sys.modules])\n")
+            "*[m for m in ('trimesh', 'scipy.ndimage', 'scipy.spatial', 'scipy.sparse') if m in sys.modules])\n")
     env = {**__import__("os").environ, "MANDIBLE_SCAFFOLD_CELL_CACHE": str(tmp_path / "cells")}
     out = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
            for _ in range(2)]

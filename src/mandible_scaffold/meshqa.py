@@ -15,8 +15,6 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from scipy.sparse import coo_matrix, csr_matrix
-from scipy.sparse.csgraph import connected_components
 
 from mandible_scaffold import tolerances as tol
 from mandible_scaffold.errors import QAError
@@ -41,6 +39,9 @@ def _vertex_manifold(faces: np.ndarray, nv: int) -> bool:
     keys, inv = np.unique(np.concatenate([ea, eb]), return_inverse=True)
     n = keys.size
     ia, ib = inv[:len(ea)], inv[len(ea):]
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
     graph = coo_matrix((np.ones(len(ia), np.int8), (ia, ib)), shape=(n, n))
     _, roots = connected_components(graph, directed=False)
     owner = keys // nv
@@ -71,6 +72,9 @@ def _one_fan_per_vertex(nxt: np.ndarray, corner_vertex: np.ndarray, nv: int, max
         idx, start, cur = idx[keep], start[keep], nxt[cur[keep]]
         steps += 1
     if len(idx):
+        from scipy.sparse import csr_matrix
+        from scipy.sparse.csgraph import connected_components
+
         cyc = csr_matrix((np.ones(len(nxt), np.int8), nxt, np.arange(len(nxt) + 1)), shape=(len(nxt), len(nxt)))
         n_cycles, _ = connected_components(cyc, directed=True, connection="strong")
         return n_cycles == int(np.count_nonzero(count))
@@ -116,6 +120,44 @@ def manifold_refusals() -> tuple:
     return (err,) if err is not None else ()
 
 
+def vertex_components(faces: np.ndarray, n_vertices: int, max_rounds: int = 64,
+                      fallback: bool = True) -> tuple[int, np.ndarray]:
+    """Connected components of a triangle mesh's vertices (two vertices are connected when a face
+    holds both): ``(n, labels (n_vertices,))``, numbered by each component's smallest vertex, as
+    ``scipy.sparse.csgraph.connected_components`` numbers them (a vertex in no face is its own).
+
+    Each root is hooked onto the smallest root of its faces, then pointers are jumped, in numpy (4
+    rounds on a 521 k triangle scaffold, 0.10 s; 10 on a shuffled 20 k vertex chain): a process
+    that needs nothing else of scipy.sparse does not pay its import (0.2-0.4 s). After
+    ``max_rounds`` without convergence (not seen) scipy finishes it (``fallback``; else RuntimeError)."""
+    F = np.asarray(faces, np.int64).reshape(-1, 3)
+    n = int(n_vertices)
+    lab = np.arange(n)
+    a, b, c = F[:, 0], F[:, 1], F[:, 2]
+    for _ in range(max_rounds):
+        m = np.minimum(np.minimum(lab[a], lab[b]), lab[c])
+        new = lab.copy()
+        for x in (a, b, c):                  # each root hooks onto the smallest root it touches
+            np.minimum.at(new, lab[x], m)
+        while True:                          # pointer jumping: a vertex takes its label's label
+            nxt = new[new]
+            if np.array_equal(nxt, new):
+                break
+            new = nxt
+        if np.array_equal(new, lab):
+            roots = np.flatnonzero(lab == np.arange(n))
+            return len(roots), np.searchsorted(roots, lab)
+        lab = new
+    if not fallback:
+        raise RuntimeError(f"vertex_components: no convergence in {max_rounds} rounds")
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    g = coo_matrix((np.ones(2 * len(F), np.int8), (np.concatenate([a, b]), np.concatenate([b, c]))), shape=(n, n))
+    k, labels = connected_components(g.tocsr(), directed=True, connection="weak")
+    return int(k), labels
+
+
 def shells(man) -> list:
     """The closed surfaces of a manifold3d Manifold, each as its own Manifold: a solid's outer surface
     with positive volume, an internal cavity's with negative volume.
@@ -132,12 +174,11 @@ def shells(man) -> list:
     tris = np.asarray(mesh.tri_verts, np.int64)
     if len(tris) == 0:
         return []
-    nt, nv = len(tris), len(verts)
-    graph = coo_matrix((np.ones(3 * nt, np.int8), (np.repeat(np.arange(nt), 3), nt + tris.ravel())),
-                       shape=(nt + nv, nt + nv))
-    _, label = connected_components(graph, directed=False)
-    tri_label = label[:nt]
-    ids = np.unique(tri_label)
+    _, vlab = vertex_components(tris, len(verts))
+    tri_label = vlab[tris[:, 0]]
+    # numbered by first triangle, as a graph search over triangles-then-vertices numbers them
+    _, first = np.unique(tri_label, return_index=True)
+    ids = tri_label[np.sort(first)]
     if len(ids) == 1:
         return [man]
     out = []
@@ -374,6 +415,9 @@ def _edge_table(F: np.ndarray, nv_all: int):
 def _face_shells(fa: np.ndarray, fb: np.ndarray, nf: int) -> tuple[int, np.ndarray]:
     """Shells: the number of connected face sets, and each face's shell (F,), faces joined
     through the pairs ``fa``-``fb``."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
     graph = coo_matrix((np.ones(len(fa), np.int8), (fa, fb)), shape=(nf, nf)).tocsr()
     return connected_components(graph, directed=True, connection="weak")
 

@@ -44,12 +44,11 @@ from typing import Any, Optional, Union
 
 import manifold3d as m3d
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 from mandible_scaffold import tolerances as tol
 from mandible_scaffold.errors import ConfigError, InputError, QAError
-from mandible_scaffold.meshqa import manifold_refusals, separate_float32_coincident, shells, signed_volume
+from mandible_scaffold.meshqa import (manifold_refusals, separate_float32_coincident, shells, signed_volume,
+                                     vertex_components)
 from mandible_scaffold.config import LatticeSettings, parse_lattice
 
 SettingsLike = Union[LatticeSettings, dict]
@@ -1033,6 +1032,9 @@ def _glue_interior(S_v, S_f, inner: Tiling, n: int):
 
 def _shells(verts, faces, n_result_faces, inner: Optional[Tiling], inner_cluster, iface_vertices, cell: UnitCell):
     """Label the surface shells; signed volume per shell."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
     nres = n_result_faces
     rf = faces[:nres]
     nv_res = int(rf.max()) + 1 if nres else 0
@@ -1487,10 +1489,7 @@ def _glue_periodic(S_v, S_f, til_i, origin, a, surface_mask, interior_mask, offs
 
 def _mesh_shells(verts: np.ndarray, faces: np.ndarray):
     """Shell label of each face (connected through shared vertices) and each shell's signed volume."""
-    nv = len(verts)
-    g = coo_matrix((np.ones(2 * len(faces), np.int8), (np.concatenate([faces[:, 0], faces[:, 1]]),
-                                                       np.concatenate([faces[:, 1], faces[:, 2]]))), shape=(nv, nv))
-    n_sh, vlab = connected_components(g.tocsr(), directed=True, connection="weak")
+    n_sh, vlab = vertex_components(faces, len(verts))
     face_shell = vlab[faces[:, 0]]
     c = verts.mean(axis=0)
     vol = np.zeros(n_sh)
