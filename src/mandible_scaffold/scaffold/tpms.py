@@ -537,9 +537,10 @@ def tpms_cell(kind: str, form: str, period: float, isovalue: float, chord_tolera
               decimate: bool = True) -> TpmsCell:
     """The unit cell at a given isovalue: the coarsest grid of ``tol.TPMS_CELL_DIVISIONS`` whose
     chord error is within ``chord_tolerance_mm`` (with ``decimate``: within
-    ``TPMS_LEVEL_SET_TOL_FRACTION`` of it, or the finest grid within it when none is), then
-    (``decimate``) thinned to the tolerance by :func:`decimate_cell`; raises ConfigError when no
-    grid meets it."""
+    ``TPMS_LEVEL_SET_TOL_FRACTION`` of it, searched from 0.9 x the grid the h^2 scaling of the
+    coarsest grid within the tolerance predicts; the finest grid within the tolerance when none is),
+    then (``decimate``) thinned to the tolerance by :func:`decimate_cell`; raises ConfigError when
+    no grid meets it."""
     lo, hi = isovalue_range(kind, form)
     if not lo < isovalue < hi:
         raise ConfigError(f"lattice.tpms.isovalue {isovalue} is outside ({lo:g}, {hi:g}) for a {form} {kind}: "
@@ -549,7 +550,17 @@ def tpms_cell(kind: str, form: str, period: float, isovalue: float, chord_tolera
     # the decimation picks its vertices among the level set's: a grid finer than the tolerance needs
     # leaves it better ones (fewer triangles and a lower typical error at the same tolerance)
     target = chord_tolerance_mm * (tol.TPMS_LEVEL_SET_TOL_FRACTION if decimate else 1.0)
-    for nd in tol.TPMS_CELL_DIVISIONS:
+    grids = tol.TPMS_CELL_DIVISIONS
+    if target < chord_tolerance_mm:
+        # the chord error goes as the grid step squared: from the coarsest grid within the tolerance
+        # (the undecimated cell, usually meshed already by the isovalue solve) skip the grids that
+        # cannot reach the target, less 10 % (each level set costs 0.1-0.5 s of Python field calls)
+        coarse = tpms_cell(kind, form, period, isovalue, chord_tolerance_mm, False)
+        need = 0.9 * coarse.divisions * math.sqrt(max(coarse.chord_error_mm, 1e-300) / target)
+        grids = [nd for nd in grids if nd >= min(need, grids[-1])] or [grids[-1]]
+        if coarse.divisions not in grids:       # the fallback when no finer grid reaches the target
+            met = coarse
+    for nd in grids:
         V, F, vol = _mesh_pore_cell(kind, form, isovalue, period, nd)
         try:
             V, wall_of_face, canon, shift = _periodic_map(V, F, period, what)
