@@ -82,7 +82,9 @@ def run(cmd: list[str], env: dict | None = None) -> dict:
     _, status, usage = os.wait4(proc.pid, 0)
     if os.waitstatus_to_exitcode(status) != 0:
         raise SystemExit(f"{cmd[0]} failed ({status})")
-    return {"wall_s": round(time.perf_counter() - t0, 2), "peak_mb": round(usage.ru_maxrss / 1024)}
+    # CPU time (user + system) of the process: less inflated by other processes' load than wall time
+    return {"wall_s": round(time.perf_counter() - t0, 2), "cpu_s": round(usage.ru_utime + usage.ru_stime, 2),
+            "peak_mb": round(usage.ru_maxrss / 1024)}
 
 
 def surface_error(prosthesis, npz: Path, period: float) -> dict:
@@ -189,6 +191,7 @@ def main(argv=None) -> None:
             r["chord_tolerance_mm"] = r["report"]["unit_cell"].get("chord_tolerance_mm", ct)
             r["surface_error"] = surface_error(prosthesis, npz, a.period)
             r["speedup_whole_process"] = round(res["pyscaffolder"]["wall_s"] / r["wall_s"], 2)
+            r["speedup_cpu"] = round(res["pyscaffolder"]["cpu_s"] / r["cpu_s"], 2)
             res["ours"].append(r)
             print(json.dumps({k: r[k] for k in ("chord_tolerance_mm", "cache", "cache_status", "wall_s", "peak_mb",
                                                 "speedup_whole_process", "surface_error")}), flush=True)
