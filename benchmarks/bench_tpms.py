@@ -11,8 +11,13 @@ triangles, factor, chord error, porosity, seconds), as a markdown table.
 PyScaffolder (pip install PyScaffolder==1.5.4) goes into a separate venv: it is not a dependency.
 Each tool runs in its own process (wall time and peak RSS of the process, /usr/bin/time -v style
 via os.wait4); PyScaffolder first, at its default isolevel, then this project's gyroid at the
-porosity PyScaffolder reports, once per ``--chord-tolerance`` (mm; default: the project's default,
-max(0.006 a, 0.02 mm)), each against the same PyScaffolder run. Surface error is measured the same way on both meshes: ten fixed
+porosity PyScaffolder reports, twice per ``--chord-tolerance`` (mm; default: the project's default,
+max(0.006 a, 0.02 mm)): with an empty unit-cell cache (``cold``: the cell is solved and stored) and
+again with it filled (``warm``: the cell is read, as every later case of a study does), each against
+the same PyScaffolder run. This project's process is the scaffold stage's library path:
+``meshqa.read_stl_solid`` (the stage's reader) and ``lattice.make_scaffold`` with the same checks
+(``check_result`` on), its scaffold returned as arrays (``as_arrays``), so trimesh is not imported;
+PyScaffolder's script reads the STL with trimesh (its binding takes arrays). Surface error is measured the same way on both meshes: ten fixed
 barycentric points per triangle (of 100 000 triangles drawn with a fixed seed) farther than 0.3 mm
 from the prosthesis surface (the TPMS
 surface, not the part's skin), first-order distance |g - c| / |grad g| to the gyroid; for
@@ -34,34 +39,52 @@ from pathlib import Path
 import numpy as np
 
 PYSC = r'''
-import sys, math, numpy as np, trimesh, PyScaffolder as ps
+import sys, time
+t0 = time.perf_counter()
+import math, numpy as np, trimesh, PyScaffolder as ps
+t1 = time.perf_counter()
 m = trimesh.load(sys.argv[1]); p = ps.Parameter(); p.surface_name = "gyroid"
 p.coff = 2 * math.pi / float(sys.argv[2]); p.grid_size = int(sys.argv[3])
+t2 = time.perf_counter()
 r = ps.generate_scaffold(np.asarray(m.vertices, float), np.asarray(m.faces, np.int32), p)
-np.savez(sys.argv[4], v=np.asarray(r.v), f=np.asarray(r.f), porosity=r.porosity)
+t3 = time.perf_counter()
+np.savez(sys.argv[4], v=np.asarray(r.v), f=np.asarray(r.f), porosity=r.porosity,
+         process_s=np.array([t1 - t0, t2 - t1, t3 - t2]))
 '''
 
 OURS = r'''
-import sys, json, numpy as np, trimesh
+import sys, time
+t0 = time.perf_counter()
+import json, numpy as np
+from mandible_scaffold.meshqa import read_stl_solid
 from mandible_scaffold.scaffold import lattice as L
-m = trimesh.load(sys.argv[1])
+t1 = time.perf_counter()
+m = read_stl_solid(sys.argv[1], "scaffold")          # the scaffold stage's reader (pipeline.run_scaffold)
+t2 = time.perf_counter()
 s = {"kind": "gyroid", "tpms": {"form": sys.argv[3], "period_mm": float(sys.argv[2]), "porosity": float(sys.argv[4])}}
 if sys.argv[6] != "default":
     s["tpms"]["chord_tolerance_mm"] = float(sys.argv[6])
-sc, _, rep = L.make_scaffold(m, s, with_negative=False)
+sc, _, rep = L.make_scaffold(m, s, with_negative=False, as_arrays=True)
+rep["process_s"] = {"imports": round(t1 - t0, 4), "read_stl": round(t2 - t1, 4),
+                    "make_scaffold": round(time.perf_counter() - t2, 4)}
+rep["modules_imported"] = sorted(k for k in ("trimesh", "scipy.ndimage", "scipy.spatial", "scipy.sparse", "pymeshlab")
+                                 if k in sys.modules)
 np.savez(sys.argv[5], v=sc.vertices, f=sc.faces, c=rep["unit_cell"]["isovalue"], origin=rep["origin_lattice_mm"],
          form=sys.argv[3], report=json.dumps({k: rep[k] for k in ("method", "porosity_mesh", "shells", "timings_s",
-                                                                   "unit_cell", "cells", "memory_estimate")}))
+                                                                   "unit_cell", "cells", "memory_estimate",
+                                                                   "process_s", "modules_imported")}))
 '''
 
 
-def run(cmd: list[str]) -> dict:
+def run(cmd: list[str], env: dict | None = None) -> dict:
     t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd)
+    proc = subprocess.Popen(cmd, env=None if env is None else {**os.environ, **env})
     _, status, usage = os.wait4(proc.pid, 0)
     if os.waitstatus_to_exitcode(status) != 0:
         raise SystemExit(f"{cmd[0]} failed ({status})")
-    return {"wall_s": round(time.perf_counter() - t0, 2), "peak_mb": round(usage.ru_maxrss / 1024)}
+    # CPU time (user + system) of the process: less inflated by other processes' load than wall time
+    return {"wall_s": round(time.perf_counter() - t0, 2), "cpu_s": round(usage.ru_utime + usage.ru_stime, 2),
+            "peak_mb": round(usage.ru_maxrss / 1024)}
 
 
 def surface_error(prosthesis, npz: Path, period: float) -> dict:
@@ -148,20 +171,30 @@ def main(argv=None) -> None:
     res["pyscaffolder"] = run([a.pyscaffolder_python, "-c", PYSC, a.prosthesis, str(a.period), str(a.grid),
                                str(out / "pysc.npz")])
     porosity = float(np.load(out / "pysc.npz")["porosity"])
-    res["pyscaffolder"].update(grid=a.grid, porosity_own=porosity)
+    ps_s = np.load(out / "pysc.npz")["process_s"].round(4).tolist()
+    res["pyscaffolder"].update(grid=a.grid, porosity_own=porosity,
+                               process_s={"imports": ps_s[0], "read_stl": ps_s[1], "generate_scaffold": ps_s[2]})
     res["pyscaffolder"]["surface_error"] = surface_error(prosthesis, out / "pysc.npz", a.period)
     res["ours"] = []
     for ct in a.chord_tolerance:
         tag = "default" if ct is None else f"{ct:g}"
-        npz = out / ("ours.npz" if ct is None else f"ours_ct{tag}.npz")
-        r = run([sys.executable, "-c", OURS, a.prosthesis, str(a.period), a.form, str(porosity), str(npz), tag])
-        r["report"] = json.loads(str(np.load(npz)["report"]))
-        r["chord_tolerance_mm"] = r["report"]["unit_cell"].get("chord_tolerance_mm", ct)
-        r["surface_error"] = surface_error(prosthesis, npz, a.period)
-        r["speedup_whole_process"] = round(res["pyscaffolder"]["wall_s"] / r["wall_s"], 2)
-        res["ours"].append(r)
-        print(json.dumps({k: r[k] for k in ("chord_tolerance_mm", "wall_s", "peak_mb", "speedup_whole_process",
-                                            "surface_error")}), flush=True)
+        # the unit-cell cache (scaffold/cell_cache.py) in a fresh folder: the first run solves and
+        # stores the cell (cold), the second reads it (warm), as every later case of a study does
+        cache = Path(tempfile.mkdtemp(prefix=f"cells_{tag}_", dir=out))
+        for state in ("cold", "warm"):
+            npz = out / (f"ours_{state}.npz" if ct is None else f"ours_ct{tag}_{state}.npz")
+            r = run([sys.executable, "-c", OURS, a.prosthesis, str(a.period), a.form, str(porosity), str(npz), tag],
+                    env={"MANDIBLE_SCAFFOLD_CELL_CACHE": str(cache)})
+            r["cache"] = state
+            r["report"] = json.loads(str(np.load(npz)["report"]))
+            r["cache_status"] = r["report"]["unit_cell"]["isovalue_solve"].get("cache", {}).get("status")
+            r["chord_tolerance_mm"] = r["report"]["unit_cell"].get("chord_tolerance_mm", ct)
+            r["surface_error"] = surface_error(prosthesis, npz, a.period)
+            r["speedup_whole_process"] = round(res["pyscaffolder"]["wall_s"] / r["wall_s"], 2)
+            r["speedup_cpu"] = round(res["pyscaffolder"]["cpu_s"] / r["cpu_s"], 2)
+            res["ours"].append(r)
+            print(json.dumps({k: r[k] for k in ("chord_tolerance_mm", "cache", "cache_status", "wall_s", "peak_mb",
+                                                "speedup_whole_process", "surface_error")}), flush=True)
     print(json.dumps(res, indent=1))
     (out / "bench_tpms.json").write_text(json.dumps(res, indent=1))
 

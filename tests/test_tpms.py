@@ -48,15 +48,22 @@ def _self_intersecting_faces(V, F) -> int:
 @pytest.mark.parametrize("kind,form", FORMS)
 def test_decimated_cell_meets_the_tolerance_keeps_its_walls_and_has_fewer_triangles(kind, form):
     c = tpms.quadrature_isovalue(kind, form, 0.6)
-    grid = tpms.tpms_cell(kind, form, 3.0, c, 0.03, False)
+    coarse = tpms.tpms_cell(kind, form, 3.0, c, 0.03, False)
     cell = tpms.tpms_cell(kind, form, 3.0, c, 0.03, True)
     assert cell.decimation["applied"], cell.decimation
-    assert grid.decimation is None and cell.triangles_grid == len(grid.faces)
+    assert coarse.decimation is None
+    # decimated from a level set at least as fine as the tolerance asks (TPMS_LEVEL_SET_TOL_FRACTION)
+    assert cell.divisions >= coarse.divisions
+    V, F, _ = tpms._mesh_pore_cell(kind, form, c, 3.0, cell.divisions)
+    grid_v, wall_of_face, _, _ = tpms._periodic_map(V, F, 3.0, "test")
+    assert cell.triangles_grid == len(F)
+    assert (tpms.chord_error(kind, form, c, 3.0, grid_v, F[wall_of_face < 0])
+            <= 0.03 * (tol.TPMS_LEVEL_SET_TOL_FRACTION if cell.divisions > coarse.divisions else 1.0))
     # the same ten-point measure, taken again on the decimated surface triangles
     assert tpms.chord_error(kind, form, c, 3.0, cell.verts, cell.core_faces) <= 0.03
-    assert len(cell.faces) <= DECIMATED_SHARE_MAX * len(grid.faces)
+    assert len(cell.faces) <= DECIMATED_SHARE_MAX * len(coarse.faces)
     # every vertex is a vertex of the level set's cell (none moved)
-    assert np.all(L.match_rows(grid.verts, cell.verts) >= 0)
+    assert np.all(L.match_rows(grid_v, cell.verts) >= 0)
     # opposite walls hold the same polygon, bit for bit
     for ax in range(3):
         lo = cell.verts[cell.verts[:, ax] == -1.5]
@@ -138,6 +145,52 @@ def test_tpms_scaffold_is_the_exact_boolean_and_hits_the_porosity():
     # the same solid as one plain Boolean of the prosthesis and the whole tiled negative
     plain = L._to_manifold(P.vertices, P.faces) - L._to_manifold(negative.vertices, negative.faces)
     assert scaffold.volume == pytest.approx(plain.volume(), rel=1e-9)
+
+
+def test_arrays_in_and_out_give_the_trimesh_path_s_scaffold():
+    P = L.bone_like_solid(subdivisions=4)
+    settings = {"kind": "gyroid", "tpms": {"form": "skeletal", "period_mm": 3.0, "porosity": 0.5}}
+    sc, _, rep = L.make_scaffold(P, settings, with_negative=False)
+    arr, _, rep2 = L.make_scaffold((P.vertices, P.faces), settings, with_negative=False, as_arrays=True)
+    assert isinstance(arr, L.MeshArrays)
+    assert np.array_equal(arr.vertices, sc.vertices) and np.array_equal(arr.faces, sc.faces)
+    assert rep2["porosity_mesh"] == rep["porosity_mesh"]
+    # the prosthesis check: edge pairing, volume, manifold3d status (trimesh's is_volume, not rerun)
+    assert "trimesh is_volume" not in rep["checks"]["prosthesis"]["checks"]
+    assert rep["checks"]["prosthesis"]["manifold_status"] == "NoError"
+    with pytest.raises(L.InputError, match="expected a non-empty triangle mesh"):
+        L.make_scaffold((P.vertices, np.zeros((0, 3), int)), settings)
+    bad = P.faces.copy()
+    bad[0] = bad[0][::-1]                                   # one triangle turned over
+    with pytest.raises(L.InputError, match="prosthesis"):
+        L.make_scaffold((P.vertices, bad), settings)
+
+
+def test_a_warm_tpms_process_imports_neither_trimesh_nor_scipy_ndimage_spatial_or_sparse(tmp_path):
+    """The bench's whole-process path (stage reader, arrays in and out, cached cell) stays lean:
+    trimesh (0.5-0.9 s), scipy.ndimage (0.2-0.4 s), scipy.spatial (0.2 s), scipy.sparse (0.2-0.4 s) are not imported."""
+    import subprocess
+    import sys
+
+    from mandible_scaffold.meshqa import write_mesh
+
+    P = L.bone_like_solid(subdivisions=4)
+    stl = tmp_path / "p.stl"
+    write_mesh(P, stl)
+    code = ("import sys\nfrom mandible_scaffold.meshqa import read_stl_solid\n"
+            "from mandible_scaffold.scaffold import lattice as L\n"
+            "s = {'kind': 'gyroid', 'tpms': {'form': 'skeletal', 'period_mm': 3.0, 'porosity': None, 'isovalue': 0.1}}\n"
+            f"sc, _, rep = L.make_scaffold(read_stl_solid({str(stl)!r}, 'scaffold'), s, with_negative=False, "
+            "as_arrays=True)\n"
+            "print(rep['unit_cell']['isovalue_solve']['cache']['status'], len(sc.faces), "
+            "*[m for m in ('trimesh', 'scipy.ndimage', 'scipy.spatial', 'scipy.sparse') if m in sys.modules])\n")
+    env = {**__import__("os").environ, "MANDIBLE_SCAFFOLD_CELL_CACHE": str(tmp_path / "cells")}
+    out = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+           for _ in range(2)]
+    assert all(o.returncode == 0 for o in out), out[-1].stderr
+    cold, warm = (o.stdout.split() for o in out)
+    assert cold[0] == "miss" and warm[0] == "hit" and cold[1] == warm[1]
+    assert warm[2:] == [], warm        # nothing heavy imported on the warm path
 
 
 @pytest.fixture(scope="module")
@@ -236,10 +289,10 @@ def test_scaffold_memory_ask_follows_the_tpms_period_and_keeps_the_cartesian_for
         return Study({"c": base.model_copy(update={"lattice": L.parse_lattice(lattice)})}).scaffold_mem_mb("c")
 
     gyroid = {"kind": "gyroid", "tpms": {"form": "sheet", "period_mm": 3.0, "porosity": 0.6}}
-    fine = {"kind": "gyroid", "tpms": {"form": "sheet", "period_mm": 1.2, "porosity": 0.6}}
+    fine = {"kind": "gyroid", "tpms": {"form": "sheet", "period_mm": 1.5, "porosity": 0.6}}
     finest = {"kind": "gyroid", "tpms": {"form": "sheet", "period_mm": 1.0, "porosity": 0.6}}
-    a3, a12, a1 = ask(gyroid), ask(fine), ask(finest)
-    assert 4000 < a3 < a12 < a1 <= 16000
+    a3, a15, a1 = ask(gyroid), ask(fine), ask(finest)
+    assert 4000 < a3 < a15 < a1 <= 16000
     # the period, not spacing_mm, sets it: the TPMS ask does not move with the unused spacing_mm
     assert ask({**gyroid, "spacing_mm": 1.0, "radius_mm": 0.25}) == a3
     # a finer chord tolerance means more triangles per cell, so more memory

@@ -15,9 +15,6 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-import trimesh
-from scipy.sparse import coo_matrix, csr_matrix
-from scipy.sparse.csgraph import connected_components
 
 from mandible_scaffold import tolerances as tol
 from mandible_scaffold.errors import QAError
@@ -42,6 +39,9 @@ def _vertex_manifold(faces: np.ndarray, nv: int) -> bool:
     keys, inv = np.unique(np.concatenate([ea, eb]), return_inverse=True)
     n = keys.size
     ia, ib = inv[:len(ea)], inv[len(ea):]
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
     graph = coo_matrix((np.ones(len(ia), np.int8), (ia, ib)), shape=(n, n))
     _, roots = connected_components(graph, directed=False)
     owner = keys // nv
@@ -72,6 +72,9 @@ def _one_fan_per_vertex(nxt: np.ndarray, corner_vertex: np.ndarray, nv: int, max
         idx, start, cur = idx[keep], start[keep], nxt[cur[keep]]
         steps += 1
     if len(idx):
+        from scipy.sparse import csr_matrix
+        from scipy.sparse.csgraph import connected_components
+
         cyc = csr_matrix((np.ones(len(nxt), np.int8), nxt, np.arange(len(nxt) + 1)), shape=(len(nxt), len(nxt)))
         n_cycles, _ = connected_components(cyc, directed=True, connection="strong")
         return n_cycles == int(np.count_nonzero(count))
@@ -117,6 +120,44 @@ def manifold_refusals() -> tuple:
     return (err,) if err is not None else ()
 
 
+def vertex_components(faces: np.ndarray, n_vertices: int, max_rounds: int = 64,
+                      fallback: bool = True) -> tuple[int, np.ndarray]:
+    """Connected components of a triangle mesh's vertices (two vertices are connected when a face
+    holds both): ``(n, labels (n_vertices,))``, numbered by each component's smallest vertex, as
+    ``scipy.sparse.csgraph.connected_components`` numbers them (a vertex in no face is its own).
+
+    Each root is hooked onto the smallest root of its faces, then pointers are jumped, in numpy (4
+    rounds on a 521 k triangle scaffold, 0.10 s; 10 on a shuffled 20 k vertex chain): a process
+    that needs nothing else of scipy.sparse does not pay its import (0.2-0.4 s). After
+    ``max_rounds`` without convergence (not seen) scipy finishes it (``fallback``; else RuntimeError)."""
+    F = np.asarray(faces, np.int64).reshape(-1, 3)
+    n = int(n_vertices)
+    lab = np.arange(n)
+    a, b, c = F[:, 0], F[:, 1], F[:, 2]
+    for _ in range(max_rounds):
+        m = np.minimum(np.minimum(lab[a], lab[b]), lab[c])
+        new = lab.copy()
+        for x in (a, b, c):                  # each root hooks onto the smallest root it touches
+            np.minimum.at(new, lab[x], m)
+        while True:                          # pointer jumping: a vertex takes its label's label
+            nxt = new[new]
+            if np.array_equal(nxt, new):
+                break
+            new = nxt
+        if np.array_equal(new, lab):
+            roots = np.flatnonzero(lab == np.arange(n))
+            return len(roots), np.searchsorted(roots, lab)
+        lab = new
+    if not fallback:
+        raise RuntimeError(f"vertex_components: no convergence in {max_rounds} rounds")
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    g = coo_matrix((np.ones(2 * len(F), np.int8), (np.concatenate([a, b]), np.concatenate([b, c]))), shape=(n, n))
+    k, labels = connected_components(g.tocsr(), directed=True, connection="weak")
+    return int(k), labels
+
+
 def shells(man) -> list:
     """The closed surfaces of a manifold3d Manifold, each as its own Manifold: a solid's outer surface
     with positive volume, an internal cavity's with negative volume.
@@ -133,12 +174,11 @@ def shells(man) -> list:
     tris = np.asarray(mesh.tri_verts, np.int64)
     if len(tris) == 0:
         return []
-    nt, nv = len(tris), len(verts)
-    graph = coo_matrix((np.ones(3 * nt, np.int8), (np.repeat(np.arange(nt), 3), nt + tris.ravel())),
-                       shape=(nt + nv, nt + nv))
-    _, label = connected_components(graph, directed=False)
-    tri_label = label[:nt]
-    ids = np.unique(tri_label)
+    _, vlab = vertex_components(tris, len(verts))
+    tri_label = vlab[tris[:, 0]]
+    # numbered by first triangle, as a graph search over triangles-then-vertices numbers them
+    _, first = np.unique(tri_label, return_index=True)
+    ids = tri_label[np.sort(first)]
     if len(ids) == 1:
         return [man]
     out = []
@@ -375,6 +415,9 @@ def _edge_table(F: np.ndarray, nv_all: int):
 def _face_shells(fa: np.ndarray, fb: np.ndarray, nf: int) -> tuple[int, np.ndarray]:
     """Shells: the number of connected face sets, and each face's shell (F,), faces joined
     through the pairs ``fa``-``fb``."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
     graph = coo_matrix((np.ones(len(fa), np.int8), (fa, fb)), shape=(nf, nf)).tocsr()
     return connected_components(graph, directed=True, connection="weak")
 
@@ -563,6 +606,8 @@ def snap_to_stl_precision(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     QA written next to an STL is true of the STL (its volume to the last bit). Returns ``mesh``
     itself when nothing changes.
     """
+    import trimesh      # imported where used: a process reading STLs as arrays needs none of it
+
     uniq, inverse = weld_float32(mesh.vertices)
     if len(uniq) == len(mesh.vertices):
         V = np.asarray(mesh.vertices)
@@ -656,6 +701,27 @@ def read_stl_arrays(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, by
     return uniq, inverse.reshape(-1, 3), raw
 
 
+def read_stl_solid(path: str | os.PathLike, stage: str) -> tuple[np.ndarray, np.ndarray]:
+    """A stage's input mesh as ``(vertices (n, 3) float64, faces (m, 3) int64)``: a binary STL by
+    :func:`read_stl_arrays` (bit-identical corners welded in order of first use, which for the
+    float32 STLs the stages write are the arrays ``trimesh.load(path, process=True)`` gives, without
+    importing trimesh), any other file by trimesh."""
+    from mandible_scaffold.errors import InputError
+
+    try:
+        v, f, _ = read_stl_arrays(path)
+    except InputError:
+        import trimesh
+
+        mesh = trimesh.load(path, force="mesh", process=True)
+        if not isinstance(mesh, trimesh.Trimesh):
+            raise InputError(f"{path}: no triangle mesh in the file ({stage} input)") from None
+        v, f = mesh.vertices, mesh.faces
+    if len(f) == 0:
+        raise InputError(f"{path}: no triangle mesh in the file ({stage} input)")
+    return np.asarray(v, np.float64), np.asarray(f, np.int64)
+
+
 def read_stl_welded(path: str | os.PathLike, arrays: str | os.PathLike | None = None
                     ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`read_stl_arrays` without the bytes, remembered per file (path, size, mtime) for the
@@ -738,6 +804,8 @@ def stl_read_order(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     """The mesh with its vertices renumbered in the order of first use by the faces: the order in
     which :func:`read_stl_arrays` welds the STL :func:`write_mesh` writes of it (the triangle
     records, and so the STL bytes, do not change). The mesh itself when already in that order."""
+    import trimesh
+
     F = np.asarray(mesh.faces, np.int64)
     nv = len(mesh.vertices)
     perm = np.argsort(first_use(F.ravel(), nv), kind="stable")

@@ -39,8 +39,6 @@ from typing import Optional
 
 import manifold3d as m3d
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.spatial import cKDTree
 
 from mandible_scaffold import tolerances as tol
 from mandible_scaffold.errors import ConfigError, QAError
@@ -220,6 +218,8 @@ def _periodic_map(V: np.ndarray, F: np.ndarray, a: float, what: str):
     moved = np.nonzero(plus.any(axis=1))[0]
     base = np.nonzero(~plus.any(axis=1))[0]
     if len(moved):
+        from scipy.spatial import cKDTree     # only when a cell is meshed (a cached cell needs no scipy.spatial)
+
         target = V[moved] - a * shift[moved]
         d, j = cKDTree(V[base]).query(target)
         cand = base[j]
@@ -380,6 +380,8 @@ def _collapse_candidates(cell_args, V, F, is_cap, flags, tol_mm, chord_of, activ
     (core and cap both hold it) to a neighbour on that wall; vertices on two or three walls stay.
     The link condition (exactly two common neighbours) keeps the mesh a 2-manifold. Only vertices
     in ``active`` (n,) are tried."""
+    from scipy.sparse import coo_matrix
+
     n, m = len(V), len(F)
     nw = flags.sum(axis=1)
     v, u = F.ravel(), F[:, [1, 2, 0]].ravel()                 # every directed edge once (closed mesh)
@@ -490,6 +492,8 @@ def decimate_cell(kind: str, form: str, c: float, period: float, V: np.ndarray, 
     Rounds of edge flips (:func:`_flip_edges`) and independent half-edge collapses
     (:func:`_collapse_candidates`, :func:`_select_collapses`) until none is left. The result's
     vertices are a subset of the input's."""
+    from scipy.sparse import coo_matrix
+
     cell_args = (kind, form, float(c), float(period))
     V = np.asarray(V, np.float64)
     F = np.array(F, np.int64)
@@ -532,15 +536,31 @@ def decimate_cell(kind: str, form: str, c: float, period: float, V: np.ndarray, 
 def tpms_cell(kind: str, form: str, period: float, isovalue: float, chord_tolerance_mm: float,
               decimate: bool = True) -> TpmsCell:
     """The unit cell at a given isovalue: the coarsest grid of ``tol.TPMS_CELL_DIVISIONS`` whose
-    chord error is within ``chord_tolerance_mm``, then (``decimate``) thinned to the same tolerance
-    by :func:`decimate_cell`; raises ConfigError when no grid meets it."""
+    chord error is within ``chord_tolerance_mm`` (with ``decimate``: within
+    ``TPMS_LEVEL_SET_TOL_FRACTION`` of it, searched from 0.9 x the grid the h^2 scaling of the
+    coarsest grid within the tolerance predicts; the finest grid within the tolerance when none is),
+    then (``decimate``) thinned to the tolerance by :func:`decimate_cell`; raises ConfigError when
+    no grid meets it."""
     lo, hi = isovalue_range(kind, form)
     if not lo < isovalue < hi:
         raise ConfigError(f"lattice.tpms.isovalue {isovalue} is outside ({lo:g}, {hi:g}) for a {form} {kind}: "
                           f"one phase would vanish")
     what = f"TPMS {kind} {form} cell (period {period} mm, isovalue {isovalue:.6g})"
-    err, not_periodic = float("inf"), []
-    for nd in tol.TPMS_CELL_DIVISIONS:
+    err, not_periodic, met = float("inf"), [], None
+    # the decimation picks its vertices among the level set's: a grid finer than the tolerance needs
+    # leaves it better ones (fewer triangles and a lower typical error at the same tolerance)
+    target = chord_tolerance_mm * (tol.TPMS_LEVEL_SET_TOL_FRACTION if decimate else 1.0)
+    grids = tol.TPMS_CELL_DIVISIONS
+    if target < chord_tolerance_mm:
+        # the chord error goes as the grid step squared: from the coarsest grid within the tolerance
+        # (the undecimated cell, usually meshed already by the isovalue solve) skip the grids that
+        # cannot reach the target, less 10 % (each level set costs 0.1-0.5 s of Python field calls)
+        coarse = tpms_cell(kind, form, period, isovalue, chord_tolerance_mm, False)
+        need = 0.9 * coarse.divisions * math.sqrt(max(coarse.chord_error_mm, 1e-300) / target)
+        grids = [nd for nd in grids if nd >= min(need, grids[-1])] or [grids[-1]]
+        if coarse.divisions not in grids:       # the fallback when no finer grid reaches the target
+            met = coarse
+    for nd in grids:
         V, F, vol = _mesh_pore_cell(kind, form, isovalue, period, nd)
         try:
             V, wall_of_face, canon, shift = _periodic_map(V, F, period, what)
@@ -549,11 +569,14 @@ def tpms_cell(kind: str, form: str, period: float, isovalue: float, chord_tolera
             continue
         err = chord_error(kind, form, isovalue, period, V, F[wall_of_face < 0])
         if err <= chord_tolerance_mm:
-            cell = TpmsCell(kind=kind, form=form, period=float(period), isovalue=float(isovalue), divisions=nd,
-                            verts=V, faces=F, wall_of_face=wall_of_face, canon=canon, shift=shift, volume=vol,
-                            chord_error_mm=err, chord_tolerance_mm=float(chord_tolerance_mm),
-                            triangles_grid=int(len(F)))
-            return _decimated(cell, what) if decimate else cell
+            met = TpmsCell(kind=kind, form=form, period=float(period), isovalue=float(isovalue), divisions=nd,
+                           verts=V, faces=F, wall_of_face=wall_of_face, canon=canon, shift=shift, volume=vol,
+                           chord_error_mm=err, chord_tolerance_mm=float(chord_tolerance_mm),
+                           triangles_grid=int(len(F)))
+            if err <= target:
+                break
+    if met is not None:         # the grid that met the target, else the finest that met the tolerance
+        return _decimated(met, what) if decimate else met
     raise ConfigError(f"{what}: chord error {err:.3g} mm at up to {tol.TPMS_CELL_DIVISIONS[-1]} divisions per period "
                       f"(not periodic at {not_periodic}) is above lattice.tpms.chord_tolerance_mm = "
                       f"{chord_tolerance_mm:g}; raise the tolerance or the period")
