@@ -355,12 +355,3 @@ def test_surface_cells_follow_the_surface_not_its_triangulation():
         + np.floor((tr.min(0) - half - origin) / t + 0.5).astype(int) for tr in box.vertices[box.faces]]), axis=0))
 
 
-def test_label6_is_scipy_ndimage_label():
-    import scipy.ndimage as ndi
-
-    rng = np.random.default_rng(3)
-    for _ in range(200):
-        m = rng.random(tuple(rng.integers(1, 12, 3))) < rng.uniform(0.2, 0.8)
-        lab, n = L.label6(m)
-        ref, n_ref = ndi.label(m)
-        assert n == n_ref and np.array_equal(lab, ref)

@@ -355,23 +355,3 @@ def test_read_stl_solid_gives_trimesh_load_s_arrays(tmp_path):
     assert len(F2) == len(F) and np.allclose(V2[F2], V[F], atol=1e-5)
 
 
-def test_vertex_components_number_as_scipy_does():
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    from mandible_scaffold.meshqa import vertex_components
-
-    rng = np.random.default_rng(5)
-    for _ in range(50):
-        nv = int(rng.integers(3, 400))
-        F = rng.integers(0, nv, (int(rng.integers(1, 300)), 3))
-        k, lab = vertex_components(F, nv, max_rounds=32, fallback=False)
-        g = coo_matrix((np.ones(2 * len(F)), (np.r_[F[:, 0], F[:, 1]], np.r_[F[:, 1], F[:, 2]])), shape=(nv, nv))
-        k_ref, ref = connected_components(g.tocsr(), directed=True, connection="weak")
-        assert k == k_ref and np.array_equal(lab, ref)
-    # a long chain (the slow case of label propagation) converges too
-    n = 20_000
-    F = np.stack([np.arange(n - 2), np.arange(1, n - 1), np.arange(2, n)], axis=1)[rng.permutation(n - 2)]
-    perm = rng.permutation(n)
-    k, lab = vertex_components(perm[F], n, max_rounds=16, fallback=False)
-    assert k == 1 and not lab.any()

@@ -166,9 +166,10 @@ def test_arrays_in_and_out_give_the_trimesh_path_s_scaffold():
         L.make_scaffold((P.vertices, bad), settings)
 
 
-def test_a_warm_tpms_process_imports_neither_trimesh_nor_scipy_ndimage_spatial_or_sparse(tmp_path):
+def test_a_warm_tpms_process_does_not_import_trimesh_or_scipy_spatial(tmp_path):
     """The bench's whole-process path (stage reader, arrays in and out, cached cell) stays lean:
-    trimesh (0.5-0.9 s), scipy.ndimage (0.2-0.4 s), scipy.spatial (0.2 s), scipy.sparse (0.2-0.4 s) are not imported."""
+    trimesh (0.5-0.9 s) and scipy.spatial (0.2 s) are not imported (scipy.ndimage and scipy.sparse
+    are, for the cell labels and the shell count: the project's libraries, not hand-written copies)."""
     import subprocess
     import sys
 
@@ -183,7 +184,7 @@ def test_a_warm_tpms_process_imports_neither_trimesh_nor_scipy_ndimage_spatial_o
             f"sc, _, rep = L.make_scaffold(read_stl_solid({str(stl)!r}, 'scaffold'), s, with_negative=False, "
             "as_arrays=True)\n"
             "print(rep['unit_cell']['isovalue_solve']['cache']['status'], len(sc.faces), "
-            "*[m for m in ('trimesh', 'scipy.ndimage', 'scipy.spatial', 'scipy.sparse') if m in sys.modules])\n")
+            "*[m for m in ('trimesh', 'scipy.spatial') if m in sys.modules])\n")
     env = {**__import__("os").environ, "MANDIBLE_SCAFFOLD_CELL_CACHE": str(tmp_path / "cells")}
     out = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
            for _ in range(2)]

@@ -120,39 +120,17 @@ def manifold_refusals() -> tuple:
     return (err,) if err is not None else ()
 
 
-def vertex_components(faces: np.ndarray, n_vertices: int, max_rounds: int = 64,
-                      fallback: bool = True) -> tuple[int, np.ndarray]:
+def vertex_components(faces: np.ndarray, n_vertices: int) -> tuple[int, np.ndarray]:
     """Connected components of a triangle mesh's vertices (two vertices are connected when a face
-    holds both): ``(n, labels (n_vertices,))``, numbered by each component's smallest vertex, as
-    ``scipy.sparse.csgraph.connected_components`` numbers them (a vertex in no face is its own).
-
-    Each root is hooked onto the smallest root of its faces, then pointers are jumped, in numpy (4
-    rounds on a 521 k triangle scaffold, 0.10 s; 10 on a shuffled 20 k vertex chain): a process
-    that needs nothing else of scipy.sparse does not pay its import (0.2-0.4 s). After
-    ``max_rounds`` without convergence (not seen) scipy finishes it (``fallback``; else RuntimeError)."""
-    F = np.asarray(faces, np.int64).reshape(-1, 3)
-    n = int(n_vertices)
-    lab = np.arange(n)
-    a, b, c = F[:, 0], F[:, 1], F[:, 2]
-    for _ in range(max_rounds):
-        m = np.minimum(np.minimum(lab[a], lab[b]), lab[c])
-        new = lab.copy()
-        for x in (a, b, c):                  # each root hooks onto the smallest root it touches
-            np.minimum.at(new, lab[x], m)
-        while True:                          # pointer jumping: a vertex takes its label's label
-            nxt = new[new]
-            if np.array_equal(nxt, new):
-                break
-            new = nxt
-        if np.array_equal(new, lab):
-            roots = np.flatnonzero(lab == np.arange(n))
-            return len(roots), np.searchsorted(roots, lab)
-        lab = new
-    if not fallback:
-        raise RuntimeError(f"vertex_components: no convergence in {max_rounds} rounds")
+    holds both): ``(n, labels (n_vertices,))`` by ``scipy.sparse.csgraph.connected_components``
+    (numbered by each component's smallest vertex; a vertex in no face is its own). scipy.sparse is
+    imported here, not with the module, so a process that never counts shells does not pay for it."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
+    F = np.asarray(faces, np.int64).reshape(-1, 3)
+    n = int(n_vertices)
+    a, b, c = F[:, 0], F[:, 1], F[:, 2]
     g = coo_matrix((np.ones(2 * len(F), np.int8), (np.concatenate([a, b]), np.concatenate([b, c]))), shape=(n, n))
     k, labels = connected_components(g.tocsr(), directed=True, connection="weak")
     return int(k), labels

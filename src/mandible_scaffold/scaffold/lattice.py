@@ -718,38 +718,12 @@ def _surface_cell_mask(tri: np.ndarray, origin: np.ndarray, t: float, margin: fl
 
 
 def label6(mask: np.ndarray) -> tuple[np.ndarray, int]:
-    """6-connected components of a 3-D bool grid, as ``scipy.ndimage.label`` gives them (labels
-    1..n numbered in C order of each component's first cell, 0 off the mask).
+    """6-connected components of a 3-D bool grid: ``scipy.ndimage.label`` with its default (face)
+    connectivity, imported here rather than with the module."""
+    from scipy import ndimage
 
-    Minimum-index propagation to the six neighbours with pointer jumping, on the cell grid (10^3 to
-    10^5 cells here): no scipy.ndimage import (0.2-0.4 s) in a process that needs nothing else of it."""
-    m = np.asarray(mask, bool)
-    n = m.size
-    lab = np.where(m.ravel(), np.arange(n), n)
-    idx = np.arange(n).reshape(m.shape)
-    pairs = []
-    for ax in range(3):                     # face-adjacent pairs inside the mask, as flat indices
-        a = np.take(idx, range(m.shape[ax] - 1), axis=ax).ravel()
-        b = np.take(idx, range(1, m.shape[ax]), axis=ax).ravel()
-        both = m.ravel()[a] & m.ravel()[b]
-        pairs.append((a[both], b[both]))
-    a = np.concatenate([p[0] for p in pairs])
-    b = np.concatenate([p[1] for p in pairs])
-    while True:
-        lo = np.minimum(lab[a], lab[b])
-        new = lab.copy()
-        np.minimum.at(new, a, lo)
-        np.minimum.at(new, b, lo)
-        on = new < n
-        new[on] = new[new[on]]              # pointer jumping: a root's label is its own index
-        if np.array_equal(new, lab):
-            break
-        lab = new
-    roots = lab < n
-    first = np.unique(lab[roots])           # each component's smallest (first in C order) cell
-    out = np.zeros(n, np.int64)
-    out[roots] = np.searchsorted(first, lab[roots]) + 1
-    return out.reshape(m.shape), int(len(first))
+    lab, n = ndimage.label(np.asarray(mask, bool))
+    return lab, int(n)
 
 
 def classify_cells(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray, t: float) -> dict:
