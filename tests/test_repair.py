@@ -113,64 +113,6 @@ def test_hole_fill_uses_the_mirror_where_it_can(mandible):
     assert _distances_in_region(rep, mandible, region).mean() < 0.5
 
 
-def _seam_step(mesh, point, normal, across=1.0):
-    """Largest distance between ``mesh``'s sections ``across`` mm apart about a cut (the loops
-    nearest the cut's point, both projected into its plane), mm."""
-    from scipy.spatial import cKDTree
-
-    from mandible_scaffold.repair.defect import resample_loop, section_loops
-
-    p, n = np.asarray(point, float), np.asarray(normal, float) / np.linalg.norm(normal)
-    loops = []
-    for o in (-0.5 * across, 0.5 * across):
-        lps = section_loops(mesh, p + o * n, n)
-        lp = min(lps, key=lambda q: np.linalg.norm(q.mean(axis=0) - p - o * n))
-        lp = resample_loop(lp, 400)
-        loops.append(lp - np.outer((lp - p) @ n, n))
-    return max(cKDTree(loops[1]).query(loops[0])[0].max(), cKDTree(loops[0]).query(loops[1])[0].max())
-
-
-def test_mirror_cover_meets_the_stump_without_a_step(mandible):
-    # The same asymmetric midline gap, on a mandible whose left side (x > 0) is 20 % taller: the
-    # mirror's cover past the left cut is the right side's bone, lower than that stump. It is morphed
-    # onto the stump's section, so the seam does not step by the sides' difference (4.2 mm measured
-    # without the morph, 0.87 with it; the issue's bound is 1 mm).
-    d = DefectSettings(planes=[dict(point=[25, -34.5, 0], normal=[1, 0.6, 0]),
-                               dict(point=[-10, -44.6, 0], normal=[-1, 0.2, 0])])
-    tall = mandible.copy()
-    ramp = np.clip((tall.vertices[:, 0] - 2.0) / 4.0, 0, 1)
-    tall.vertices[:, 2] *= 1 + 0.2 * (3 * ramp ** 2 - 2 * ramp ** 3)
-    cut, _ = _cut(tall, d)
-    rs = RepairSettings(plane=MID, symmetry=SymmetrySettings(n_samples=3000))
-    rep, _, report = repair_model(cut, d, rs)
-    assert report["cover_morph"]["covered_cuts"] == [0] and report["cover_morph"]["morphed_cuts"] == [0]
-    assert report["cover_morph"]["sections"][0]["max_mm"] > 1.5     # the sides do differ there
-    assert [g["mirror_covered"] for g in report["gap_planes"]] == [True, False]
-    assert rep.is_volume and len(rep.split(only_watertight=False)) == 1
-    pt, nrm = d.planes[0].point, d.planes[0].normal
-    assert _seam_step(rep, pt, nrm) < 1.0
-    assert _seam_step(tall, pt, nrm) < 0.5     # the bone itself does not step there
-
-
-def test_mirror_cover_with_a_part_the_stump_lacks_is_kept_and_noted(mandible):
-    # The right side (x < 0) carries a crest 7 mm higher (teeth the left stump has lost): its
-    # reflection past the left cut cannot be morphed onto that stump. The cover is kept as the mirror
-    # path keeps such bone, and the note says the seam may step there.
-    d = DefectSettings(planes=[dict(point=[25, -34.5, 0], normal=[1, 0.6, 0]),
-                               dict(point=[-10, -44.6, 0], normal=[-1, 0.2, 0])])
-    crest = mandible.copy()
-    v = crest.vertices
-    ramp = np.clip((-v[:, 0] - 2.0) / 4.0, 0, 1) * np.clip((v[:, 2] - 4.0) / 4.0, 0, 1)
-    crest.vertices[:, 2] += 7.0 * (3 * ramp ** 2 - 2 * ramp ** 3)
-    cut, _ = _cut(crest, d)
-    rep, _, report = repair_model(cut, d, RepairSettings(plane=MID, symmetry=SymmetrySettings(n_samples=3000)))
-    cm = report["cover_morph"]
-    assert cm["covered_cuts"] == [0] and cm["morphed_cuts"] == [] and "part the stump's lacks" in cm["sections"][0]["why"]
-    assert [g["mirror_covered"] for g in report["gap_planes"]] == [True, False]
-    assert "repair_seam_not_morphed" in [w["code"] for w in report["plane"]["warnings"]]
-    assert rep.is_volume and len(rep.split(only_watertight=False)) == 1
-
-
 def test_mirror_forced_across_midline_is_an_error(mandible):
     d = DefectSettings(planes=[dict(point=[15, -41.6, 0], normal=[1, 0.35, 0]),
                                dict(point=[-15, -41.6, 0], normal=[-1, 0.35, 0])])

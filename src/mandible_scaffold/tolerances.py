@@ -556,9 +556,6 @@ QUALITY_BONE_COVERAGE = (0.75, 0.9)
 #: stays at the plain reflection) and over no less than the next value (mm: a steeper fade kinks
 #: the border).
 REPAIR_SECTION_MORPH_REACH_SHARE = 0.5
-#: Across the midline the mirror's healthy bone is used in the gap only where it reaches this far
-#: past a cut (and past the other cut's reflection): a thinner sliver is left to the loft.
-MIRROR_COVER_MIN_DEPTH_MM = 2.0
 REPAIR_SECTION_MORPH_MIN_BLEND_MM = 8.0
 #: Points of the two cross-sections matched at the cut, and the nearest of them averaged per vertex.
 REPAIR_SECTION_MORPH_POINTS = 128

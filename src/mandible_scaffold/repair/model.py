@@ -523,11 +523,10 @@ def _normal_match(a: np.ndarray, b: np.ndarray, normals: np.ndarray, plane_norma
     return d, ok
 
 
-def _morph_at_both_cuts(mirror, region: DefectRegion, rs, cuts=None):
+def _morph_at_both_cuts(mirror, region: DefectRegion, rs):
     """Two stumps, after the rigid re-fit on both: each cut's section morph (:func:`_section_morph`),
     fading out over half the way to the other cut, so both seams close and the middle of the
-    segment stays where the re-fit put it. ``cuts``: the indices of the cuts to morph (default both);
-    the others get ``{"applied": False, "why": "not asked"}``."""
+    segment stays where the re-fit put it."""
     v = np.asarray(mirror.vertices, float)
     secs = region.sections
     gap = float(np.linalg.norm(secs[0].centroid - secs[1].centroid))
@@ -535,10 +534,7 @@ def _morph_at_both_cuts(mirror, region: DefectRegion, rs, cuts=None):
     inside = region.contains(v, margin=rs.warp_fit_mm)
     disp = np.zeros_like(v)
     infos = []
-    for k, sec in enumerate(secs):
-        if cuts is not None and k not in cuts:
-            infos.append({"applied": False, "why": "not asked"})
-            continue
+    for sec in secs:
         morph, info = _section_morph(v, mirror.faces, sec)
         infos.append(info)
         if morph is None:
@@ -653,8 +649,7 @@ def _seam(section):
 
 
 def _gap_planes(region: DefectRegion, M):
-    """The two faces bounding what the mirror cannot cover, as (point, normal into gap,
-    covered_by_mirror, depth mm)."""
+    """The two faces bounding what the mirror cannot cover, as (point, normal into gap, covered_by_mirror)."""
     (pa, na), (pb, nb) = region.planes()
     A, t = np.asarray(M)[:3, :3], np.asarray(M)[:3, 3]
     out = []
@@ -662,7 +657,7 @@ def _gap_planes(region: DefectRegion, M):
         mq = A @ q + t           # the other plane, reflected onto this side
         mm = A @ m
         depth = (mq - p) @ n     # how far into the region the mirror's healthy bone reaches
-        if depth > tol.MIRROR_COVER_MIN_DEPTH_MM and (mq - q) @ m > tol.MIRROR_COVER_MIN_DEPTH_MM:
+        if depth > 2.0 and (mq - q) @ m > 2.0:
             mm = mm if (q - mq) @ mm > 0 else -mm
             out.append((mq, unit(mm), True, float(depth)))
         else:
@@ -865,35 +860,6 @@ def _mirror_union(A, mm, grown, report: dict):
     shell, lost, ncomp = _largest_shell(U, "repair (mirror)", B.volume(), "repair.plane / repair.symmetry")
     report.update(substitute_volume_mm3=float(B.volume()))
     return shell, lost, ncomp
-
-
-def _morph_mirror_cover(mirror, region: DefectRegion, M, rs, report: dict):
-    """Position 3: where the mirror's healthy bone reaches past a cut into the gap (the other stump's
-    reflection), that cover is the other side's bone and its section differs from this stump's: the
-    seam would step by that difference (2.3 mm on a real 45 mm symphysis gap). So the mirror is
-    morphed onto the stump's section at every covered cut (:func:`_morph_at_both_cuts`, fading out as
-    for a lateral segment) and the loft starts from the morphed cover. Where the morph is refused
-    (the mirror's section has a part the stump lacks: teeth or a crest the other side keeps) the
-    cover stays as it is, as the mirror path keeps it, and the note ``repair_seam_not_morphed``
-    says the seam may step there: left to the loft from the stump's own lower section, a real
-    symphysis that is as tall as the other side came out 4 mm short (HD95 3.2 -> 6.2 mm).
-    Returns the mirror; ``report["cover_morph"]`` says what was done at each cut."""
-    if region.kind != "planes" or rs.fit == "none":
-        return mirror
-    covered = [k for k, g in enumerate(_gap_planes(region, M)) if g[2]]
-    if not covered:
-        return mirror
-    out, info = _morph_at_both_cuts(mirror, region, rs, cuts=covered)
-    per_cut = info["sections"]
-    report["cover_morph"] = {"covered_cuts": covered, "applied": bool(info.get("applied")),
-                             "morphed_cuts": [k for k in covered if info.get("applied") and per_cut[k].get("applied")],
-                             "sections": per_cut, **({"why": info["why"]} if "why" in info else {})}
-    refused = {"sections": [per_cut[k] if k in covered else {} for k in range(len(per_cut))],
-               **({"why": info["why"]} if "why" in info else {})}
-    warns = _morph_warnings({"section_morph": refused, "stumps": (report.get("warp") or {}).get("stumps") or []})
-    if warns:
-        report["plane"]["warnings"] = list(report["plane"].get("warnings") or []) + warns
-    return out if info.get("applied") else mirror
 
 
 def _hole_fill_union(A, mm, grown, region: DefectRegion, M, defect_settings, rs, seams: list, report: dict):
@@ -1127,8 +1093,6 @@ def repair_model(original: trimesh.Trimesh, defect_settings, repair_settings=Non
     mirror, M, region = _place_mirror(original, defect_settings, rs, plane, region0, report)
     plane, method = _confidence_and_branch(original, M, region, plane, rs, report)
 
-    if method != "mirror":
-        mirror = _morph_mirror_cover(mirror, region, M, rs, report)
     om = to_manifold(original, "original mesh")
     mm = to_manifold(mirror, "mirror model")
     A = om - region.manifold
