@@ -55,6 +55,7 @@ from mandible_scaffold.segmentation.surface import mask_to_mesh  # noqa: E402
 DATA = ROOT.parent / "shared" / "data" / "openkbp_train"
 SOFT_TISSUE_HU = 40
 SKULL: dict = {}   # repair.skull settings (--skull KEY=VALUE)
+CUT_FACES = False  # --cut-faces
 
 
 def _apply(M, x):
@@ -103,14 +104,18 @@ def largest_shell(mesh):
     return max(parts, key=lambda m: m.volume) if len(parts) else mesh
 
 
-def chain(orig, ds, hu, truth, P0, side, prefix, out) -> dict:
-    """The one-stump repair of ``orig`` without and with the CT's skull; the rebuilt condyle against
-    ``truth`` (mm) and the skull's report, keys prefixed by ``prefix``."""
+def chain(orig, ds, hu, truth, P0, side, prefix, out, cmesh=None) -> dict:
+    """The one-stump repair of ``orig`` without the CT (``bone``), with it and the condyle left at the
+    plane's reflection (``skull``: repair.skull.place_condyle false) and with the condyle bent into the
+    fossa (``placed``); the rebuilt condyle against ``truth`` (mm), the skull's report and, with the
+    contour ``cmesh``, the surface distances over the removed half (the contour's region) and, with
+    CUT_FACES, the prosthesis's cut-face check; keys prefixed by ``prefix``."""
     row = {}
-    for label, skull in (("bone", None), ("skull", hu)):
+    for label, skull, place in (("bone", None, False), ("skull", hu, False), ("placed", hu, True)):
         t1 = time.time()
         try:
-            rep, _, report = repair_model(orig, ds, RepairSettings(skull=SKULL), skull=skull)
+            rs = RepairSettings(skull={**SKULL, "place_condyle": place})
+            rep, _, report = repair_model(orig, ds, rs, skull=skull)
         except ScaffoldError as exc:
             row[f"{prefix}_{label}_error"] = f"{type(exc).__name__}: {str(exc)[:200]}"
             continue
@@ -119,7 +124,16 @@ def chain(orig, ds, hu, truth, P0, side, prefix, out) -> dict:
         row[f"{prefix}_{label}_condyle_mm"] = None if c is None else float(np.linalg.norm(c - truth))
         row[f"{prefix}_{label}_s"] = round(time.time() - t1, 1)
         row[f"{prefix}_{label}_angle_to_P0_deg"] = float(np.degrees(np.arccos(min(1, abs(unit(pl["normal"]) @ unit(P0["normal"]))))))
+        row[f"{prefix}_{label}_self_intersecting"] = report.get("self_intersecting_faces")
         out[f"{prefix}_{label}"] = (rep, pl, c)
+        if cmesh is not None:
+            row.update(surface_rows(rep, cmesh, ds, P0, f"{prefix}_{label}"))
+        if CUT_FACES and label != "bone":
+            row.update(cut_face_rows(rep, orig, ds, pl, f"{prefix}_{label}"))
+        if label == "placed":
+            pc = (pl.get("skull") or {}).get("placement") or {}
+            row.update({f"{prefix}_place_{k}": pc.get(k) for k in ("applied", "offset_length_mm", "reason", "start_mm",
+                                                                   "full_mm", "max_gradient", "residual_mm")})
         if label == "skull":
             sk = pl.get("skull") or {}
             row[f"{prefix}_skull_used"] = bool(sk.get("used"))
@@ -133,6 +147,38 @@ def chain(orig, ds, hu, truth, P0, side, prefix, out) -> dict:
                 row[f"{prefix}_candidate_angle_deg"] = sk["candidate"]["angle_to_bone_plane_deg"]
                 row[f"{prefix}_condyle_residual_mm"] = sk["candidate"]["condyle_residual_mm"]
     return row
+
+
+def surface_rows(rep, cmesh, ds, P0, key: str) -> dict:
+    """Mean and HD95 (mm) of the repair against the contour over the removed half (the contour's region
+    for the cut, with its own plane P0: the same for every repair of a CT)."""
+    from eval_repair import surface_metrics
+    from mandible_scaffold.repair.defect import defect_region
+
+    try:
+        m = surface_metrics(rep, cmesh, defect_region(cmesh, ds, P0))
+    except (ScaffoldError, ValueError) as exc:
+        return {f"{key}_surface_error": str(exc)[:120]}
+    return {f"{key}_hd95_mm": m["hd95_mm"], f"{key}_mean_mm": m["mean_mm"]}
+
+
+def cut_face_rows(rep, orig, ds, plane, key: str) -> dict:
+    """The prosthesis stage's cut-face check (teeth none) of the repair against the bone left."""
+    from mandible_scaffold.config import ProsthesisSettings
+    from mandible_scaffold.repair.defect import defect_region
+    from mandible_scaffold.scaffold.cut_faces import check_cut_faces
+    from mandible_scaffold.scaffold.prosthesis import make_prosthesis
+
+    try:
+        region = defect_region(rep, ds, plane)
+        pros, _ = make_prosthesis(rep, region, ProsthesisSettings(teeth="none"), plane=plane)
+        cf = check_cut_faces(pros, orig, region)
+    except (ScaffoldError, ValueError) as exc:
+        return {f"{key}_cut_face_error": str(exc)[:120]}
+    f = cf["faces"][0] if cf["faces"] else {}
+    return {f"{key}_cut_face_passed": all(x["passed"] for x in cf["faces"]),
+            f"{key}_cut_face_step_mm": f.get("step_mm"), f"{key}_cut_face_shelf_mm2": f.get("shelf_mm2"),
+            f"{key}_cut_face_overlap": f.get("overlap_share")}
 
 
 def one(ct_file: str, k: int, png: str | None = None, mask_only: bool = False, ct_only: bool = False) -> dict:
@@ -160,14 +206,14 @@ def one(ct_file: str, k: int, png: str | None = None, mask_only: bool = False, c
     # the contour as the segmentation (the mask chain, with the CT beside it): the plane and the fossa alone
     if not ct_only:
         left = largest_shell(mask_to_mesh(lab.with_data(contour & ~gone)))
-        row.update(chain(left, ds, hu, truth, P0, side, "mask", out))
+        row.update(chain(left, ds, hu, truth, P0, side, "mask", out, cmesh))
     if not mask_only:
         try:
             mask, _ = isolate_mandible(hu, SegmentationSettings(), exclude=exclusion(hu, pa, into))
             orig = largest_shell(mask_to_mesh(mask.with_data(mask.data > 0)))
             seg_intact = condyle_centre(orig, P0, other)
             row["ct_intact_condyle_seg_mm"] = None if seg_intact is None else float(np.linalg.norm(seg_intact - intact_c))
-            row.update(chain(orig, ds, hu, truth, P0, side, "ct", out))
+            row.update(chain(orig, ds, hu, truth, P0, side, "ct", out, cmesh))
         except ScaffoldError as exc:
             row["ct_error"] = f"{type(exc).__name__}: {str(exc)[:200]}"
     row["seconds"] = round(time.time() - t0, 1)
@@ -189,7 +235,8 @@ def render(path: Path, cmesh, out: dict, truth, row: dict) -> None:
     for ax, (i, j, lab) in zip(axes, ((0, 2, "front (x L, z S)"), (0, 1, "top (x L, y P)"))):
         v = cmesh.vertices[::3]
         ax.scatter(v[:, i], v[:, j], s=1, c="0.75", label="contour")
-        for label, col in (("mask_bone", "tab:blue"), ("mask_skull", "tab:orange"), ("ct_skull", "tab:green")):
+        for label, col in (("mask_bone", "tab:blue"), ("mask_skull", "tab:orange"), ("mask_placed", "tab:red"),
+                           ("ct_skull", "tab:green")):
             if label not in out:
                 continue
             rep, pl, c = out[label]
@@ -214,7 +261,7 @@ def render(path: Path, cmesh, out: dict, truth, row: dict) -> None:
 def summary(rows: list[dict], failed: list) -> None:
     print(f"\n{len(rows) + len(failed)} CTs: {len(rows)} run, {len(failed)} failed before the repair")
     keys = ["floor_mm"] + [f"{p}_{k}" for p in ("mask", "ct") for k in ("bone_condyle_mm", "skull_condyle_mm",
-                                                                        "fossa_expected_mm")]
+                                                                        "placed_condyle_mm", "fossa_expected_mm")]
     for key in keys + ["ct_intact_condyle_seg_mm"]:
         have = [r for r in rows if r.get(key) is not None]
         if have:
@@ -223,6 +270,7 @@ def summary(rows: list[dict], failed: list) -> None:
             print(f"{key:26s} n={len(v):3d} median {np.median(v):5.2f} P90 {np.percentile(v, 90):5.2f} "
                   f"max {v.max():5.2f}  within one voxel diagonal: {100 * within:.0f} %")
     for p in ("mask", "ct"):
+        placement_summary(rows, p)
         pair = [r for r in rows if r.get(f"{p}_bone_condyle_mm") is not None and r.get(f"{p}_skull_condyle_mm") is not None]
         if pair:
             d = np.array([r[f"{p}_skull_condyle_mm"] - r[f"{p}_bone_condyle_mm"] for r in pair])
@@ -249,6 +297,45 @@ def summary(rows: list[dict], failed: list) -> None:
         print("  failed:", *f)
 
 
+def placement_summary(rows: list[dict], p: str) -> None:
+    """The placed condyle against the unplaced (skull) repair: applied, its effect on the condyle, the
+    surface distances over the removed half and the cut-face check."""
+    ran = [r for r in rows if f"{p}_place_applied" in r]
+    if not ran:
+        return
+    print(f"{p}: condyle placed in {sum(bool(r[f'{p}_place_applied']) for r in ran)} of {len(ran)} (skull used in "
+          f"{sum(bool(r.get(f'{p}_skull_used')) for r in ran)})")
+    for r in ran:
+        if r.get(f"{p}_skull_used") and not r[f"{p}_place_applied"]:
+            print("  not placed:", r["case"], r.get(f"{p}_place_reason"))
+    off = np.array([r[f"{p}_place_offset_length_mm"] for r in ran if r.get(f"{p}_place_offset_length_mm") is not None])
+    if len(off):
+        print(f"  offset asked: median {np.median(off):.2f} P90 {np.percentile(off, 90):.2f} max {off.max():.2f} mm")
+    pair = [r for r in ran if r.get(f"{p}_placed_condyle_mm") is not None and r.get(f"{p}_skull_condyle_mm") is not None]
+    if pair:
+        d = np.array([r[f"{p}_placed_condyle_mm"] - r[f"{p}_skull_condyle_mm"] for r in pair])
+        print(f"  placed vs not: nearer the contour's condyle in {int((d < -0.05).sum())} of {len(pair)}, farther in "
+              f"{int((d > 0.05).sum())}; change median {np.median(d):+.2f} mm")
+    for key in ("hd95_mm", "mean_mm"):
+        for lab in ("bone", "skull", "placed"):
+            v = np.array([r[f"{p}_{lab}_{key}"] for r in rows if r.get(f"{p}_{lab}_{key}") is not None])
+            if len(v):
+                print(f"  {lab:6s} {key} over the removed half: median {np.median(v):.2f} P90 {np.percentile(v, 90):.2f} "
+                      f"max {v.max():.2f} (n={len(v)})")
+        both = [r for r in rows if r.get(f"{p}_placed_{key}") is not None and r.get(f"{p}_skull_{key}") is not None]
+        if both:
+            d = np.array([r[f"{p}_placed_{key}"] - r[f"{p}_skull_{key}"] for r in both])
+            print(f"  placed - skull {key}: median {np.median(d):+.2f} P90 {np.percentile(d, 90):+.2f} max {d.max():+.2f}")
+    for lab in ("skull", "placed"):
+        cf = [r for r in rows if f"{p}_{lab}_cut_face_passed" in r]
+        if cf:
+            print(f"  {lab} cut-face check passed in {sum(bool(r[f'{p}_{lab}_cut_face_passed']) for r in cf)} of {len(cf)}"
+                  f" (max step {max((r.get(f'{p}_{lab}_cut_face_step_mm') or 0) for r in cf):.2f} mm)")
+        si = [r.get(f"{p}_{lab}_self_intersecting") for r in rows if r.get(f"{p}_{lab}_self_intersecting") is not None]
+        if si:
+            print(f"  {lab} repairs crossing themselves: {sum(1 for x in si if x)} of {len(si)}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", type=int, default=0, help="at most N CTs (0: all)")
@@ -259,11 +346,16 @@ def main(argv=None) -> int:
     ap.add_argument("--skull", action="append", default=[], help="a repair.skull setting, KEY=VALUE")
     ap.add_argument("--mask-only", action="store_true", help="only the contour as the segmentation (no CT chain)")
     ap.add_argument("--ct-only", action="store_true", help="only the chain from the CT (no contour chain)")
+    ap.add_argument("--cut-faces", action="store_true", help="also the prosthesis's cut-face check of the repairs "
+                                                             "with the skull (placed and not)")
     ap.add_argument("--loo-shape-model", action="store_true",
                     help="the one-stump plane's shape model without the CT's patient (the packaged model holds "
                          "every OpenKBP contour, so without this flag its plane is an in-sample figure)")
     args = ap.parse_args(argv)
-    SKULL.update({k: (v if k == "fit" else float(v)) for k, v in (a.split("=") for a in args.skull)})
+    SKULL.update({k: (v if k == "fit" else (v.lower() == "true") if k == "place_condyle" else float(v))
+                  for k, v in (a.split("=") for a in args.skull)})
+    global CUT_FACES
+    CUT_FACES = args.cut_faces
     if args.summary:
         rows = [json.loads(x) for x in Path(args.summary).read_text().splitlines() if x.strip()]
         summary([r for r in rows if "error" not in r], [(r["case"], r["error"]) for r in rows if "error" in r])

@@ -627,6 +627,13 @@ class SkullSettings(StrictModel):
     fossa_sigma_mm: float = Field(0.1, gt=0, le=20,
                                   description="Uncertainty of the found fossa, mm: the weight of the condyle "
                                               "against the arch in the plane.")
+    place_condyle: bool = Field(
+        False, description="After the mirror is placed on a plane from the fossae, bend its ramus so the rebuilt "
+                          "condyle's centre goes to where the fossa puts it: a smooth field, zero at the cut (the "
+                          "seam does not move), the full offset on the condylar head; not applied beyond the bounds "
+                          "of tolerances.SKULL_PLACE_* (the note repair_condyle_not_placed). false (default: on 39 OpenKBP "
+                          "CTs it measured no better, 72 % within a voxel diagonal either way): the condyle stays "
+                          "at the plane's reflection.")
 
 
 class RepairSettings(StrictModel):

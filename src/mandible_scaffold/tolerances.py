@@ -829,3 +829,14 @@ SKULL_MAX_CUT_SHIFT_MM = 4.0
 SKULL_MAX_SIGMA_MM = 20.0
 #: After the repair: the rebuilt condyle farther than this from where the fossa puts it is warned of.
 SKULL_MAX_CONDYLE_FOSSA_MM = 3.0
+#: Placing the rebuilt condyle into its fossa (repair.condyle, repair.skull.place_condyle): the mirror's
+#: ramus is bent so its condyle goes to where the fossa puts it, unless the offset needed exceeds
+#: SKULL_PLACE_MAX_OFFSET_MM (the posture bound on a condyle's height, POSTURE_MAX_CONDYLE_HEIGHT_MM:
+#: more than a healthy pair of condyles differs, so the fossa match or the plane is more likely off than
+#: the ramus that bent) or the field is steeper than SKULL_PLACE_MAX_GRADIENT mm per mm of surface (a
+#: gradient under 1 cannot fold the surface; 0.3 is 10 mm over a 50 mm ramus with the smoothstep's
+#: 1.5x peak slope), or fewer than SKULL_PLACE_MIN_BEND_MM of surface lie between where the field starts
+#: (the seam's fade, the warp's blend) and the condylar head.
+SKULL_PLACE_MAX_OFFSET_MM = 10.0
+SKULL_PLACE_MAX_GRADIENT = 0.3
+SKULL_PLACE_MIN_BEND_MM = 15.0

@@ -17,6 +17,8 @@ is one watertight shell.
 
 from __future__ import annotations
 
+from typing import Optional
+
 import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
@@ -796,6 +798,8 @@ def _place_mirror(original, defect_settings, rs, plane: dict, region0: DefectReg
     if region.kind in ("planes", "one_stump") and (rs.fit == "warp" or (one_stump and rs.fit == "rigid")):
         mirror, winfo = warp_to_stumps(mirror, original, region, rs)
         report["warp"] = winfo
+        if one_stump and rs.skull.place_condyle and (plane.get("skull") or {}).get("used"):
+            mirror, report["condyle_placement"] = _place_condyle(mirror, region, plane, rs, winfo.get("blend_mm"))
         region = build_region(original, defect_settings, plane, extra=[mirror], hole_fill=rs.hole_fill)
     elif region.kind in ("planes", "one_stump"):
         # not applied, but how far the placed mirror misses each stump is the repair's confidence
@@ -810,6 +814,67 @@ def _place_mirror(original, defect_settings, rs, plane: dict, region0: DefectReg
             report["warp"]["section_compare"] = [_section_morph(np.asarray(mirror.vertices, float), mirror.faces,
                                                                 sec)[1] for sec in region.sections]
     return mirror, M, region
+
+
+def _place_condyle(mirror, region: DefectRegion, plane: dict, rs, blend_mm=None):
+    """With a CT and one stump: the mirror's ramus bent so its condyle goes to where the fossa puts it
+    (:mod:`repair.condyle`), or the mirror unchanged with the reason. The field starts where the seam's
+    fade (the warp's ``blend_mm``) ends, so the seam and the section morph do not move.
+
+    Returns (mirror, info): ``info`` for ``plane.json`` → ``skull.placement``: ``applied``, the offset
+    (mm, LPS vector and length), ``start_mm`` / ``full_mm`` (surface distance from the cut where the
+    field starts and where it is full), ``max_gradient``, ``folds``, the condyle before and after and
+    the residual to the fossa's; ``reason`` when not applied."""
+    from mandible_scaffold.repair.condyle import check_field, condyle_field
+    from mandible_scaffold.repair.posture import condyle_centre
+
+    target = np.asarray(plane["skull"]["fossa"]["expected_condyle_mm"], float)
+    sec = region.sections[0]
+    info: dict = {"applied": False, "expected_condyle_mm": target.tolist(),
+                  "bounds": {"max_offset_mm": tol.SKULL_PLACE_MAX_OFFSET_MM, "max_gradient": tol.SKULL_PLACE_MAX_GRADIENT,
+                             "min_bend_mm": tol.SKULL_PLACE_MIN_BEND_MM}}
+    c = condyle_centre(mirror, plane, region.side)
+    if c is None:
+        info["reason"] = f"no condyle found on the mirror's {region.side} side"
+        return mirror, info
+    offset = target - c
+    info.update(condyle_before_mm=c.tolist(), offset_mm=offset.tolist(), offset_length_mm=float(np.linalg.norm(offset)))
+    v = np.asarray(mirror.vertices, float)
+    start = float(blend_mm) if blend_mm else max(tol.REPAIR_SECTION_MORPH_MIN_BLEND_MM, rs.warp_blend_mm)
+    disp, finfo = condyle_field(v, mirror.faces, (v - sec.point) @ unit(sec.normal), c, offset, start)
+    info.update(finfo)
+    if disp is None:
+        return mirror, info
+    why = check_field(info["offset_length_mm"], finfo["max_gradient"])
+    if why:
+        info["reason"] = why
+        return mirror, info
+    disp, info["folds"] = unfold(v, mirror.faces, disp)
+    bent = mirror.copy()
+    bent.vertices = v + disp
+    if info["folds"]["turned_over_after"] or not bent.is_volume or bent.volume <= 0:
+        info["reason"] = "the bend would fold the mirror's surface"
+        return mirror, info
+    after = condyle_centre(bent, plane, region.side)
+    info.update(applied=True, condyle_after_mm=None if after is None else after.tolist(),
+                residual_mm=None if after is None else float(np.linalg.norm(after - target)))
+    return bent, info
+
+
+def _placement_warning(info: dict) -> Optional[dict]:
+    """The note ``repair_condyle_not_placed`` when the condyle was to be placed but was not."""
+    from mandible_scaffold.checks import warning
+
+    if info.get("applied"):
+        return None
+    return warning("repair_condyle_not_placed", f"the rebuilt condyle was not bent into the fossa the CT shows: "
+                   f"{info.get('reason', 'unknown reason')}. It stays at the plane's reflection "
+                   f"({_fmt_mm(info.get('offset_length_mm'))} from where the fossa puts it); look at it against "
+                   "the joint in the CT before printing, or give repair.plane.", serious=False)
+
+
+def _fmt_mm(x) -> str:
+    return "?" if x is None else f"{x:.1f} mm"
 
 
 def _confidence_and_branch(original, M, region: DefectRegion, plane: dict, rs, report: dict) -> tuple[dict, str]:
@@ -1124,6 +1189,12 @@ def repair_model(original: trimesh.Trimesh, defect_settings, repair_settings=Non
     region0 = build_region(original, defect_settings, None, hole_fill=rs.hole_fill)
     plane = _mid_sagittal_plane(original, region0, rs, skull=skull)
     mirror, M, region = _place_mirror(original, defect_settings, rs, plane, region0, report)
+    if "condyle_placement" in report:
+        # plane.json -> skull.placement: what the bend did (or why not), beside the fossa it aimed at
+        plane = {**plane, "skull": {**plane["skull"], "placement": report["condyle_placement"]}}
+        note = _placement_warning(report["condyle_placement"])
+        if note:
+            plane["warnings"] = list(plane.get("warnings") or []) + [note]
     plane, method = _confidence_and_branch(original, M, region, plane, rs, report)
 
     if method != "mirror":

@@ -61,6 +61,17 @@ def skull_table(plane: Optional[Mapping]) -> Optional[dict]:
     cand = sk.get("candidate") or {}
     if cand:
         rows.append(["plane from the fossae against the bone left's (deg)", _f(cand.get("angle_to_bone_plane_deg")), ""])
+    pc = sk.get("placement") or {}
+    if pc:
+        rows.append(["condyle bent into the fossa", _f(pc.get("applied")), ""])
+        if pc.get("offset_length_mm") is not None:
+            rows.append(["offset to the fossa's condyle (mm)" + ("" if pc.get("applied") else ", not applied"),
+                         _f(pc.get("offset_length_mm")), f"≤ {_f((pc.get('bounds') or {}).get('max_offset_mm'))}"])
+        if pc.get("applied"):
+            rows.append(["the bend starts / is full at (mm along the surface from the cut)",
+                         f"{_f(pc.get('start_mm'))} / {_f(pc.get('full_mm'))}", ""])
+        if pc.get("reason"):
+            rows.append(["why not bent", str(pc["reason"]), ""])
     chk = sk.get("fossa_check") or {}
     if chk:
         rows.append(["rebuilt condyle from where the fossa puts it (mm)", _f(chk.get("distance_mm")),
