@@ -56,6 +56,7 @@ DATA = ROOT.parent / "shared" / "data" / "openkbp_train"
 SOFT_TISSUE_HU = 40
 SKULL: dict = {}   # repair.skull settings (--skull KEY=VALUE)
 CUT_FACES = False  # --cut-faces
+LABELS: list = []  # --labels: the repairs to run (default all)
 
 
 def _apply(M, x):
@@ -112,6 +113,8 @@ def chain(orig, ds, hu, truth, P0, side, prefix, out, cmesh=None) -> dict:
     CUT_FACES, the prosthesis's cut-face check; keys prefixed by ``prefix``."""
     row = {}
     for label, skull, place in (("bone", None, False), ("skull", hu, False), ("placed", hu, True)):
+        if LABELS and label not in LABELS:
+            continue
         t1 = time.time()
         try:
             rs = RepairSettings(skull={**SKULL, "place_condyle": place})
@@ -132,8 +135,9 @@ def chain(orig, ds, hu, truth, P0, side, prefix, out, cmesh=None) -> dict:
             row.update(cut_face_rows(rep, orig, ds, pl, f"{prefix}_{label}"))
         if label == "placed":
             pc = (pl.get("skull") or {}).get("placement") or {}
-            row.update({f"{prefix}_place_{k}": pc.get(k) for k in ("applied", "offset_length_mm", "reason", "start_mm",
-                                                                   "full_mm", "max_gradient", "residual_mm")})
+            row.update({f"{prefix}_place_{k}": pc.get(k) for k in ("applied", "offset_length_mm", "offset_lateral_mm",
+                                                                   "reason", "start_mm", "full_mm", "max_gradient",
+                                                                   "residual_mm")})
         if label == "skull":
             sk = pl.get("skull") or {}
             row[f"{prefix}_skull_used"] = bool(sk.get("used"))
@@ -346,16 +350,18 @@ def main(argv=None) -> int:
     ap.add_argument("--skull", action="append", default=[], help="a repair.skull setting, KEY=VALUE")
     ap.add_argument("--mask-only", action="store_true", help="only the contour as the segmentation (no CT chain)")
     ap.add_argument("--ct-only", action="store_true", help="only the chain from the CT (no contour chain)")
+    ap.add_argument("--labels", default="", help="the repairs to run, of bone,skull,placed (default: all)")
     ap.add_argument("--cut-faces", action="store_true", help="also the prosthesis's cut-face check of the repairs "
                                                              "with the skull (placed and not)")
     ap.add_argument("--loo-shape-model", action="store_true",
                     help="the one-stump plane's shape model without the CT's patient (the packaged model holds "
                          "every OpenKBP contour, so without this flag its plane is an in-sample figure)")
     args = ap.parse_args(argv)
-    SKULL.update({k: (v if k == "fit" else (v.lower() == "true") if k == "place_condyle" else float(v))
+    SKULL.update({k: (v if k == "fit" else (v.lower() == "true") if k.startswith("place_") else float(v))
                   for k, v in (a.split("=") for a in args.skull)})
     global CUT_FACES
     CUT_FACES = args.cut_faces
+    LABELS.extend(x for x in args.labels.split(",") if x)
     if args.summary:
         rows = [json.loads(x) for x in Path(args.summary).read_text().splitlines() if x.strip()]
         summary([r for r in rows if "error" not in r], [(r["case"], r["error"]) for r in rows if "error" in r])

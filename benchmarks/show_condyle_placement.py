@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import trimesh
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
@@ -69,13 +70,15 @@ def main(pt: str, side: str, out: str) -> None:
     for ax, (i, j, k, title) in zip(axes[:2], ((1, 2, 0, f"side, the {side} joint: 10 mm slab in x (y P, z S)"),
                                                (0, 2, 1, f"front, the {side} joint: 10 mm slab in y (x L, z S)"))):
         zoom = lambda x: _slab(x, exp, k) & (np.linalg.norm(x - exp, axis=1) < 35)   # noqa: E731
-        ax.scatter(*pts[zoom(pts)][:, [i, j]].T, s=3, c="0.55", label="skull (300 HU, mandible left out)")
-        cv = cmesh.vertices[zoom(cmesh.vertices)]
-        ax.scatter(cv[:, i], cv[:, j], s=6, c="tab:blue", alpha=0.35, label="contour (before the half was removed)")
+        ax.scatter(*pts[zoom(pts)][:, [i, j]].T, s=8, c="0.3", label="skull (300 HU, mandible left out)")
+        cs = trimesh.sample.sample_surface(cmesh, 150000, seed=0)[0]
+        cv = cs[zoom(cs)]
+        ax.scatter(cv[:, i], cv[:, j], s=1, c="tab:blue", alpha=0.25, label="contour (before the half was removed)")
         for label, col in (("before", "tab:orange"), ("after", "tab:red")):
             rep, _, c = reps[label]
-            w = rep.vertices[zoom(rep.vertices)]
-            ax.scatter(w[:, i], w[:, j], s=3, c=col, alpha=0.6,
+            rs_ = trimesh.sample.sample_surface(rep, 150000, seed=1)[0]
+            w = rs_[zoom(rs_)]
+            ax.scatter(w[:, i], w[:, j], s=1, c=col, alpha=0.5,
                        label=f"repair, condyle {'at the reflection' if label == 'before' else 'bent into the fossa'}")
             if c is not None:
                 ax.plot(c[i], c[j], "o", c=col, ms=10, mec="k")
@@ -83,7 +86,7 @@ def main(pt: str, side: str, out: str) -> None:
         ax.plot(truth[i], truth[j], "kx", ms=13, mew=3, label="the contour's condyle")
         ax.set_aspect("equal")
         ax.set_title(title)
-    axes[0].legend(loc="lower left", fontsize=7, markerscale=2)
+    axes[0].legend(loc="lower left", fontsize=7)
     rep1, rep0 = reps["after"][0], reps["before"][0]
     moved = closest_point(rep0, rep1.vertices)[1]
     sc = axes[2].scatter(rep1.vertices[:, 0], rep1.vertices[:, 2], s=1, c=moved, cmap="viridis", vmin=0)

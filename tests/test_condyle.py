@@ -20,8 +20,9 @@ MID = {"point": [0.0, 0.0, 0.0], "normal": [1.0, 0.0, 0.0]}
 HALF = dict(point=[20, -38, 0], normal=[1, 0.5, 0])       # a body cut, the left half behind it lost
 
 
-def _settings(place: bool) -> RepairSettings:
-    return RepairSettings(symmetry=SymmetrySettings(n_samples=3000), skull=SkullSettings(place_condyle=place))
+def _settings(place: bool, lateral: bool = True) -> RepairSettings:
+    return RepairSettings(symmetry=SymmetrySettings(n_samples=3000),
+                          skull=SkullSettings(place_condyle=place, place_lateral=lateral))
 
 
 @pytest.fixture(scope="module")
@@ -79,6 +80,13 @@ def test_the_field_moves_the_condyle_by_the_offset_and_leaves_the_seam(cut, monk
     assert closest_point(rep0, seam)[1].max() < 0.05
     assert rep1.is_volume and r1["self_intersecting_faces"] == 0
     assert not any(w["code"] == "repair_condyle_not_placed" for w in plane.get("warnings") or [])
+    # place_lateral false (the default): the part along the plane's normal (x here, -1 mm: towards the
+    # midline) is left to the plane, the height and depth follow the fossa
+    rep2, _, r2 = repair_model(mesh, d, _settings(True, lateral=False))
+    pc2 = r2["plane"]["skull"]["placement"]
+    assert pc2["applied"] and pc2["offset_lateral_mm"] == pytest.approx(-1.0, abs=0.3)
+    c2 = condyle_centre(rep2, r2["plane"], "left")
+    assert np.linalg.norm((c2 - c0) - np.array([0.0, -3.0, 4.0])) < 0.3
 
 
 def test_an_offset_over_the_bound_is_refused_with_a_note(cut, monkeypatch):

@@ -634,6 +634,12 @@ class SkullSettings(StrictModel):
                           "of tolerances.SKULL_PLACE_* (the note repair_condyle_not_placed). false (default: on 39 OpenKBP "
                           "CTs it measured no better, 72 % within a voxel diagonal either way): the condyle stays "
                           "at the plane's reflection.")
+    place_lateral: bool = Field(
+        False, description="With place_condyle: move the condyle towards or away from the midline too (the offset's "
+                           "component along the plane's normal). false (default: on 39 OpenKBP CTs the lateral part "
+                           "worsened the HD95 over the rebuilt half by up to 2.1 mm, without it up to 0.9 mm): only "
+                           "its height and front-back position follow the fossa; its distance from the midline "
+                           "stays the plane's reflection, which the mid-sagittal plane fixes by symmetry.")
 
 
 class RepairSettings(StrictModel):

@@ -838,6 +838,12 @@ def _place_condyle(mirror, region: DefectRegion, plane: dict, rs, blend_mm=None)
         info["reason"] = f"no condyle found on the mirror's {region.side} side"
         return mirror, info
     offset = target - c
+    n = unit(plane["normal"])
+    lateral = float(offset @ n) * (1.0 if region.side == "left" else -1.0) * (1.0 if n[0] >= 0 else -1.0)
+    info["offset_lateral_mm"] = lateral          # +: away from the midline
+    if not rs.skull.place_lateral:
+        # the plane fixes the condyle's distance from the midline by symmetry; the fossa its height and depth
+        offset = offset - (offset @ n) * n
     info.update(condyle_before_mm=c.tolist(), offset_mm=offset.tolist(), offset_length_mm=float(np.linalg.norm(offset)))
     v = np.asarray(mirror.vertices, float)
     start = float(blend_mm) if blend_mm else max(tol.REPAIR_SECTION_MORPH_MIN_BLEND_MM, rs.warp_blend_mm)
