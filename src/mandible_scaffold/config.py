@@ -632,6 +632,19 @@ class SkullSettings(StrictModel):
     fossa_sigma_mm: float = Field(0.1, gt=0, le=20,
                                   description="Uncertainty of the found fossa, mm: the weight of the condyle "
                                               "against the arch in the plane.")
+    place_condyle: bool = Field(
+        False, description="After the mirror is placed on a plane from the fossae, bend its ramus so the rebuilt "
+                          "condyle's centre goes to where the fossa puts it: a smooth field, zero at the cut (the "
+                          "seam does not move), the full offset on the condylar head; not applied beyond the bounds "
+                          "of tolerances.SKULL_PLACE_* (the note repair_condyle_not_placed). false (default: on 39 OpenKBP "
+                          "CTs it measured no better, 72 % within a voxel diagonal either way): the condyle stays "
+                          "at the plane's reflection.")
+    place_lateral: bool = Field(
+        False, description="With place_condyle: move the condyle towards or away from the midline too (the offset's "
+                           "component along the plane's normal). false (default: on 39 OpenKBP CTs the lateral part "
+                           "worsened the HD95 over the rebuilt half by up to 2.1 mm, without it up to 0.9 mm): only "
+                           "its height and front-back position follow the fossa; its distance from the midline "
+                           "stays the plane's reflection, which the mid-sagittal plane fixes by symmetry.")
 
 
 class RepairSettings(StrictModel):
