@@ -327,13 +327,17 @@ def _lower_border(mesh, p, n, e_si, reach_mm: float = 25.0) -> float:
     """Height (along ``e_si``, mm) of the lowest point of the section of ``mesh`` in the plane (p, n):
     of the loops centred within ``reach_mm`` of ``p`` the largest (the body, not a tooth crown cut
     apart from it nor the other side of the arch); NaN when there is none."""
+    lp = _body_loop(mesh, p, n, reach_mm)
+    return float("nan") if lp is None else float(np.min(lp @ e_si))
+
+
+def _body_loop(mesh, p, n, reach_mm: float = 25.0):
+    """Of the loops of ``mesh`` in the plane (p, n) centred within ``reach_mm`` of ``p``, the largest
+    (the body, not a tooth crown cut apart from it nor the other side of the arch); None if none."""
     from mandible_scaffold.repair.defect import loop_area
 
     loops = [q for q in section_loops(mesh, p, n) if np.linalg.norm(q.mean(axis=0) - p) < reach_mm]
-    if not loops:
-        return float("nan")
-    lp = max(loops, key=lambda q: loop_area(q, n))
-    return float(np.min(lp @ e_si))
+    return max(loops, key=lambda q: loop_area(q, n)) if loops else None
 
 
 def shape_measures(repair, intact, plane, arch_, s_lo: float, s_hi: float, step_mm: float = 1.0) -> dict:
@@ -692,7 +696,8 @@ def main(argv=None):
                         row.update(width_mm=2 * half, **shape_measures(rep, intact, plane0, arch_, -half - 5.0, half + 5.0),
                                    stump_steps_mm=stump_steps(rep, intact, arch_, half, e_si0),
                                    seam_steps=seam_steps(rep, intact, arch_, half),
-                                   mirror_cover=(rpt.get("cover_morph") or {}).get("covered_cuts", []))
+                                   mirror_cover=[k for k, g in enumerate(rpt.get("gap_planes") or [])
+                                                 if g["mirror_covered"]])
                         if "shape_model" in rpt:
                             row.update(fit_seconds=rpt["shape_model"]["seconds"], fit_rms_mm=rpt["shape_model"]["rms_mm"],
                                        fit_mahalanobis=rpt["shape_model"]["mahalanobis"],
@@ -745,6 +750,12 @@ def main(argv=None):
     return 0
 
 
+def midline_planes(arch_, half: float) -> list[dict]:
+    """Vertical cuts at +-``half`` mm of arch from the mid-sagittal plane, normals along the axial arch
+    tangent (as :func:`defects_for` places the midline cut): defect.planes dicts."""
+    return [dict(zip(("point", "normal"), (x.tolist() for x in at(*arch_, s0)))) for s0 in (-half, half)]
+
+
 def midline_jobs(kinds, widths: str, defs: dict, arch_):
     """(kind, key into ``defs``, width mm or None) to run: every kind as it is, the midline once per width
     of ``widths`` (comma list, mm of arch centred on the mid-sagittal plane: vertical cuts at +-width/2,
@@ -756,8 +767,7 @@ def midline_jobs(kinds, widths: str, defs: dict, arch_):
             continue
         for w in (float(x) for x in widths.split(",") if x):
             key = f"midline_{w:g}mm"
-            defs[key] = dict(planes=[dict(zip(("point", "normal"), (x.tolist() for x in at(*arch_, s0))))
-                                     for s0 in (-w / 2, w / 2)], side="midline")
+            defs[key] = dict(planes=midline_planes(arch_, w / 2), side="midline")
             out.append((kind, key, w))
     return out
 
@@ -792,15 +802,10 @@ def stump_steps(rep, intact, arch_, half: float, e_si) -> list[float]:
 
 
 def _seam_loop(mesh, p, n, onto, reach_mm: float = 25.0):
-    """The largest section loop of ``mesh`` in the plane (p, n) centred within ``reach_mm`` of ``p``,
-    projected into the parallel plane through ``onto`` (m, 3); None when there is none."""
-    from mandible_scaffold.repair.defect import loop_area
-
-    loops = [q for q in section_loops(mesh, p, n) if np.linalg.norm(q.mean(axis=0) - p) < reach_mm]
-    if not loops:
-        return None
-    lp = max(loops, key=lambda q: loop_area(q, n))
-    return lp - np.outer((lp - onto) @ n, n)
+    """:func:`_body_loop` in the plane (p, n), projected into the parallel plane through ``onto``
+    (m, 3); None when there is none."""
+    lp = _body_loop(mesh, p, n, reach_mm)
+    return None if lp is None else lp - np.outer((lp - onto) @ n, n)
 
 
 def _loop_gap(a, b, spacing_mm: float = 0.1):
@@ -854,7 +859,7 @@ def open_midline_case(name: str, length_mm: float = 45.0, png: str = "/tmp/repai
     e_si = frame(plane0)[2]
     arch_ = (s_a, c_a, unit(t_a - (t_a @ e_si)[:, None] * e_si))
     half = length_mm / 2
-    planes = [dict(zip(("point", "normal"), (x.tolist() for x in at(*arch_, s0)))) for s0 in (-half, half)]
+    planes = midline_planes(arch_, half)
     ds = DefectSettings(planes=planes, side="midline")
     path = Path(png) / f"open_midline_{name}.stl"
     Path(png).mkdir(parents=True, exist_ok=True)
@@ -901,7 +906,7 @@ def annotator_floor(widths) -> list[dict]:
         arch_ = (s_a, c_a, unit(t_a - (t_a @ e_si)[:, None] * e_si))
         for w in widths:
             half = w / 2
-            planes = [dict(zip(("point", "normal"), (x.tolist() for x in at(*arch_, s0)))) for s0 in (-half, half)]
+            planes = midline_planes(arch_, half)
             region = defect_region(intact, DefectSettings(planes=planes, side="midline"), plane0)
             row = dict(case=name, defect="midline", method="other annotator", width_mm=w,
                        **surface_metrics(other, intact, region),

@@ -841,6 +841,6 @@ SKULL_MAX_CONDYLE_FOSSA_MM = 3.0
 #: gradient under 1 cannot fold the surface; 0.3 is 10 mm over a 50 mm ramus with the smoothstep's
 #: 1.5x peak slope), or fewer than SKULL_PLACE_MIN_BEND_MM of surface lie between where the field starts
 #: (the seam's fade, the warp's blend) and the condylar head.
-SKULL_PLACE_MAX_OFFSET_MM = 10.0
+SKULL_PLACE_MAX_OFFSET_MM = POSTURE_MAX_CONDYLE_HEIGHT_MM
 SKULL_PLACE_MAX_GRADIENT = 0.3
 SKULL_PLACE_MIN_BEND_MM = 15.0

@@ -178,7 +178,4 @@ def cached_cell_for(kind: str, form: str, period: float, porosity, isovalue, cho
 
 def cell_for_settings(settings) -> tuple["tpms.TpmsCell", dict]:
     """:func:`tpms.cell_for_settings` through the persistent cache."""
-    tp = settings.tpms
-    a = float(tp.period_mm)
-    ct = float(tp.chord_tolerance_mm if tp.chord_tolerance_mm is not None else tpms.default_chord_tolerance(a))
-    return cached_cell_for(settings.kind, tp.form, a, tp.porosity, tp.isovalue, ct, bool(tp.decimate))
+    return cached_cell_for(*tpms.cell_args(settings))

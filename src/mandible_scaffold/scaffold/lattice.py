@@ -717,15 +717,6 @@ def _surface_cell_mask(tri: np.ndarray, origin: np.ndarray, t: float, margin: fl
     return surf
 
 
-def label6(mask: np.ndarray) -> tuple[np.ndarray, int]:
-    """6-connected components of a 3-D bool grid: ``scipy.ndimage.label`` with its default (face)
-    connectivity, imported here rather than with the module."""
-    from scipy import ndimage
-
-    lab, n = ndimage.label(np.asarray(mask, bool))
-    return lab, int(n)
-
-
 def classify_cells(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray, t: float) -> dict:
     """Surface and interior cells of a closed mesh given in the lattice frame.
 
@@ -741,18 +732,19 @@ def classify_cells(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray, 
     i0, i1 = i0 - 1, i1 + 1                       # one layer of outside cells all round
     shape = i1 - i0 + 1
     surf = _surface_cell_mask(vertices[faces], origin, t, margin, i0, shape)
-    lab, nlab = label6(~surf)
+    from scipy import ndimage       # imported where used: a cached TPMS run needs nothing else of scipy
+
+    lab, nlab = ndimage.label(~surf)
     inside = np.zeros(nlab + 1, bool)
     border = np.unique(np.concatenate([lab[0].ravel(), lab[-1].ravel(), lab[:, 0].ravel(), lab[:, -1].ravel(),
                                        lab[:, :, 0].ravel(), lab[:, :, -1].ravel()]))
     enclosed = [L for L in range(1, nlab + 1) if L not in set(border.tolist())]
     if enclosed:                      # regions touching the padded border are outside for sure
         probes, owners = [], []
-        cells_of = np.argwhere(lab > 0)           # C order, as each region's own argwhere gives them
-        by_label = np.argsort(lab[tuple(cells_of.T)], kind="stable")
-        starts = np.searchsorted(lab[tuple(cells_of[by_label].T)], np.arange(1, nlab + 2))
+        slices = ndimage.find_objects(lab)
         for L in enclosed:
-            idx = cells_of[by_label[starts[L - 1]:starts[L]]]
+            sl = slices[L - 1]
+            idx = np.argwhere(lab[sl] == L) + np.array([s.start for s in sl])
             pick = idx[np.linspace(0, len(idx) - 1, min(len(idx), tol.LATTICE_INSIDE_PROBES)).astype(int)]
             probes.append(pick)
             owners.append(np.full(len(pick), L))
@@ -1174,7 +1166,9 @@ def _cartesian_interior(S_v, S_f, r_info, Lm, cell, cls, surf_cells, int_cells, 
             inner = None
     if glued is not None:
         verts, faces, n_res_faces, iface = glued
-        lab, _ = label6(cls["interior"])
+        from scipy import ndimage
+
+        lab, _ = ndimage.label(cls["interior"])
         inner_cluster = lab[tuple((int_cells - cls["offset"]).T)] - 1
     else:
         verts, faces, n_res_faces, iface, inner_cluster = S_v, S_f, len(S_f), None, np.zeros(0, np.int64)

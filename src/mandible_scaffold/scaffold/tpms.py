@@ -689,12 +689,18 @@ def estimate_cell_triangles(settings) -> int:
                    tol.TPMS_MEM_CELL_TRIANGLES_MIN_LEVEL_SET))
 
 
-def cell_for_settings(settings) -> tuple[TpmsCell, dict]:
-    """The unit cell of a TPMS ``LatticeSettings`` (``kind`` and ``tpms``) and its isovalue record."""
+def cell_args(settings) -> tuple:
+    """``(kind, form, period mm, porosity, isovalue, chord tolerance mm, decimate)`` of a TPMS
+    ``LatticeSettings``: what its unit cell depends on (the chord tolerance's default filled in)."""
     tp = settings.tpms
     a = float(tp.period_mm)
     ct = float(tp.chord_tolerance_mm if tp.chord_tolerance_mm is not None else default_chord_tolerance(a))
-    return _cell_for(settings.kind, tp.form, a, tp.porosity, tp.isovalue, ct, bool(tp.decimate))
+    return settings.kind, tp.form, a, tp.porosity, tp.isovalue, ct, bool(tp.decimate)
+
+
+def cell_for_settings(settings) -> tuple[TpmsCell, dict]:
+    """The unit cell of a TPMS ``LatticeSettings`` (``kind`` and ``tpms``) and its isovalue record."""
+    return _cell_for(*cell_args(settings))
 
 
 @functools.lru_cache(maxsize=16)

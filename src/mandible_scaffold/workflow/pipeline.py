@@ -297,9 +297,8 @@ def run_scaffold(settings, prosthesis_path: str | Path, out_negative: str | Path
     import os
 
     from mandible_scaffold.scaffold.lattice import make_scaffold
-    from mandible_scaffold.meshqa import require_qa, snap_to_stl_precision, stl_read_order, write_json, write_mesh, write_mesh_arrays
-
-    from mandible_scaffold.meshqa import read_stl_solid
+    from mandible_scaffold.meshqa import (read_stl_solid, require_qa, snap_to_stl_precision, stl_read_order,
+                                          write_json, write_mesh, write_mesh_arrays)
 
     prosthesis = read_stl_solid(prosthesis_path, "scaffold")
     limit, source = None, "resources.mem_mb of the scaffold rule"
