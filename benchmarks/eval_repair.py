@@ -697,7 +697,8 @@ def main(argv=None):
                                    stump_steps_mm=stump_steps(rep, intact, arch_, half, e_si0),
                                    seam_steps=seam_steps(rep, intact, arch_, half),
                                    mirror_cover=[k for k, g in enumerate(rpt.get("gap_planes") or [])
-                                                 if g["mirror_covered"]])
+                                                 if g["mirror_covered"]],
+                                   mirror_depth_mm=[g.get("mirror_depth_mm") for g in rpt.get("gap_planes") or []])
                         if "shape_model" in rpt:
                             row.update(fit_seconds=rpt["shape_model"]["seconds"], fit_rms_mm=rpt["shape_model"]["rms_mm"],
                                        fit_mahalanobis=rpt["shape_model"]["mahalanobis"],

@@ -11,6 +11,7 @@ from mandible_scaffold.repair.defect import defect_region, to_manifold, to_trime
 from mandible_scaffold.errors import ConfigError, InputError, QAError
 from mandible_scaffold.repair.model import repair_model, synthetic_mandible
 from mandible_scaffold.config import DefectSettings, HoleFillSettings, RepairSettings, SymmetrySettings
+from mandible_scaffold import tolerances as tol
 
 FAST = RepairSettings(symmetry=SymmetrySettings(n_samples=3000))
 MID = {"point": [0.0, 0.0, 0.0], "normal": [1.0, 0.0, 0.0]}
@@ -111,6 +112,21 @@ def test_hole_fill_uses_the_mirror_where_it_can(mandible):
     assert report["mirror_cover_volume_mm3"] > 1000
     assert rep.is_volume and len(rep.split(only_watertight=False)) == 1
     assert _distances_in_region(rep, mandible, region).mean() < 0.5
+
+
+def test_hole_fill_drops_a_mirror_sliver(mandible):
+    # 15 mm left, 12 mm right: the left cut's reflection lies ~3 mm inside the gap, within what a
+    # plane off by its trusted spread would give; the loft starts from both stumps' own sections
+    d = DefectSettings(planes=[dict(point=[15, -41.6, 0], normal=[1, 0.35, 0]),
+                               dict(point=[-12, -44.0, 0], normal=[-1, 0.25, 0])])
+    cut, region = _cut(mandible, d)
+    rep, _, report = repair_model(cut, d, FAST)
+    depths = [g["mirror_depth_mm"] for g in report["gap_planes"]]
+    assert not any(g["mirror_covered"] for g in report["gap_planes"])
+    assert 1.0 < max(depths) < tol.REPAIR_MIRROR_COVER_MIN_DEPTH_MM     # a sliver the old 2 mm rule took
+    assert "mirror_cover_volume_mm3" not in report
+    assert rep.is_volume and len(rep.split(only_watertight=False)) == 1
+    assert _distances_in_region(rep, mandible, region).mean() < 0.6
 
 
 def test_mirror_forced_across_midline_is_an_error(mandible):

@@ -630,6 +630,11 @@ REPAIR_UNCERTAINTY_SAMPLES = 8000
 #: Warn (repair_plane_uncertain) when the plane's jackknife moves the substitute by more than this
 #: (95th percentile, mm): the 2 mm a condyle may be off its joint.
 REPAIR_PLANE_SPREAD_WARN_MM = 2.0
+#: Across the midline the mirror's healthy bone covers a cut only where it reaches this far past it
+#: (mm): a plane off by d moves the reflected cut by 2 d, so a cover up to twice the spread the
+#: plane is trusted to (REPAIR_PLANE_SPREAD_WARN_MM) can be the plane's error alone. Such slivers
+#: (2-4 mm at 50 of 56 centred cuts on the shared masks) put the other side's face at the cut.
+REPAIR_MIRROR_COVER_MIN_DEPTH_MM = 2.0 * REPAIR_PLANE_SPREAD_WARN_MM
 #: With a defect, the candidate planes also pass through the centroid of the bone within this
 #: distance (mm, LPS y) of the most anterior point (the chin's front, both sides of the midline).
 SYMMETRY_FRONT_SLAB_MM = 10.0

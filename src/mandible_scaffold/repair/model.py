@@ -651,7 +651,9 @@ def _seam(section):
 
 
 def _gap_planes(region: DefectRegion, M):
-    """The two faces bounding what the mirror cannot cover, as (point, normal into gap, covered_by_mirror)."""
+    """The two faces bounding what the mirror cannot cover, as (point, normal into gap, covered_by_mirror,
+    depth mm): a cut is covered where the reflection of the other cut lies more than
+    ``tol.REPAIR_MIRROR_COVER_MIN_DEPTH_MM`` inside the region."""
     (pa, na), (pb, nb) = region.planes()
     A, t = np.asarray(M)[:3, :3], np.asarray(M)[:3, 3]
     out = []
@@ -659,11 +661,13 @@ def _gap_planes(region: DefectRegion, M):
         mq = A @ q + t           # the other plane, reflected onto this side
         mm = A @ m
         depth = (mq - p) @ n     # how far into the region the mirror's healthy bone reaches
-        if depth > 2.0 and (mq - q) @ m > 2.0:
+        # a shallower cover is the plane's error, not healthy bone: the reflected face of the other
+        # stump, a step at this cut that the loft would start from
+        if depth > tol.REPAIR_MIRROR_COVER_MIN_DEPTH_MM and (mq - q) @ m > tol.REPAIR_MIRROR_COVER_MIN_DEPTH_MM:
             mm = mm if (q - mq) @ mm > 0 else -mm
             out.append((mq, unit(mm), True, float(depth)))
         else:
-            out.append((p, n, False, 0.0))
+            out.append((p, n, False, float(depth)))
     return out
 
 
