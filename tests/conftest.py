@@ -59,26 +59,3 @@ def _tpms_cell_cache(tmp_path_factory):
         os.environ.pop("MANDIBLE_SCAFFOLD_CELL_CACHE", None)
     else:
         os.environ["MANDIBLE_SCAFFOLD_CELL_CACHE"] = old
-
-
-@pytest.fixture(scope="session")
-def regression_runs(tmp_path_factory):
-    """Run 1: both sample cases' CI variants (2 cores); run 2: phantom_left again in another
-    fresh folder (1 core), at the same time (tests/test_regression.py). Returns their case folders:
-    ``{"first": {name: folder}, "second": folder}``. Session-wide, so the TPMS stage test takes its
-    prosthesis from run 1 instead of running the chain to it again."""
-    from mandible_scaffold.workflow import regression as reg
-
-    cases = {name: reg.ci_case(name, ROOT) for name in reg.SAMPLE_CASES}
-    p1 = reg.prepare_project(tmp_path_factory.mktemp("regression_run1") / "project", ROOT)
-    p2 = reg.prepare_project(tmp_path_factory.mktemp("regression_run2") / "project", ROOT)
-    first = reg.start_run(p1, list(cases.values()), cores=2)
-    second = reg.start_run(p2, [cases["phantom_left"]], cores=1)
-    try:
-        reg.wait_run(first, p1, check=False)
-        reg.wait_run(second, p2, check=False)
-    finally:
-        reg.stop_run(first)
-        reg.stop_run(second)
-    return {"first": {n: p1 / "results" / c["case"]["id"] for n, c in cases.items()},
-            "second": p2 / "results" / cases["phantom_left"]["case"]["id"]}

@@ -35,9 +35,22 @@ def sample_cases():
 
 
 @pytest.fixture(scope="module")
-def runs(regression_runs):
-    """The sample cases' runs (conftest.regression_runs: shared with the TPMS stage test)."""
-    return regression_runs
+def runs(tmp_path_factory):
+    """Run 1: both sample cases' CI variants (2 cores); run 2: phantom_left again in another
+    fresh folder (1 core), at the same time. Returns their case folders."""
+    cases = {name: reg.ci_case(name, ROOT) for name in reg.SAMPLE_CASES}
+    p1 = reg.prepare_project(tmp_path_factory.mktemp("regression_run1") / "project", ROOT)
+    p2 = reg.prepare_project(tmp_path_factory.mktemp("regression_run2") / "project", ROOT)
+    first = reg.start_run(p1, list(cases.values()), cores=2)
+    second = reg.start_run(p2, [cases[REPRO_CASE]], cores=1)
+    try:
+        reg.wait_run(first, p1, check=False)
+        reg.wait_run(second, p2, check=False)
+    finally:
+        reg.stop_run(first)
+        reg.stop_run(second)
+    return {"first": {n: p1 / "results" / c["case"]["id"] for n, c in cases.items()},
+            "second": p2 / "results" / cases[REPRO_CASE]["case"]["id"]}
 
 
 def finished(case_dir):

@@ -195,15 +195,10 @@ def test_a_warm_tpms_process_does_not_import_trimesh_or_scipy_spatial(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def sample_prosthesis(request, tmp_path_factory):
-    """The phantom_left prosthesis (phantom_left_gyroid has the same anatomy, defect and planes): the
-    regression tests' run of its CI variant when this session runs them, else the working tree's when
-    built, else the CI variant of phantom_left_gyroid run by Snakemake up to prosthesis.stl in a
-    fresh project (as the regression tests run the sample cases)."""
-    if any("regression_runs" in getattr(item, "fixturenames", ()) for item in request.session.items):
-        shared = request.getfixturevalue("regression_runs")["first"]["phantom_left"] / "prosthesis.stl"
-        if shared.exists():
-            return shared
+def sample_prosthesis(tmp_path_factory):
+    """The phantom_left prosthesis (phantom_left_gyroid has the same anatomy, defect and planes):
+    the working tree's when built, else the CI variant of phantom_left_gyroid run by Snakemake up to
+    prosthesis.stl in a fresh project (as the regression tests run the sample cases)."""
     built = ROOT / "results" / "phantom_left" / "prosthesis.stl"
     if built.exists() and (built.parent / "prosthesis.qa.json").exists():
         return built
