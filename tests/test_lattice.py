@@ -355,3 +355,26 @@ def test_surface_cells_follow_the_surface_not_its_triangulation():
         + np.floor((tr.min(0) - half - origin) / t + 0.5).astype(int) for tr in box.vertices[box.faces]]), axis=0))
 
 
+
+
+def test_surface_cell_mask_equals_every_pair_tested():
+    """The one-candidate shortcut and the skip of cells already marked change nothing: the mask is
+    the one every (triangle, candidate cell) pair through the box test gives."""
+    rng = np.random.default_rng(5)
+    # small triangles (most have one candidate cell) and long ones (many candidates)
+    centre = rng.uniform(-6.0, 6.0, (4000, 1, 3))
+    tri = centre + rng.normal(size=(4000, 3, 3)) * np.where(rng.random((4000, 1, 1)) < 0.8, 0.15, 2.5)
+    t, margin, origin = 1.3, 0.065, np.array([0.05, -0.2, 0.11])
+    lo, hi = tri.reshape(-1, 3).min(0), tri.reshape(-1, 3).max(0)
+    i0, i1 = L._cell_range(lo, hi, origin, t, margin)
+    shape = i1 - i0 + 1
+    got = L._surface_cell_mask(tri, origin, t, margin, i0, shape, pairs_per_chunk=5000)
+    q = np.argwhere(np.ones(tuple(shape), bool))
+    want = np.zeros(tuple(shape), bool)
+    for cell in np.array_split(q, 40):
+        pairs_t = np.repeat(np.arange(len(tri)), len(cell))
+        pairs_c = np.tile(cell, (len(tri), 1))
+        hit = L.triangles_meet_boxes(tri[pairs_t], origin + (pairs_c + i0) * t, 0.5 * t + margin)
+        want[tuple(pairs_c[hit].T)] = True
+    assert 0.05 < want.mean() < 0.95
+    assert np.array_equal(got, want)

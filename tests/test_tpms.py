@@ -168,8 +168,9 @@ def test_arrays_in_and_out_give_the_trimesh_path_s_scaffold():
 
 def test_a_warm_tpms_process_does_not_import_trimesh_or_scipy_spatial(tmp_path):
     """The bench's whole-process path (stage reader, arrays in and out, cached cell) stays lean:
-    trimesh (0.5-0.9 s) and scipy.spatial (0.2 s) are not imported (scipy.ndimage and scipy.sparse
-    are, for the cell labels and the shell count: the project's libraries, not hand-written copies)."""
+    trimesh (0.5-0.9 s), scipy.spatial (0.2 s) and scipy.ndimage (0.3 s; the cells are told inside
+    or outside by manifold3d's winding number) are not imported (scipy.sparse is, for the shell
+    count)."""
     import subprocess
     import sys
 
@@ -184,7 +185,7 @@ def test_a_warm_tpms_process_does_not_import_trimesh_or_scipy_spatial(tmp_path):
             f"sc, _, rep = L.make_scaffold(read_stl_solid({str(stl)!r}, 'scaffold'), s, with_negative=False, "
             "as_arrays=True)\n"
             "print(rep['unit_cell']['isovalue_solve']['cache']['status'], len(sc.faces), "
-            "*[m for m in ('trimesh', 'scipy.spatial') if m in sys.modules])\n")
+            "*[m for m in ('trimesh', 'scipy.spatial', 'scipy.ndimage') if m in sys.modules])\n")
     env = {**__import__("os").environ, "MANDIBLE_SCAFFOLD_CELL_CACHE": str(tmp_path / "cells")}
     out = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
            for _ in range(2)]
@@ -326,3 +327,35 @@ def test_scaffold_memory_ask_reads_the_prosthesis_volume_once_it_exists(tmp_path
     assert sizes[5.0] < sizes[13.6] < planned
     (tmp_path / "prosthesis.qa.json").write_text("{not json")           # unreadable: the planning figure
     assert study.scaffold_mem_mb("c", stl) == planned
+
+
+def test_boolean_in_a_worker_thread_is_the_serial_one_and_hands_back_its_errors():
+    """The Boolean of the surface cells runs in a worker (:class:`lattice._BooleanJob`): the same
+    arrays as the serial call, the negative's check failure raised in the caller, and a refusal in
+    the caller cancels and joins the worker (no thread left behind)."""
+    import threading
+
+    P = L.bone_like_solid(subdivisions=4)
+    s = L.parse_lattice({"kind": "gyroid", "tpms": {"form": "skeletal", "period_mm": 3.0, "porosity": 0.5}})
+    cell, _ = L._tpms_cell(s)
+    origin = P.vertices.mean(axis=0)
+    grid = L.surface_cell_grid(P.vertices, P.faces, origin, 3.0)
+    _, surf_cells, _, _ = L._tpms_surface(cell, grid)
+    til = tpms.tile_periodic(cell, surf_cells, origin, caps=True)
+    pm = L._to_manifold(P.vertices, P.faces)
+    serial = L._subtract_surface_cells(pm, til, "negative", "p", L._Laps())
+    with L._BooleanJob(pm, til, "negative", "p") as job:
+        threaded = job.result()
+    assert all(np.array_equal(a, b) for a, b in zip(serial[:2], threaded[:2]))
+    assert serial[2] == threaded[2] and serial[3] == threaded[3]
+    bad = tpms.PeriodicTiling(vertices=til.vertices, faces=til.faces[1:], cell_of_face=til.cell_of_face[1:],
+                              cap_wall=til.cap_wall[1:])        # one triangle missing: an open negative
+    with pytest.raises(L.QAError, match="manifold3d refuses the mesh"):
+        with L._BooleanJob(pm, bad, "negative", "p") as job:
+            job.result()
+    before = threading.active_count()
+    with pytest.raises(ConfigError, match="max_triangles"):
+        with L._BooleanJob(pm, til, "negative", "p"):
+            raise ConfigError("lattice.max_triangles refused (raised while the Boolean runs)")
+    assert threading.active_count() == before
+

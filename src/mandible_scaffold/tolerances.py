@@ -137,8 +137,6 @@ LATTICE_MAX_TRIANGLES = 30_000_000
 #: against the prosthesis surface: cells this close to the surface go through the Boolean, so no
 #: cell wall of the tiled negative comes near the prosthesis surface (no coplanar contacts).
 LATTICE_CELL_MARGIN_REL = 0.05
-#: Points tested per connected region of non-surface cells to decide inside / outside.
-LATTICE_INSIDE_PROBES = 3
 #: Meshes with at most this many triangles are also checked with trimesh ``is_volume`` and a
 #: manifold3d round trip; larger ones with the equivalent vectorised edge-pairing test only.
 LATTICE_FULL_CHECK_MAX_TRIANGLES = 3_000_000

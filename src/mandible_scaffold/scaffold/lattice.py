@@ -38,6 +38,7 @@ and removed; enclosed cavities (pores not connected to the outside) are counted 
 from __future__ import annotations
 
 import functools
+import threading
 import time
 from dataclasses import dataclass
 from typing import Any, Optional, Union
@@ -56,13 +57,18 @@ SettingsLike = Union[LatticeSettings, dict]
 # --------------------------------------------------------------------------- small mesh helpers
 
 
-def _to_manifold(vertices: np.ndarray, faces: np.ndarray, error=QAError) -> m3d.Manifold:
+def _to_manifold(vertices: np.ndarray, faces: np.ndarray, error=QAError, ctx=None) -> m3d.Manifold:
     """A Manifold from a float64 mesh; a mesh manifold3d refuses raises ``error`` (manifold3d 4
-    raises ManifoldError from the constructor where 3.x returned a Manifold whose status() says why)."""
+    raises ManifoldError from the constructor where 3.x returned a Manifold whose status() says why).
+    ``ctx``: an ``m3d.ExecutionContext`` to ingest under (``ctx.from_mesh``: the same Manifold, but
+    the conversion releases the GIL and can be cancelled, for a worker thread)."""
+    mesh = m3d.Mesh64(vert_properties=np.ascontiguousarray(vertices, dtype=np.float64),
+                      tri_verts=np.ascontiguousarray(faces, dtype=np.uint64))
     try:
-        return m3d.Manifold(m3d.Mesh64(vert_properties=np.ascontiguousarray(vertices, dtype=np.float64),
-                                       tri_verts=np.ascontiguousarray(faces, dtype=np.uint64)))
+        return m3d.Manifold(mesh) if ctx is None else ctx.from_mesh(mesh)
     except manifold_refusals() as exc:
+        if isinstance(exc, getattr(m3d, "ManifoldCancelled", ())):
+            raise
         raise error(f"manifold3d refuses the mesh ({len(faces)} triangles): {exc}") from None
 
 
@@ -109,14 +115,17 @@ def edges_paired(faces: np.ndarray, n_vertices: int) -> bool:
 
 
 def check_solid(vertices: np.ndarray, faces: np.ndarray, name: str, *, error=QAError,
-                manifold: Optional[m3d.Manifold] = None, use_trimesh: bool = False) -> dict:
+                manifold: Optional[m3d.Manifold] = None, use_trimesh: bool = False,
+                volume: Optional[float] = None) -> dict:
     """Validate a closed solid before or after a Boolean; raise ``error`` naming ``name``.
 
     Always: finite vertices, closed and consistently oriented (:func:`edges_paired`, the same
     predicate as trimesh's ``is_watertight`` + ``is_winding_consistent``), positive signed volume
     (together: trimesh's ``is_volume``), and the manifold3d ``status()`` of ``manifold`` when given.
     ``use_trimesh`` also runs trimesh ``is_volume`` itself (meshes up to
-    ``LATTICE_FULL_CHECK_MAX_TRIANGLES``), for input meshes.
+    ``LATTICE_FULL_CHECK_MAX_TRIANGLES``), for input meshes. ``volume``: the signed volume of these
+    very faces when the caller has summed it already (the scaffold's kept shells,
+    :func:`_mesh_shells`: the same divergence-theorem sum, so the same test, without a second pass).
     """
     nf = len(faces)
     info: dict[str, Any] = {"triangles": int(nf)}
@@ -139,7 +148,7 @@ def check_solid(vertices: np.ndarray, faces: np.ndarray, name: str, *, error=QAE
             problems.append(f"trimesh is_volume is False (signed volume {tm.volume:.6g} mm^3)")
     if not problems and not edges_paired(faces, len(vertices)):
         problems.append("not closed and consistently oriented (some directed edge is unpaired or repeated)")
-    vol = signed_volume(vertices, faces) if not problems else float("nan")
+    vol = (signed_volume(vertices, faces) if volume is None else float(volume)) if not problems else float("nan")
     if not problems and not vol > 0:
         problems.append(f"signed volume {vol:.6g} mm^3 is not positive (inside out?)")
     if manifold is not None:
@@ -691,8 +700,10 @@ def _surface_cell_mask(tri: np.ndarray, origin: np.ndarray, t: float, margin: fl
                        shape, pairs_per_chunk: int = 400_000) -> np.ndarray:
     """Cells (grid ``shape`` from cell ``i0``) whose box grown by ``margin`` meets a triangle of ``tri``.
 
-    Candidates are the cells of each triangle's bounding box; each (triangle, cell) pair is then
-    decided by :func:`triangles_meet_boxes`. The result depends on the surface, not on how it is
+    Candidates are the cells of each triangle's bounding box (grown by ``margin``). A triangle whose
+    only candidate is one cell lies inside that cell's box, so it meets it: marked without a test
+    (on the sample prosthesis about half of the triangles). Each (triangle, cell) pair of the others
+    is decided by :func:`triangles_meet_boxes`. The result depends on the surface, not on how it is
     triangulated: a long triangle across the lattice's diagonal marks only the cells it passes
     through, not its whole bounding box."""
     surf = np.zeros(tuple(shape), bool)
@@ -700,6 +711,10 @@ def _surface_cell_mask(tri: np.ndarray, origin: np.ndarray, t: float, margin: fl
     thi = np.floor((tri.max(axis=1) + margin - origin) / t + 0.5).astype(np.int64) - i0
     span = thi - tlo + 1
     count = span.prod(axis=1)
+    one = count == 1
+    surf[tuple(tlo[one].T)] = True
+    multi = np.flatnonzero(~one)
+    tri, tlo, span, count = tri[multi], tlo[multi], span[multi], count[multi]
     ends = np.cumsum(count)
     start = 0
     while start < len(tri):
@@ -710,6 +725,8 @@ def _surface_cell_mask(tri: np.ndarray, origin: np.ndarray, t: float, margin: fl
         k = np.arange(int(c.sum())) - np.repeat(np.cumsum(c) - c, c)
         sy, sz = span[which, 1], span[which, 2]
         q = tlo[which] + np.stack([k // (sy * sz), (k // sz) % sy, k % sz], axis=1)
+        todo = ~surf[q[:, 0], q[:, 1], q[:, 2]]          # a cell already marked needs no second test
+        which, q = which[todo], q[todo]
         hit = triangles_meet_boxes(tri[which], origin + (q + i0) * t, 0.5 * t + margin)
         q = q[hit]
         surf[q[:, 0], q[:, 1], q[:, 2]] = True
@@ -717,45 +734,44 @@ def _surface_cell_mask(tri: np.ndarray, origin: np.ndarray, t: float, margin: fl
     return surf
 
 
-def classify_cells(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray, t: float) -> dict:
-    """Surface and interior cells of a closed mesh given in the lattice frame.
-
-    Surface cells: the cell's box grown by ``LATTICE_CELL_MARGIN_REL * t`` meets a surface triangle
-    (:func:`_surface_cell_mask`). The remaining cells form 6-connected regions that are wholly inside
-    or outside (two face-adjacent cells whose grown boxes the surface misses lie on one side of it);
-    a few probe nodes per region decide (majority of winding number > 1/2; the nodes are more than
-    t/2 from the surface, so the winding number is far from 1/2).
-    """
+def surface_cell_grid(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray, t: float) -> dict:
+    """The cell grid around a closed mesh given in the lattice frame and its surface cells: the cell's
+    box grown by ``LATTICE_CELL_MARGIN_REL * t`` meets a surface triangle (:func:`_surface_cell_mask`).
+    Returns ``{"offset": (3,) index of grid cell 0, "shape": (3,), "surface": bool grid}``; the grid
+    has one layer of outside cells all round. :func:`classify_cells` adds the interior."""
     margin = tol.LATTICE_CELL_MARGIN_REL * t
     lo, hi = vertices.min(axis=0), vertices.max(axis=0)
     i0, i1 = _cell_range(lo, hi, origin, t, margin)
     i0, i1 = i0 - 1, i1 + 1                       # one layer of outside cells all round
     shape = i1 - i0 + 1
-    surf = _surface_cell_mask(vertices[faces], origin, t, margin, i0, shape)
-    from scipy import ndimage       # imported where used: a cached TPMS run needs nothing else of scipy
+    return {"offset": i0, "shape": shape, "surface": _surface_cell_mask(vertices[faces], origin, t, margin, i0, shape)}
 
-    lab, nlab = ndimage.label(~surf)
-    inside = np.zeros(nlab + 1, bool)
-    border = np.unique(np.concatenate([lab[0].ravel(), lab[-1].ravel(), lab[:, 0].ravel(), lab[:, -1].ravel(),
-                                       lab[:, :, 0].ravel(), lab[:, :, -1].ravel()]))
-    enclosed = [L for L in range(1, nlab + 1) if L not in set(border.tolist())]
-    if enclosed:                      # regions touching the padded border are outside for sure
-        probes, owners = [], []
-        slices = ndimage.find_objects(lab)
-        for L in enclosed:
-            sl = slices[L - 1]
-            idx = np.argwhere(lab[sl] == L) + np.array([s.start for s in sl])
-            pick = idx[np.linspace(0, len(idx) - 1, min(len(idx), tol.LATTICE_INSIDE_PROBES)).astype(int)]
-            probes.append(pick)
-            owners.append(np.full(len(pick), L))
-        probes = np.concatenate(probes)
-        owners = np.concatenate(owners)
-        res = winding_number(_node(origin, t, probes + i0), vertices, faces) > 0.5
-        votes = np.bincount(owners, weights=res, minlength=nlab + 1)
-        total = np.bincount(owners, minlength=nlab + 1)
-        inside = votes * 2 > total
-        inside[0] = False
-    interior = inside[lab] & ~surf
+
+def classify_cells(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray, t: float,
+                   manifold: Optional[m3d.Manifold] = None, grid: Optional[dict] = None) -> dict:
+    """Surface and interior cells of a closed mesh given in the lattice frame.
+
+    Surface cells: :func:`surface_cell_grid` (``grid``, when already computed for these arguments).
+    Every other cell's grown box misses the surface, so its node is more than t/2 from it and the
+    mesh's winding number there is exactly 0 (outside, or in a cavity) or 1 (inside): manifold3d's
+    ``winding_number`` of ``manifold`` (the mesh as a Manifold in the lattice frame; built from
+    ``vertices``/``faces`` when not given) at the nodes inside the mesh's bounding box decides each
+    cell on its own. (Before: 6-connected regions of such cells by ``scipy.ndimage.label``, three
+    winding-number probes per region; the same cells on every mesh tested, without importing
+    scipy.ndimage, 0.3 s of a process.)
+    """
+    if grid is None:
+        grid = surface_cell_grid(vertices, faces, origin, t)
+    i0, shape, surf = grid["offset"], grid["shape"], grid["surface"]
+    q = np.argwhere(~surf)
+    nodes = _node(origin, t, q + i0)
+    in_box = np.all((nodes > vertices.min(axis=0)) & (nodes < vertices.max(axis=0)), axis=1)
+    q, nodes = q[in_box], nodes[in_box]
+    interior = np.zeros(tuple(shape), bool)
+    if len(q):
+        man = manifold if manifold is not None else _to_manifold(vertices, faces, error=InputError)
+        inside = np.asarray(man.winding_number(np.ascontiguousarray(nodes)), np.int64) != 0
+        interior[tuple(q[inside].T)] = True
     return {"offset": i0, "shape": shape, "surface": surf, "interior": interior,
             "surface_cells": np.argwhere(surf) + i0, "interior_cells": np.argwhere(interior) + i0}
 
@@ -1133,9 +1149,61 @@ def _subtract_surface_cells(Lm: m3d.Manifold, tiled, what: str, name: str, laps)
     return S_v, S_f, r_info, n_info
 
 
-def _subtract(Lm: m3d.Manifold, nm: m3d.Manifold, name: str):
-    """``Lm - nm`` as float64 arrays, coincident float32 vertices moved apart, and its check record."""
+class _BooleanJob:
+    """The one Boolean of a tiled lattice (``Lm`` minus the tiled surface cells, the negative checked
+    first, as :func:`_subtract_surface_cells`) in a worker thread, so the main thread can classify
+    the interior and tile it meanwhile.
+
+    manifold3d releases the GIL while it ingests a mesh under an ``ExecutionContext``
+    (``from_mesh``) and while ``status()`` evaluates a Boolean, so the two threads run on two cores
+    when the machine has them. Use as a context manager: leaving it by an exception (a refusal
+    raised in the main thread) cancels the context and joins the worker; :meth:`result` joins and
+    re-raises the worker's exception (e.g. the negative's ``QAError``) in the caller. Only the
+    worker touches ``Lm`` until :meth:`result` returns.
+    """
+
+    def __init__(self, Lm: m3d.Manifold, tiled, what: str, name: str):
+        self._ctx = m3d.ExecutionContext()
+        self._out = None
+        self._exc: Optional[BaseException] = None
+        self.timings: dict[str, float] = {}
+        self._thread = threading.Thread(target=self._run, args=(Lm, tiled, what, name), name="lattice-boolean")
+        self._thread.start()
+
+    def _run(self, Lm, tiled, what, name) -> None:
+        try:
+            t0 = time.perf_counter()
+            nm = _to_manifold(tiled.vertices, tiled.faces, ctx=self._ctx)
+            n_info = check_manifold(nm, tiled.vertices, what)
+            t1 = time.perf_counter()
+            S_v, S_f, r_info = _subtract(Lm, nm, name, ctx=self._ctx)
+            self.timings = {"check_negative": round(t1 - t0, 4), "boolean": round(time.perf_counter() - t1, 4)}
+            self._out = (S_v, S_f, r_info, n_info)
+        except BaseException as exc:        # handed to the caller by result()
+            self._exc = exc
+
+    def result(self) -> tuple:
+        """``(S_v, S_f, r_info, n_info)`` as :func:`_subtract_surface_cells` returns them."""
+        self._thread.join()
+        if self._exc is not None:
+            raise self._exc
+        return self._out
+
+    def __enter__(self) -> "_BooleanJob":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None:
+            self._ctx.cancel()
+        self._thread.join()
+
+
+def _subtract(Lm: m3d.Manifold, nm: m3d.Manifold, name: str, ctx=None):
+    """``Lm - nm`` as float64 arrays, coincident float32 vertices moved apart, and its check record.
+    ``ctx``: evaluate under this ``m3d.ExecutionContext`` (cancellable; status() releases the GIL)."""
     res = Lm - nm
+    if ctx is not None:
+        res = res.with_context(ctx)
     if res.status() != m3d.Error.NoError:
         raise QAError(f"{name} − lattice negative: manifold3d subtraction failed ({res.status().name})")
     S_v, S_f = _from_manifold(res)
@@ -1202,16 +1270,20 @@ def _drop_shells(verts, faces, face_shell, shell_vol, p_solids: int):
         faces = remap[faces]
     return verts, faces, {"solid_found": int(len(solid_ids)), "cavities": int(len(cavity_ids)),
                           "solid_kept": int(len(main)), "fragments": int(len(frag)), "fragments_volume_mm3": frag_vol,
-                          "slivers": int(len(slivers)), "slivers_volume_mm3": sliver_vol}
+                          "slivers": int(len(slivers)), "slivers_volume_mm3": sliver_vol,
+                          "volume_kept_mm3": float(shell_vol.sum() - frag_vol + sliver_vol)}
 
 
-def _final_solid(verts, faces, name: str, check_result: bool, laps: _Laps, as_arrays: bool = False):
+def _final_solid(verts, faces, name: str, check_result: bool, laps: _Laps, as_arrays: bool = False,
+                 volume: Optional[float] = None):
     """The scaffold trimesh (:class:`MeshArrays` with ``as_arrays``) and its check record (closedness
-    left to the caller's QA without ``check_result``)."""
+    left to the caller's QA without ``check_result``). ``volume``: the signed volume of these faces
+    when known (the kept shells' sum), else computed."""
     if check_result:
-        s_info = check_solid(verts, faces, f"scaffold of {name}")
+        s_info = check_solid(verts, faces, f"scaffold of {name}", volume=volume)
     else:   # the caller's mesh QA checks closedness; the volume is still needed here
-        s_info = {"triangles": int(len(faces)), "volume_mm3": signed_volume(verts, faces),
+        s_info = {"triangles": int(len(faces)),
+                  "volume_mm3": signed_volume(verts, faces) if volume is None else float(volume),
                   "checks": ["volume (closedness left to the caller's mesh QA)"]}
     laps.lap("check_scaffold")
     if as_arrays:
@@ -1277,7 +1349,8 @@ def make_scaffold(prosthesis, settings: SettingsLike, *, with_negative: Union[bo
     Pf, pm, R, rotated, Lv, origin = (prep[k] for k in ("Pf", "pm", "R", "rotated", "Lv", "origin"))
     cell = unit_cell(r, t, n)
     laps.lap("unit_cell")
-    cls = classify_cells(Lv, Pf, origin, t)
+    Lm = _to_manifold(Lv, Pf) if rotated else pm
+    cls = classify_cells(Lv, Pf, origin, t, manifold=Lm)
     surf_cells, int_cells = cls["surface_cells"], cls["interior_cells"]
     est = _estimate(cell, len(surf_cells), len(int_cells), len(Pf),
                     _open_wall_count(cls["surface"] | cls["interior"]), cls["surface"], cls["interior"])
@@ -1287,7 +1360,6 @@ def make_scaffold(prosthesis, settings: SettingsLike, *, with_negative: Union[bo
     _check_memory(mem, *_memory_limit(s, memory_limit_gb, memory_limit_source), s, est)
 
     # the Boolean part: surface cells only
-    Lm = _to_manifold(Lv, Pf) if rotated else pm
     til_s = tile_cells(cell, surf_cells, origin, caps=True, merge_shared=True)
     S_v, S_f, r_info, n_info = _subtract_surface_cells(Lm, til_s, "lattice negative (surface cells)", name, laps)
     asm = _cartesian_interior(S_v, S_f, r_info, Lm, cell, cls, surf_cells, int_cells, origin, n, name, laps)
@@ -1340,23 +1412,26 @@ def _tpms_cell(s: LatticeSettings):
     return cell_cache.cell_for_settings(s)
 
 
-def _tpms_plan(s: LatticeSettings, cell, cls: dict, n_prosthesis_faces: int) -> tuple:
-    """Surface cells made well-composed (:func:`tpms.well_composed`), interior cells, triangle
-    estimate (the same keys as the Cartesian :func:`_estimate`)."""
+def _tpms_surface(cell, grid: dict) -> tuple:
+    """Surface cells made well-composed (:func:`tpms.well_composed`): ``(mask, (N, 3) indices, core
+    triangles per cell, triangles of their tiling)``."""
     from mandible_scaffold.scaffold import tpms
 
-    surf = tpms.well_composed(cls["surface"])
-    interior = cls["interior"] & ~surf
-    surf_cells, int_cells = np.argwhere(surf) + cls["offset"], np.argwhere(interior) + cls["offset"]
+    surf = tpms.well_composed(grid["surface"])
+    surf_cells = np.argwhere(surf) + grid["offset"]
     core = int(np.count_nonzero(cell.wall_of_face < 0))
     caps = len(cell.faces) - core
-    boolean = len(surf_cells) * core + _open_wall_count(surf) * caps // 6
-    inner = len(int_cells) * core
-    est = {"cells_surface": int(len(surf_cells)), "cells_interior": int(len(int_cells)), "core_triangles": core,
-           "negative_triangles": int(boolean + inner), "scaffold_triangles": int(boolean + inner + n_prosthesis_faces),
-           "boolean_negative_triangles": int(boolean), "interior_triangles": int(inner),
-           "scaffold_triangles_expected": int(inner + tol.LATTICE_SURFACE_CELL_INSIDE * boolean + n_prosthesis_faces)}
-    return surf, interior, surf_cells, int_cells, est
+    return surf, surf_cells, core, len(surf_cells) * core + _open_wall_count(surf) * caps // 6
+
+
+def _tpms_estimate(core: int, boolean: int, n_surface: int, n_interior: int, n_prosthesis_faces: int) -> dict:
+    """Triangle estimate (the same keys as the Cartesian :func:`_estimate`); ``n_interior = 0`` gives
+    the Boolean phase's part, a lower bound of the whole."""
+    inner = n_interior * core
+    return {"cells_surface": int(n_surface), "cells_interior": int(n_interior), "core_triangles": core,
+            "negative_triangles": int(boolean + inner), "scaffold_triangles": int(boolean + inner + n_prosthesis_faces),
+            "boolean_negative_triangles": int(boolean), "interior_triangles": int(inner),
+            "scaffold_triangles_expected": int(inner + tol.LATTICE_SURFACE_CELL_INSIDE * boolean + n_prosthesis_faces)}
 
 
 def _tpms_limits(s: LatticeSettings, cell, est: dict, mem: dict, limit_gb, source: str) -> None:
@@ -1384,16 +1459,21 @@ def _interface_wall_faces(S_v, S_f, origin, a: float, surface_mask, interior_mas
     wall is found from the face's centroid. manifold3d may drop cap corners on a straight cube edge
     (seen on phantom_left), so the caps are found by where they lie, not by their triangles."""
     out = np.zeros(len(S_f), bool)
-    T = S_v[S_f]
-    cen = T.mean(axis=1)
     shape = np.asarray(surface_mask.shape)
     for ax in range(3):
+        # candidates first: faces whose three vertices lie near a wall of this axis (a superset of
+        # the faces the test below keeps, since their corners all have the centroid's coordinate)
+        w = (S_v[:, ax] - origin[ax]) / a + 0.5
+        near = np.abs(w - np.rint(w)) < 1e-6
+        cand = np.flatnonzero(near[S_f].all(axis=1))
+        T = S_v[S_f[cand]]
         flat = (T[:, 0, ax] == T[:, 1, ax]) & (T[:, 1, ax] == T[:, 2, ax])
-        x = (cen[flat, ax] - origin[ax]) / a + 0.5
+        cen = T[flat].mean(axis=1)
+        x = (cen[:, ax] - origin[ax]) / a + 0.5
         k = np.rint(x)
         on = np.abs(x - k) < 1e-9
-        idx = np.nonzero(flat)[0][on]
-        q = np.floor((cen[idx] - origin) / a + 0.5).astype(np.int64)
+        idx = cand[flat][on]
+        q = np.floor((cen[on] - origin) / a + 0.5).astype(np.int64)
         q[:, ax] = k[on].astype(np.int64)              # the upper cell; the lower one is q - e_ax
         lower = q.copy()
         lower[:, ax] -= 1
@@ -1455,28 +1535,37 @@ def _glue_periodic(S_v, S_f, til_i, origin, a, surface_mask, interior_mask, offs
     return verts, faces
 
 
+def _face_volumes(X: np.ndarray, Y: np.ndarray, Z: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """(F,) signed volumes det[v0, v1, v2] / 6 of the tetrahedra from the origin of the coordinates
+    ``X, Y, Z`` (V,) to the faces ``f`` (F, 3): the divergence theorem's terms, written out on
+    coordinate columns (five times faster than ``einsum`` with ``np.cross`` on (F, 3) rows)."""
+    f0, f1, f2 = (np.ascontiguousarray(f[:, i]) for i in range(3))
+    x1, y1, z1, x2, y2, z2 = X[f1], Y[f1], Z[f1], X[f2], Y[f2], Z[f2]
+    return (X[f0] * (y1 * z2 - z1 * y2) + Y[f0] * (z1 * x2 - x1 * z2) + Z[f0] * (x1 * y2 - y1 * x2)) / 6.0
+
+
 def _mesh_shells(verts: np.ndarray, faces: np.ndarray):
-    """Shell label of each face (connected through shared vertices) and each shell's signed volume."""
+    """Shell label of each face (connected through shared vertices) and each shell's signed volume
+    (mm^3, relative to the vertex centroid: the same for a closed shell)."""
     n_sh, vlab = vertex_components(faces, len(verts))
     face_shell = vlab[faces[:, 0]]
     c = verts.mean(axis=0)
+    X, Y, Z = (np.ascontiguousarray(verts[:, i]) - c[i] for i in range(3))
     vol = np.zeros(n_sh)
     for s in range(0, len(faces), 2_000_000):
         f = faces[s:s + 2_000_000]
-        a_, b_, d_ = (verts[f[:, i]] - c for i in range(3))
-        vol += np.bincount(face_shell[s:s + len(f)], weights=np.einsum("ij,ij->i", a_, np.cross(b_, d_)) / 6.0,
-                           minlength=n_sh)
+        vol += np.bincount(face_shell[s:s + len(f)], weights=_face_volumes(X, Y, Z, f), minlength=n_sh)
     return face_shell, vol
 
 
-def _tpms_assemble(S_v, S_f, r_info, Lm, cell, surf_cells, int_cells, surface, interior, offset, origin, name, laps):
-    """Boolean result plus interior tiling (or the all-cells fallback) as one mesh."""
+def _tpms_assemble(S_v, S_f, r_info, Lm, cell, surf_cells, int_cells, til_i, surface, interior, offset, origin,
+                   name, laps):
+    """Boolean result plus the interior tiling ``til_i`` (or the all-cells fallback) as one mesh."""
     from mandible_scaffold.scaffold.tpms import tile_periodic
 
     method = "tiled TPMS unit cell + one Boolean on surface cells, interior cells tiled directly"
     glued = None
     if len(int_cells):
-        til_i = tile_periodic(cell, int_cells, origin, caps=False)
         glued = _glue_periodic(S_v, S_f, til_i, origin, cell.period, surface, interior, offset)
         if glued is None:
             method = "tiled TPMS unit cell + one Boolean on all cells (interior seam fallback)"
@@ -1487,6 +1576,40 @@ def _tpms_assemble(S_v, S_f, r_info, Lm, cell, surf_cells, int_cells, surface, i
     verts, faces = glued if glued is not None else (S_v, S_f)
     laps.lap("assemble")
     return verts, faces, method, r_info
+
+
+def _tpms_boolean_and_interior(s: LatticeSettings, cell, prep: dict, with_negative, limits: tuple, name: str,
+                               laps: _Laps) -> dict:
+    """Cells, estimate and refusal, then the surface cells' one Boolean in a worker thread
+    (:class:`_BooleanJob`) while this thread tiles the interior cells and imports what the shells
+    need (scipy.sparse.csgraph, 0.1-0.25 s). Nothing big is built before the estimate is checked."""
+    from mandible_scaffold.scaffold.tpms import tile_periodic
+
+    Pf, pm, rotated, Lv, origin = (prep[k] for k in ("Pf", "pm", "rotated", "Lv", "origin"))
+    a = cell.period
+    Lm = _to_manifold(Lv, Pf) if rotated else pm
+    cls = classify_cells(Lv, Pf, origin, a, manifold=Lm)
+    surf, surf_cells, core, boolean = _tpms_surface(cell, cls)
+    interior = cls["interior"] & ~surf
+    int_cells = np.argwhere(interior) + cls["offset"]
+    est = _tpms_estimate(core, boolean, len(surf_cells), len(int_cells), len(Pf))
+    laps.lap("classify_cells")
+    mem = estimate_memory(est, None, with_negative=with_negative is True)
+    _tpms_limits(s, cell, est, mem, *limits)
+    til_s = tile_periodic(cell, surf_cells, origin, caps=True)
+    laps.lap("tile_surface")
+    with _BooleanJob(Lm, til_s, "TPMS lattice negative (surface cells)", name) as job:
+        til_i = tile_periodic(cell, int_cells, origin, caps=False) if len(int_cells) else None
+        laps.lap("tile_interior")
+        import scipy.sparse.csgraph  # noqa: F401  (the shells need it: imported while the Boolean runs)
+
+        laps.lap("import_shells")
+        result = job.result()
+    laps.lap("boolean_wait")
+    laps.timings.update({f"{k}_worker": v for k, v in job.timings.items()})
+    return {"boolean": result, "surface": surf, "interior": interior, "surface_cells": surf_cells,
+            "interior_cells": int_cells, "cls": cls, "estimate": est, "memory": mem, "Lm": Lm, "til_i": til_i,
+            "triangles_boolean_negative": int(len(til_s.faces))}
 
 
 def _cell_cache_warnings(record: dict) -> list:
@@ -1512,8 +1635,6 @@ def make_tpms_scaffold(prosthesis, settings: SettingsLike, *, with_negative: Uni
     straight into the result, inside out, and welded on along the caps of the walls between the two.
     Returns ``(scaffold, negative, report)`` like :func:`make_scaffold`.
     """
-    from mandible_scaffold.scaffold.tpms import tile_periodic
-
     s = parse_lattice(settings)
     if s.tpms.grading is not None:
         return make_graded_tpms_scaffold(prosthesis, s, with_negative=with_negative, name=name,
@@ -1528,23 +1649,20 @@ def make_tpms_scaffold(prosthesis, settings: SettingsLike, *, with_negative: Uni
     cell, solve = _tpms_cell(s)
     laps.lap("unit_cell")
     a = cell.period
-    cls = classify_cells(Lv, Pf, origin, a)
-    surf, interior, surf_cells, int_cells, est = _tpms_plan(s, cell, cls, len(Pf))
-    laps.lap("classify_cells")
-    mem = estimate_memory(est, None, with_negative=with_negative is True)
-    _tpms_limits(s, cell, est, mem, *_memory_limit(s, memory_limit_gb, memory_limit_source))
-    Lm = _to_manifold(Lv, Pf) if rotated else pm
-    til_s = tile_periodic(cell, surf_cells, origin, caps=True)
-    S_v, S_f, r_info, n_info = _subtract_surface_cells(Lm, til_s, "TPMS lattice negative (surface cells)", name, laps)
-    verts, faces, method, r_info = _tpms_assemble(S_v, S_f, r_info, Lm, cell, surf_cells, int_cells, surf,
-                                                  interior, cls["offset"], origin, name, laps)
+    plan = _tpms_boolean_and_interior(s, cell, prep, with_negative, _memory_limit(s, memory_limit_gb,
+                                                                                  memory_limit_source), name, laps)
+    S_v, S_f, r_info, n_info = plan["boolean"]
+    surf, interior, surf_cells, int_cells, cls, est, mem = (plan[k] for k in (
+        "surface", "interior", "surface_cells", "interior_cells", "cls", "estimate", "memory"))
+    verts, faces, method, r_info = _tpms_assemble(S_v, S_f, r_info, plan["Lm"], cell, surf_cells, int_cells, plan["til_i"],
+                                                  surf, interior, cls["offset"], origin, name, laps)
     face_shell, shell_vol = _mesh_shells(verts, faces)
     p_solids, p_cavities = _prosthesis_shells(pm)
     verts, faces, sh = _drop_shells(verts, faces, face_shell, shell_vol, p_solids)
     if rotated:
         verts = verts @ R.T
     laps.lap("shells")
-    scaffold, s_info = _final_solid(verts, faces, name, check_result, laps, as_arrays)
+    scaffold, s_info = _final_solid(verts, faces, name, check_result, laps, as_arrays, volume=sh["volume_kept_mm3"])
     allc = np.concatenate([surf_cells, int_cells]) if len(int_cells) else surf_cells
     negative = None
     if with_negative:
@@ -1569,7 +1687,7 @@ def make_tpms_scaffold(prosthesis, settings: SettingsLike, *, with_negative: Uni
                   "surface_added_well_composed": int(np.count_nonzero(surf & ~cls["surface"])),
                   "bounding_box": int(np.prod(cls["shape"] - 2))},
         "estimate": est, "memory_estimate": mem,
-        "triangles": {"prosthesis": int(len(Pf)), "boolean_negative": int(len(til_s.faces)),
+        "triangles": {"prosthesis": int(len(Pf)), "boolean_negative": plan["triangles_boolean_negative"],
                       "negative": None if negative is None or isinstance(negative, NegativeCells) else int(len(negative.faces)),
                       "scaffold": int(len(faces))},
         **common, "volume_negative_mm3": len(allc) * cell.volume,
@@ -1654,7 +1772,7 @@ def make_graded_tpms_scaffold(prosthesis, settings: SettingsLike, *,
     if rotated:
         verts = verts @ R.T
     laps.lap("shells")
-    scaffold, s_info = _final_solid(verts, faces, name, check_result, laps, as_arrays)
+    scaffold, s_info = _final_solid(verts, faces, name, check_result, laps, as_arrays, volume=sh["volume_kept_mm3"])
     common, warnings = _common_report(s, prep, name, prep["p_info"], s_info, sh, p_solids, p_cavities, laps,
                                       f"graded {s.kind} pores (period {field.period} mm)")
     if mesh_info["chord_error_mm"] > mesh_info["chord_tolerance_mm"]:
