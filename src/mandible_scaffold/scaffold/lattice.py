@@ -18,8 +18,8 @@ neighbour are closed by the disc (an n-gon fan), so any set of cells gives a clo
 2-manifold solid equal to the union of the channels restricted to those cells.
 
 Only cells that meet the prosthesis are tiled. Cells whose box (grown by a margin) meets a surface
-triangle are *surface cells*; the other cells form regions that are wholly inside or
-wholly outside (tested with a few probe points per region). Only the surface cells' negative goes
+triangle are *surface cells*; every other cell is wholly inside or wholly outside, told by
+manifold3d's winding number of the prosthesis at its node. Only the surface cells' negative goes
 through the single manifold3d subtraction; the *interior cells* are far from the prosthesis surface,
 so their part of the scaffold is just their channel walls, turned inside out: those are tiled
 straight into the output and welded onto the Boolean result along the discs of the walls between
@@ -1581,8 +1581,10 @@ def _tpms_assemble(S_v, S_f, r_info, Lm, cell, surf_cells, int_cells, til_i, sur
 def _tpms_boolean_and_interior(s: LatticeSettings, cell, prep: dict, with_negative, limits: tuple, name: str,
                                laps: _Laps) -> dict:
     """Cells, estimate and refusal, then the surface cells' one Boolean in a worker thread
-    (:class:`_BooleanJob`) while this thread tiles the interior cells and imports what the shells
-    need (scipy.sparse.csgraph, 0.1-0.25 s). Nothing big is built before the estimate is checked."""
+    (:class:`_BooleanJob`) while this thread imports what the shells need (scipy.sparse.csgraph,
+    0.1-0.35 s), then the interior tiling. Nothing big is built before the estimate is checked, and
+    nothing big beside the Boolean (the interior tiling of a 1 mm period is 0.4 GB: tiled after it,
+    so the Boolean phase of :func:`estimate_memory` holds as it was)."""
     from mandible_scaffold.scaffold.tpms import tile_periodic
 
     Pf, pm, rotated, Lv, origin = (prep[k] for k in ("Pf", "pm", "rotated", "Lv", "origin"))
@@ -1597,19 +1599,21 @@ def _tpms_boolean_and_interior(s: LatticeSettings, cell, prep: dict, with_negati
     mem = estimate_memory(est, None, with_negative=with_negative is True)
     _tpms_limits(s, cell, est, mem, *limits)
     til_s = tile_periodic(cell, surf_cells, origin, caps=True)
+    n_boolean = int(len(til_s.faces))
     laps.lap("tile_surface")
     with _BooleanJob(Lm, til_s, "TPMS lattice negative (surface cells)", name) as job:
-        til_i = tile_periodic(cell, int_cells, origin, caps=False) if len(int_cells) else None
-        laps.lap("tile_interior")
         import scipy.sparse.csgraph  # noqa: F401  (the shells need it: imported while the Boolean runs)
 
         laps.lap("import_shells")
         result = job.result()
     laps.lap("boolean_wait")
     laps.timings.update({f"{k}_worker": v for k, v in job.timings.items()})
+    del til_s
+    til_i = tile_periodic(cell, int_cells, origin, caps=False) if len(int_cells) else None
+    laps.lap("tile_interior")
     return {"boolean": result, "surface": surf, "interior": interior, "surface_cells": surf_cells,
             "interior_cells": int_cells, "cls": cls, "estimate": est, "memory": mem, "Lm": Lm, "til_i": til_i,
-            "triangles_boolean_negative": int(len(til_s.faces))}
+            "triangles_boolean_negative": n_boolean}
 
 
 def _cell_cache_warnings(record: dict) -> list:
