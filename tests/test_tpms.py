@@ -359,3 +359,28 @@ def test_boolean_in_a_worker_thread_is_the_serial_one_and_hands_back_its_errors(
             raise ConfigError("lattice.max_triangles refused (raised while the Boolean runs)")
     assert threading.active_count() == before
 
+
+
+def test_boolean_split_in_two_halves_joins_into_the_same_solid(monkeypatch):
+    """``boolean_split``: the surface cells' Boolean as two halves cut by a plane inside a column,
+    joined exactly: closed and oriented, one shell, the single Boolean's volume to 1e-9; a seam
+    that does not close falls back to the one Boolean (same scaffold as without the option)."""
+    P = L.bone_like_solid(subdivisions=4)
+    base = {"kind": "gyroid", "tpms": {"form": "skeletal", "period_mm": 3.0, "porosity": 0.5}}
+    split = {"kind": "gyroid", "tpms": {**base["tpms"], "boolean_split": True}}
+    one, _, rep1 = L.make_scaffold(P, base, with_negative=False)
+    two, _, rep2 = L.make_scaffold(P, split, with_negative=False)
+    rec = rep2["checks"]["boolean_result"]["split"]
+    assert rep1["checks"]["boolean_result"]["split"] is None
+    assert isinstance(rec, dict) and min(rec["cells"]) > 0.25 * sum(rec["cells"]), rec
+    assert two.is_volume and L.edges_paired(two.faces, len(two.vertices))
+    assert rep2["shells"]["solid_kept"] == 1 and rep2["fragments_removed"] == rep1["fragments_removed"]
+    assert two.volume == pytest.approx(one.volume, rel=1e-9)
+    assert L._to_manifold(two.vertices, two.faces).status() == m3d.Error.NoError
+    assert len(one.faces) <= len(two.faces) <= 1.03 * len(one.faces)
+    assert rep2["method"] == rep1["method"]            # the interior cells welded on as before
+    # a seam that does not close: the one Boolean, on the split's cell set
+    monkeypatch.setattr(L, "_join_halves", lambda *a: None)
+    back, _, rep3 = L.make_scaffold(P, split, with_negative=False)
+    assert rep3["checks"]["boolean_result"]["split"].startswith("tried")
+    assert back.volume == pytest.approx(one.volume, rel=1e-9) and back.is_volume

@@ -798,6 +798,11 @@ class TpmsSettings(StrictModel):
         True, description="Thin the meshed unit cell to the chord tolerance (half-edge collapses onto its own "
                           "surface vertices, walls kept periodic) before tiling: 2-4x fewer triangles. false: "
                           "tile the level set's cell as meshed.")
+    boolean_split: bool = Field(
+        False, description="Run the surface cells' one Boolean as two halves on two threads, split at a plane "
+                           "inside a column of cells and joined exactly (falls back to one Boolean if the seam "
+                           "does not close): the same solid with ~1 % more triangles; faster only with a second "
+                           "core free (about 10 % more work in all). docs/tpms.md.")
 
     @model_validator(mode="after")
     def _one_of(self):

@@ -137,6 +137,17 @@ LATTICE_MAX_TRIANGLES = 30_000_000
 #: against the prosthesis surface: cells this close to the surface go through the Boolean, so no
 #: cell wall of the tiled negative comes near the prosthesis surface (no coplanar contacts).
 LATTICE_CELL_MARGIN_REL = 0.05
+#: A TPMS scaffold's surface-cell Boolean is split in two halves run on two threads at the plane
+#: through this fraction of a column of cells (from its lower wall) along the longest axis: off the
+#: column's walls, its node (0.5) and the cell's symmetry planes, so the plane meets no tiled
+#: vertex, wall or cap; the column's cells go into both halves.
+LATTICE_BOOLEAN_SPLIT_AT = 0.2718
+#: ... when the surface cells span at least this many columns along that axis (else one Boolean).
+LATTICE_BOOLEAN_SPLIT_MIN_COLUMNS = 4
+#: Vertices of the two halves' cut within this distance (mm) of each other are the same vertex,
+#: computed a few ulps apart by the two Booleans (seen: 3.6e-15 mm); a rim vertex of one half
+#: within it of a rim edge of the other lies on that edge (a T-junction the join splits).
+LATTICE_BOOLEAN_SPLIT_WELD_MM = 1e-9
 #: Meshes with at most this many triangles are also checked with trimesh ``is_volume`` and a
 #: manifold3d round trip; larger ones with the equivalent vectorised edge-pairing test only.
 LATTICE_FULL_CHECK_MAX_TRIANGLES = 3_000_000

@@ -1162,21 +1162,22 @@ class _BooleanJob:
     worker touches ``Lm`` until :meth:`result` returns.
     """
 
-    def __init__(self, Lm: m3d.Manifold, tiled, what: str, name: str):
+    def __init__(self, Lm: m3d.Manifold, tiled, what: str, name: str, separate: bool = True):
         self._ctx = m3d.ExecutionContext()
         self._out = None
         self._exc: Optional[BaseException] = None
         self.timings: dict[str, float] = {}
-        self._thread = threading.Thread(target=self._run, args=(Lm, tiled, what, name), name="lattice-boolean")
+        self._thread = threading.Thread(target=self._run, args=(Lm, tiled, what, name, separate),
+                                        name="lattice-boolean")
         self._thread.start()
 
-    def _run(self, Lm, tiled, what, name) -> None:
+    def _run(self, Lm, tiled, what, name, separate) -> None:
         try:
             t0 = time.perf_counter()
             nm = _to_manifold(tiled.vertices, tiled.faces, ctx=self._ctx)
             n_info = check_manifold(nm, tiled.vertices, what)
             t1 = time.perf_counter()
-            S_v, S_f, r_info = _subtract(Lm, nm, name, ctx=self._ctx)
+            S_v, S_f, r_info = _subtract(Lm, nm, name, ctx=self._ctx, separate=separate)
             self.timings = {"check_negative": round(t1 - t0, 4), "boolean": round(time.perf_counter() - t1, 4)}
             self._out = (S_v, S_f, r_info, n_info)
         except BaseException as exc:        # handed to the caller by result()
@@ -1198,9 +1199,10 @@ class _BooleanJob:
         self._thread.join()
 
 
-def _subtract(Lm: m3d.Manifold, nm: m3d.Manifold, name: str, ctx=None):
-    """``Lm - nm`` as float64 arrays, coincident float32 vertices moved apart, and its check record.
-    ``ctx``: evaluate under this ``m3d.ExecutionContext`` (cancellable; status() releases the GIL)."""
+def _subtract(Lm: m3d.Manifold, nm: m3d.Manifold, name: str, ctx=None, separate: bool = True):
+    """``Lm - nm`` as float64 arrays, coincident float32 vertices moved apart (unless ``separate`` is
+    False: a half to be joined first), and its check record. ``ctx``: evaluate under this
+    ``m3d.ExecutionContext`` (cancellable; status() releases the GIL)."""
     res = Lm - nm
     if ctx is not None:
         res = res.with_context(ctx)
@@ -1210,7 +1212,7 @@ def _subtract(Lm: m3d.Manifold, nm: m3d.Manifold, name: str, ctx=None):
     # where a channel grazes the surface manifold3d can leave vertices nanometres apart (phantom_left
     # at r 0.25, t 0.8: three pairs 0.9-3.5 nm apart), which the STL would weld; only the Boolean
     # result holds such vertices (the interior tiling's sit on the lattice)
-    S_v, moved = separate_float32_coincident(S_v, S_f)
+    S_v, moved = separate_float32_coincident(S_v, S_f) if separate else (S_v, 0)
     return S_v, S_f, {"triangles": int(res.num_tri()), "manifold_status": res.status().name,
                       "vertices_moved_apart": moved}
 
@@ -1578,6 +1580,170 @@ def _tpms_assemble(S_v, S_f, r_info, Lm, cell, surf_cells, int_cells, til_i, sur
     return verts, faces, method, r_info
 
 
+def _split_plan(surf: np.ndarray, interior: np.ndarray, offset: np.ndarray, origin: np.ndarray, a: float):
+    """Where the surface cells' Boolean splits in two (:func:`_split_boolean`), or None (too few
+    columns). The plane x_ax = c lies ``LATTICE_BOOLEAN_SPLIT_AT`` into column k of the longest axis
+    (its cells go into both halves, so the thinnest column near the middle). That column's interior
+    cells join the Boolean's set, so no cap
+    between a surface and an interior cell crosses the plane (the interior tiling welds onto
+    those caps' rims), and the set is made well-composed again. Returns the axis, column (absolute
+    index), plane (mm, lattice frame), the new surface and interior masks."""
+    from mandible_scaffold.scaffold import tpms
+
+    q = np.argwhere(surf)
+    if not len(q):
+        return None
+    ax = int(np.argmax(np.ptp(q, axis=0)))
+    if np.ptp(q[:, ax]) + 1 < tol.LATTICE_BOOLEAN_SPLIT_MIN_COLUMNS:
+        return None
+    # the column whose cells go into both halves: the thinnest of those leaving each half 35-65 %
+    # of the surface cells (the median surface cell's column when none does)
+    per_col = np.count_nonzero(surf | interior, axis=tuple(d for d in range(3) if d != ax))
+    lower = np.cumsum(np.bincount(q[:, ax], minlength=surf.shape[ax])) / len(q)   # share in columns <= k
+    ok = np.flatnonzero((lower >= 0.35) & (lower <= 0.65))
+    k_rel = int(ok[np.argmin(per_col[ok])]) if len(ok) else int(np.median(q[:, ax]))
+    slab = tuple(slice(k_rel, k_rel + 1) if d == ax else slice(None) for d in range(3))
+    surf2 = surf.copy()
+    surf2[slab] |= interior[slab]
+    surf2 = tpms.well_composed(surf2)
+    k = k_rel + int(offset[ax])
+    c = float(origin[ax] + a * (k - 0.5 + tol.LATTICE_BOOLEAN_SPLIT_AT))
+    return {"axis": ax, "column": k, "plane_mm": c, "surface": surf2, "interior": interior & ~surf2}
+
+
+def _rim(F: np.ndarray, keep: np.ndarray, on: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Directed edges (u, v) of the faces ``F[keep]`` with both ends on the cut plane (``on``) whose
+    reverse is no such edge: the rim the removed cut faces leave; and the row of each edge's face
+    in ``F[keep]`` (a face has at most one: one with three corners on the plane is a cut face)."""
+    Fk = F[keep]
+    e = np.concatenate([Fk[:, [0, 1]], Fk[:, [1, 2]], Fk[:, [2, 0]]])
+    face = np.tile(np.arange(len(Fk)), 3)
+    both = on[e[:, 0]] & on[e[:, 1]]
+    e, face = e[both], face[both]
+    n = int(F.max()) + 1
+    rim = ~np.isin(e[:, 1] * n + e[:, 0], e[:, 0] * n + e[:, 1])
+    return e[rim], face[rim]
+
+
+def _split_rim_faces(V, Fk, edges, face, points):
+    """Insert ``points`` (P, 3) lying on rim edges: each face (u, v, w) of rim edge u -> v holding
+    points p1..pk (ordered along it) becomes the fan (u, p1, w), (p1, p2, w), ..., (pk, v, w) (the
+    same plane, the same orientation). None when a point is not inside exactly one rim edge."""
+    if not len(points):
+        return V, Fk
+    A, B = V[edges[:, 0]], V[edges[:, 1]]
+    AB = B - A
+    e_of, t_of = np.empty(len(points), np.int64), np.empty(len(points))
+    for s in range(0, len(points), 64):            # (64, edges) at a time
+        p = points[s:s + 64]
+        t = ((p[:, None, :] - A[None]) * AB[None]).sum(axis=2) / (AB * AB).sum(axis=1)[None]
+        d = np.linalg.norm(A[None] + t[..., None] * AB[None] - p[:, None, :], axis=2)
+        hit = (t > 0) & (t < 1) & (d < tol.LATTICE_BOOLEAN_SPLIT_WELD_MM)
+        if not np.all(hit.sum(axis=1) == 1):
+            return None
+        e_of[s:s + 64] = hit.argmax(axis=1)
+        t_of[s:s + 64] = t[np.arange(len(p)), e_of[s:s + 64]]
+    new_faces, drop = [], np.zeros(len(Fk), bool)
+    for e in np.unique(e_of):
+        on_e = np.flatnonzero(e_of == e)
+        on_e = on_e[np.argsort(t_of[on_e])]
+        u, v = edges[e]
+        w = next(x for x in Fk[face[e]] if x != u and x != v)
+        chain = [u, *(len(V) + on_e), v]
+        new_faces += [[p, q, w] for p, q in zip(chain[:-1], chain[1:])]
+        drop[face[e]] = True
+    return np.concatenate([V, points]), np.concatenate([Fk[~drop], np.asarray(new_faces, np.int64)])
+
+
+def _join_halves(VA, FA, VB, FB, ax: int, c: float):
+    """One closed mesh from the two halves' Boolean results cut by the plane x_ax = c, or None
+    when the seam does not close (the caller runs the one Boolean instead).
+
+    Both halves hold the same cut (the prosthesis' section minus the pores' there) as faces in the
+    plane; they are dropped and the two rims welded. The rims agree but for two things the two
+    Booleans did apart: a vertex computed a few ulps apart (B's takes A's position), and a vertex
+    on a straight stretch of the rim that one Boolean kept and the other simplified away (inserted
+    into the other's rim edge, whose face is split at it: :func:`_split_rim_faces`). Then every rim
+    vertex is bit-identical on both sides, and the seam's edges are checked to pair
+    (:func:`_seam_paired`); elsewhere both halves are closed (manifold3d)."""
+    eps = tol.LATTICE_BOOLEAN_SPLIT_WELD_MM
+    onA, onB = np.abs(VA[:, ax] - c) < eps, np.abs(VB[:, ax] - c) < eps
+    keepA, keepB = ~onA[FA].all(axis=1), ~onB[FB].all(axis=1)
+    eA, fA = _rim(FA, keepA, onA)
+    eB, fB = _rim(FB, keepB, onB)
+    rimA, rimB = np.unique(eA.ravel()), np.unique(eB.ravel())
+    lone = rimB[match_rows(VA[rimA], VB[rimB]) < 0]
+    if len(lone) and len(rimA):
+        VB = VB.copy()
+        for s in range(0, len(lone), 64):          # (64, rim) at a time
+            lo_ = lone[s:s + 64]
+            d = np.linalg.norm(VB[lo_][:, None, :] - VA[rimA][None, :, :], axis=2)
+            j = d.argmin(axis=1)
+            close = d[np.arange(len(lo_)), j] < eps
+            VB[lo_[close]] = VA[rimA[j[close]]]
+    only_b = VB[rimB][match_rows(VA[rimA], VB[rimB]) < 0]
+    only_a = VA[rimA][match_rows(VB[rimB], VA[rimA]) < 0]
+    ra = _split_rim_faces(VA, FA[keepA], eA, fA, only_b)
+    rb = _split_rim_faces(VB, FB[keepB], eB, fB, only_a)
+    if ra is None or rb is None:
+        return None
+    (VA, FA), (VB, FB) = ra, rb
+    onA, onB = np.abs(VA[:, ax] - c) < eps, np.abs(VB[:, ax] - c) < eps
+    ia, ib = np.flatnonzero(onA), np.flatnonzero(onB)
+    m = match_rows(VA[ia], VB[ib])
+    vmap = np.full(len(VB), -1, np.int64)
+    vmap[ib[m >= 0]] = ia[m[m >= 0]]
+    free = vmap < 0
+    vmap[free] = len(VA) + np.arange(int(free.sum()))
+    V, F = np.concatenate([VA, VB[free]]), np.concatenate([FA, vmap[FB]])
+    used = np.zeros(len(V), bool)
+    used[F.ravel()] = True
+    if not used.all():
+        remap = np.cumsum(used) - 1
+        V, F = V[used], remap[F]
+    if not _seam_paired(F, np.abs(V[:, ax] - c) < eps):
+        return None
+    return V, F
+
+
+def _split_boolean(Lm: m3d.Manifold, cell, surf_cells: np.ndarray, split: dict, origin, what: str, name: str):
+    """The surface cells' Boolean as two halves on two threads (:class:`_BooleanJob` each), joined
+    (:func:`_join_halves`): ``(S_v, S_f, r_info, n_info)`` as :func:`_subtract_surface_cells`
+    returns them, or None when it cannot be done (a half empty, the seam not closing)."""
+    from mandible_scaffold.scaffold.tpms import tile_periodic
+
+    ax, k, c = split["axis"], split["column"], split["plane_mm"]
+    normal = tuple(1.0 if d == ax else 0.0 for d in range(3))
+    p_hi, p_lo = Lm.split_by_plane(normal, c)
+    # evaluated here, before the threads read them (they share the split's operands)
+    if any(p.status() != m3d.Error.NoError or p.is_empty() for p in (p_lo, p_hi)):
+        return None
+    halves = [(p_lo, surf_cells[surf_cells[:, ax] <= k]), (p_hi, surf_cells[surf_cells[:, ax] >= k])]
+    tiles = [tile_periodic(cell, cells, origin, caps=True) for _, cells in halves]
+    with _BooleanJob(halves[0][0], tiles[0], f"{what}, half x{'xyz'[ax]} < {c:.4f}", name, separate=False) as lo, \
+            _BooleanJob(halves[1][0], tiles[1], f"{what}, half x{'xyz'[ax]} > {c:.4f}", name, separate=False) as hi:
+        import scipy.sparse.csgraph  # noqa: F401  (the shells need it: imported while the Booleans run)
+
+        (VA, FA, rA, nA), (VB, FB, rB, nB) = lo.result(), hi.result()
+    timings = {f"{k_}_{h}": v for h, job in (("lo", lo), ("hi", hi)) for k_, v in job.timings.items()}
+    t0 = time.perf_counter()
+    joined = _join_halves(VA, FA, VB, FB, ax, c)
+    if joined is None:
+        return None
+    S_v, S_f = joined
+    S_v, moved = separate_float32_coincident(S_v, S_f)
+    timings["join"] = round(time.perf_counter() - t0, 4)
+    record = {"axis": "xyz"[ax], "column": int(k), "plane_mm": c, "cells": [len(h[1]) for h in halves],
+              "negative_triangles": [int(len(t.faces)) for t in tiles], "result_triangles": [rA["triangles"],
+                                                                                            rB["triangles"]]}
+    r_info = {"triangles": int(len(S_f)), "manifold_status": f"{rA['manifold_status']}, {rB['manifold_status']}",
+              "vertices_moved_apart": moved, "split": record, "timings_s": timings}
+    n_info = {"triangles": nA["triangles"] + nB["triangles"],
+              "manifold_status": f"{nA['manifold_status']}, {nB['manifold_status']}",
+              "volume_mm3": nA["volume_mm3"] + nB["volume_mm3"], "checks": nA["checks"], "halves": [nA, nB]}
+    return S_v, S_f, r_info, n_info
+
+
 def _tpms_boolean_and_interior(s: LatticeSettings, cell, prep: dict, with_negative, limits: tuple, name: str,
                                laps: _Laps) -> dict:
     """Cells, estimate and refusal, then the surface cells' one Boolean in a worker thread
@@ -1591,29 +1757,39 @@ def _tpms_boolean_and_interior(s: LatticeSettings, cell, prep: dict, with_negati
     a = cell.period
     Lm = _to_manifold(Lv, Pf) if rotated else pm
     cls = classify_cells(Lv, Pf, origin, a, manifold=Lm)
-    surf, surf_cells, core, boolean = _tpms_surface(cell, cls)
+    surf = _tpms_surface(cell, cls)[0]
     interior = cls["interior"] & ~surf
+    split = _split_plan(surf, interior, cls["offset"], origin, a) if s.tpms.boolean_split else None
+    if split is not None:
+        surf, interior = split["surface"], split["interior"]
+    surf, surf_cells, core, boolean = _tpms_surface(cell, {"surface": surf, "offset": cls["offset"]})
+    if split is not None:           # the column in both halves
+        slab = surf_cells[:, split["axis"]] == split["column"]
+        boolean += int(np.count_nonzero(slab)) * core
     int_cells = np.argwhere(interior) + cls["offset"]
     est = _tpms_estimate(core, boolean, len(surf_cells), len(int_cells), len(Pf))
     laps.lap("classify_cells")
     mem = estimate_memory(est, None, with_negative=with_negative is True)
     _tpms_limits(s, cell, est, mem, *limits)
-    til_s = tile_periodic(cell, surf_cells, origin, caps=True)
-    n_boolean = int(len(til_s.faces))
-    laps.lap("tile_surface")
-    with _BooleanJob(Lm, til_s, "TPMS lattice negative (surface cells)", name) as job:
-        import scipy.sparse.csgraph  # noqa: F401  (the shells need it: imported while the Boolean runs)
+    what = "TPMS lattice negative (surface cells)"
+    result = None if split is None else _split_boolean(Lm, cell, surf_cells, split, origin, what, name)
+    laps.lap("boolean_split")
+    if result is None:           # one Boolean (no split asked or possible, or the seam did not close)
+        til_s = tile_periodic(cell, surf_cells, origin, caps=True)
+        laps.lap("tile_surface")
+        with _BooleanJob(Lm, til_s, what, name) as job:
+            import scipy.sparse.csgraph  # noqa: F401  (the shells need it: imported while the Boolean runs)
 
-        laps.lap("import_shells")
-        result = job.result()
-    laps.lap("boolean_wait")
-    laps.timings.update({f"{k}_worker": v for k, v in job.timings.items()})
-    del til_s
+            result = job.result()
+        laps.timings.update({f"{k}_worker": v for k, v in job.timings.items()})
+        result[2]["split"] = None if split is None else "tried: the seam did not close; one Boolean"
+        del til_s
+    laps.lap("boolean")
     til_i = tile_periodic(cell, int_cells, origin, caps=False) if len(int_cells) else None
     laps.lap("tile_interior")
     return {"boolean": result, "surface": surf, "interior": interior, "surface_cells": surf_cells,
             "interior_cells": int_cells, "cls": cls, "estimate": est, "memory": mem, "Lm": Lm, "til_i": til_i,
-            "triangles_boolean_negative": n_boolean}
+            "triangles_boolean_negative": int(result[3]["triangles"])}
 
 
 def _cell_cache_warnings(record: dict) -> list:
