@@ -1,7 +1,8 @@
 """TPMS scaffold (issue #30) against PyScaffolder at the same period and porosity, whole process.
 
     python benchmarks/bench_tpms.py PROSTHESIS.stl --pyscaffolder-python /tmp/pysc_venv/bin/python \
-        [--period 3] [--grid 100] [--form skeletal] [--chord-tolerance MM [MM ...]] [--out /tmp/bench_tpms]
+        [--period 3] [--grid 100] [--form skeletal] [--chord-tolerance MM [MM ...]] [--boolean-split]
+        [--out /tmp/bench_tpms]
     python benchmarks/bench_tpms.py --cells [--porosity 0.6]     # triangles per unit cell, docs/tpms.md
 
 ``--cells``: for every kind and form at periods 3 and 1 mm, the default chord tolerance and the
@@ -64,15 +65,18 @@ t2 = time.perf_counter()
 s = {"kind": "gyroid", "tpms": {"form": sys.argv[3], "period_mm": float(sys.argv[2]), "porosity": float(sys.argv[4])}}
 if sys.argv[6] != "default":
     s["tpms"]["chord_tolerance_mm"] = float(sys.argv[6])
+s["tpms"]["boolean_split"] = sys.argv[7] == "split"
 sc, _, rep = L.make_scaffold(m, s, with_negative=False, as_arrays=True)
 rep["process_s"] = {"imports": round(t1 - t0, 4), "read_stl": round(t2 - t1, 4),
                     "make_scaffold": round(time.perf_counter() - t2, 4)}
+rep["boolean_split"] = {k: rep["checks"]["boolean_result"].get(k) for k in ("split", "timings_s")}
 rep["modules_imported"] = sorted(k for k in ("trimesh", "scipy.ndimage", "scipy.spatial", "scipy.sparse", "pymeshlab")
                                  if k in sys.modules)
 np.savez(sys.argv[5], v=sc.vertices, f=sc.faces, c=rep["unit_cell"]["isovalue"], origin=rep["origin_lattice_mm"],
          form=sys.argv[3], report=json.dumps({k: rep[k] for k in ("method", "porosity_mesh", "shells", "timings_s",
                                                                    "unit_cell", "cells", "memory_estimate",
-                                                                   "process_s", "modules_imported")}))
+                                                                   "process_s", "modules_imported",
+                                                                   "boolean_split")}))
 '''
 
 
@@ -156,6 +160,8 @@ def main(argv=None) -> None:
     ap.add_argument("--chord-tolerance", type=float, nargs="+", default=[None], metavar="MM",
                     help="lattice.tpms.chord_tolerance_mm of this project's runs, one run each "
                          "(default: the project's default)")
+    ap.add_argument("--boolean-split", action="store_true",
+                    help="also run each tolerance with lattice.tpms.boolean_split: true (two halves on two threads)")
     ap.add_argument("--out", default=tempfile.mkdtemp(prefix="bench_tpms_"))
     a = ap.parse_args(argv)
     if a.cells:
@@ -176,16 +182,18 @@ def main(argv=None) -> None:
                                process_s={"imports": ps_s[0], "read_stl": ps_s[1], "generate_scaffold": ps_s[2]})
     res["pyscaffolder"]["surface_error"] = surface_error(prosthesis, out / "pysc.npz", a.period)
     res["ours"] = []
-    for ct in a.chord_tolerance:
+    for ct, split in [(ct, sp) for ct in a.chord_tolerance for sp in ((False, True) if a.boolean_split else (False,))]:
         tag = "default" if ct is None else f"{ct:g}"
         # the unit-cell cache (scaffold/cell_cache.py) in a fresh folder: the first run solves and
         # stores the cell (cold), the second reads it (warm), as every later case of a study does
         cache = Path(tempfile.mkdtemp(prefix=f"cells_{tag}_", dir=out))
         for state in ("cold", "warm"):
-            npz = out / (f"ours_{state}.npz" if ct is None else f"ours_ct{tag}_{state}.npz")
-            r = run([sys.executable, "-c", OURS, a.prosthesis, str(a.period), a.form, str(porosity), str(npz), tag],
-                    env={"MANDIBLE_SCAFFOLD_CELL_CACHE": str(cache)})
+            npz = out / ((f"ours_{state}" if ct is None else f"ours_ct{tag}_{state}") + ("_split" if split else "")
+                         + ".npz")
+            r = run([sys.executable, "-c", OURS, a.prosthesis, str(a.period), a.form, str(porosity), str(npz), tag,
+                     "split" if split else "one"], env={"MANDIBLE_SCAFFOLD_CELL_CACHE": str(cache)})
             r["cache"] = state
+            r["boolean_split"] = split
             r["report"] = json.loads(str(np.load(npz)["report"]))
             r["cache_status"] = r["report"]["unit_cell"]["isovalue_solve"].get("cache", {}).get("status")
             r["chord_tolerance_mm"] = r["report"]["unit_cell"].get("chord_tolerance_mm", ct)
@@ -193,7 +201,8 @@ def main(argv=None) -> None:
             r["speedup_whole_process"] = round(res["pyscaffolder"]["wall_s"] / r["wall_s"], 2)
             r["speedup_cpu"] = round(res["pyscaffolder"]["cpu_s"] / r["cpu_s"], 2)
             res["ours"].append(r)
-            print(json.dumps({k: r[k] for k in ("chord_tolerance_mm", "cache", "cache_status", "wall_s", "peak_mb",
+            print(json.dumps({k: r[k] for k in ("chord_tolerance_mm", "boolean_split", "cache", "cache_status", "wall_s",
+                                                "peak_mb",
                                                 "speedup_whole_process", "surface_error")}), flush=True)
     print(json.dumps(res, indent=1))
     (out / "bench_tpms.json").write_text(json.dumps(res, indent=1))
