@@ -201,8 +201,8 @@ def main(argv=None) -> None:
             r["speedup_whole_process"] = round(res["pyscaffolder"]["wall_s"] / r["wall_s"], 2)
             r["speedup_cpu"] = round(res["pyscaffolder"]["cpu_s"] / r["cpu_s"], 2)
             res["ours"].append(r)
-            print(json.dumps({k: r[k] for k in ("chord_tolerance_mm", "boolean_split", "cache", "cache_status", "wall_s",
-                                                "peak_mb",
+            print(json.dumps({k: r[k] for k in ("chord_tolerance_mm", "boolean_split", "cache", "cache_status",
+                                                "wall_s", "peak_mb",
                                                 "speedup_whole_process", "surface_error")}), flush=True)
     print(json.dumps(res, indent=1))
     (out / "bench_tpms.json").write_text(json.dumps(res, indent=1))

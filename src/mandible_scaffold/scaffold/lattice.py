@@ -756,9 +756,7 @@ def classify_cells(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray, 
     mesh's winding number there is exactly 0 (outside, or in a cavity) or 1 (inside): manifold3d's
     ``winding_number`` of ``manifold`` (the mesh as a Manifold in the lattice frame; built from
     ``vertices``/``faces`` when not given) at the nodes inside the mesh's bounding box decides each
-    cell on its own. (Before: 6-connected regions of such cells by ``scipy.ndimage.label``, three
-    winding-number probes per region; the same cells on every mesh tested, without importing
-    scipy.ndimage, 0.3 s of a process.)
+    cell on its own, with no labelling of regions (scipy.ndimage: 0.3 s to import).
     """
     if grid is None:
         grid = surface_cell_grid(vertices, faces, origin, t)
@@ -1151,8 +1149,8 @@ def _subtract_surface_cells(Lm: m3d.Manifold, tiled, what: str, name: str, laps)
 
 class _BooleanJob:
     """The one Boolean of a tiled lattice (``Lm`` minus the tiled surface cells, the negative checked
-    first, as :func:`_subtract_surface_cells`) in a worker thread, so the main thread can classify
-    the interior and tile it meanwhile.
+    first, as :func:`_subtract_surface_cells`) in a worker thread, so the caller can go on
+    meanwhile (import what the shells need; run the other half of a split Boolean).
 
     manifold3d releases the GIL while it ingests a mesh under an ``ExecutionContext``
     (``from_mesh``) and while ``status()`` evaluates a Boolean, so the two threads run on two cores
@@ -1427,8 +1425,8 @@ def _tpms_surface(cell, grid: dict) -> tuple:
 
 
 def _tpms_estimate(core: int, boolean: int, n_surface: int, n_interior: int, n_prosthesis_faces: int) -> dict:
-    """Triangle estimate (the same keys as the Cartesian :func:`_estimate`); ``n_interior = 0`` gives
-    the Boolean phase's part, a lower bound of the whole."""
+    """Triangle estimate (the same keys as the Cartesian :func:`_estimate`) from the core triangles
+    per cell, the Boolean's negative triangles and the cell counts."""
     inner = n_interior * core
     return {"cells_surface": int(n_surface), "cells_interior": int(n_interior), "core_triangles": core,
             "negative_triangles": int(boolean + inner), "scaffold_triangles": int(boolean + inner + n_prosthesis_faces),
@@ -1834,8 +1832,8 @@ def make_tpms_scaffold(prosthesis, settings: SettingsLike, *, with_negative: Uni
     S_v, S_f, r_info, n_info = plan["boolean"]
     surf, interior, surf_cells, int_cells, cls, est, mem = (plan[k] for k in (
         "surface", "interior", "surface_cells", "interior_cells", "cls", "estimate", "memory"))
-    verts, faces, method, r_info = _tpms_assemble(S_v, S_f, r_info, plan["Lm"], cell, surf_cells, int_cells, plan["til_i"],
-                                                  surf, interior, cls["offset"], origin, name, laps)
+    verts, faces, method, r_info = _tpms_assemble(S_v, S_f, r_info, plan["Lm"], cell, surf_cells, int_cells,
+                                                  plan["til_i"], surf, interior, cls["offset"], origin, name, laps)
     face_shell, shell_vol = _mesh_shells(verts, faces)
     p_solids, p_cavities = _prosthesis_shells(pm)
     verts, faces, sh = _drop_shells(verts, faces, face_shell, shell_vol, p_solids)
