@@ -801,8 +801,9 @@ class TpmsSettings(StrictModel):
     boolean_split: bool = Field(
         False, description="Run the surface cells' one Boolean as two halves on two threads, split at a plane "
                            "inside a column of cells and joined exactly (falls back to one Boolean if the seam "
-                           "does not close): the same solid with ~1 % more triangles; faster only with a second "
-                           "core free (about 10 % more work in all). docs/tpms.md.")
+                           "does not close): the same solid with ~1 % more triangles, about 10 % more work in all; "
+                           "slower than one Boolean in every run measured so far, with a core free too (3 mm "
+                           "gyroid 1.82 s against 1.55 s; 1 mm 22.3 s against 15.2 s). docs/tpms.md.")
 
     @model_validator(mode="after")
     def _one_of(self):
