@@ -74,3 +74,37 @@ def test_rebuilt_condyle_in_a_rolled_posture_is_reported_and_warned(mandible):
     assert upright["warnings"] == [] and abs(upright["condyle"]["height_diff_mm"]) < 0.5
     # two stumps: no condyle is rebuilt, only the plane is reported
     assert "condyle" not in posture(plane, original, repaired, side="left", one_stump=False)
+
+
+def _ramus_points(coronoid_top_mm: float) -> np.ndarray:
+    """Points filling a left ramus seen from the side (y posterior, z superior, x 30..40 mm lateral):
+    a coronoid in front (tip at y 5 mm, z ``coronoid_top_mm``), the sigmoid notch (z 42 mm at y 15),
+    and the condyle behind it (a head round its centre at y 26, z 48, radius 4)."""
+    y, z = np.meshgrid(np.arange(0.0, 32.0, 0.5), np.arange(0.0, 80.0, 0.5), indexing="ij")
+    y, z = y.ravel(), z.ravel()
+    ramus = z <= 40.0
+    coronoid = (z <= coronoid_top_mm - 3.0 * np.abs(y - 5.0)) & (y < 12)
+    neck = (np.abs(y - 25.0) <= 3.0) & (z <= 48.0)
+    head = (y - 26.0) ** 2 + (z - 48.0) ** 2 <= 16.0
+    notch = (y >= 8) & (y <= 22) & (z <= 42.0 - 0.02 * (y - 15.0) ** 2)
+    keep = ramus | coronoid | neck | head | notch
+    pts = [np.c_[np.full(keep.sum(), x), y[keep], z[keep]] for x in (30.0, 35.0, 40.0)]
+    return np.vstack(pts)
+
+
+def test_condyle_is_the_process_behind_a_taller_coronoid():
+    """A coronoid that out-scores the condyle (tip 72 mm against the head's 52: the case of a head
+    tilted chin-down, or a contour drawn higher in front: 7 sides of 250 in the shared masks and OpenKBP contours) is not taken: the
+    condyle is the process behind the sigmoid notch. With a lower coronoid nothing changes."""
+    import trimesh
+
+    plane = {"point": [0, 0, 0], "normal": [1, 0, 0]}
+    for tip in (72.0, 45.0):
+        pts = _ramus_points(tip)
+        cloud = trimesh.Trimesh(vertices=pts, faces=np.zeros((0, 3), int), process=False)
+        c = condyle_centre(cloud, plane, "left")
+        assert 21.0 < c[1] < 31.0 and 43.0 < c[2] < 53.0, (tip, c)
+    # the old rule's pick (the top of score S + P / 2) is the coronoid's tip here: the test can fail
+    pts = _ramus_points(72.0)
+    score = pts[:, 2] + 0.5 * pts[:, 1]
+    assert pts[np.argmax(score), 1] < 12.0

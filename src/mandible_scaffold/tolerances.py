@@ -774,6 +774,14 @@ CUT_FACE_NOTE_STEP_MM = 6.0
 #: superior-posterior point among those over POSTURE_CONDYLE_LATERAL_MM from the mid-sagittal plane.
 POSTURE_CONDYLE_HEAD_MM = 6.0
 POSTURE_CONDYLE_LATERAL_MM = 20.0
+#: ... unless a process rises behind that point out of a notch (the condyle behind a taller coronoid):
+#: at least POSTURE_CONDYLE_PROCESS_GAP_MM further back (the coronoid's tip lies 25-35 mm in front of
+#: the condyle's in adults), the upper envelope between them (bins of POSTURE_CONDYLE_ENVELOPE_BIN_MM
+#: along the plane's posterior direction) at least POSTURE_CONDYLE_NOTCH_MM below both (the sigmoid
+#: notch is 10-15 mm deep; 5 mm is two slices of a 2.5 mm grid, so a stair of a stepped surface is not one).
+POSTURE_CONDYLE_PROCESS_GAP_MM = 10.0
+POSTURE_CONDYLE_NOTCH_MM = 5.0
+POSTURE_CONDYLE_ENVELOPE_BIN_MM = 1.5
 #: Bounds of the posture warning (repair_posture), above what intact mandibles in real CTs give, all of
 #: it the head's posture in the scanner: the 14 shared masks (benchmarks/eval_cut_faces.py, intact
 #: rows) roll up to 4.4 deg, turn up to 7.5 deg, left minus right condyle height up to 7.4 mm and

@@ -16,8 +16,9 @@ against the native one: in a healthy jaw both condyles sit at about the same hei
   plane; + when the normal points back, i.e. the face turns to the patient's left.
 * ``condyle``: the native condyle (the side the bone keeps) and the rebuilt one (the defect side of
   the repair model): each the mean of the vertices within ``POSTURE_CONDYLE_HEAD_MM`` of that side's
-  most superior-posterior point (the condylar head, not the coronoid in front of it), found among the
-  vertices over ``POSTURE_CONDYLE_LATERAL_MM`` from the plane; the rebuilt minus the native, in the
+  most superior-posterior point, found among the vertices over ``POSTURE_CONDYLE_LATERAL_MM`` from
+  the plane, or of the process behind it where one rises out of a notch (the condylar head, not a
+  taller coronoid in front of it); the rebuilt minus the native, in the
   scanner's axes: ``height_diff_mm`` (+: rebuilt higher, along S), ``ap_diff_mm`` (+: further back,
   along P), ``lr_offset_diff_mm`` (the rebuilt's distance from the plane minus the native's).
 
@@ -53,7 +54,12 @@ def plane_posture(normal) -> dict:
 
 def condyle_centre(mesh: trimesh.Trimesh, plane: dict, side: str) -> Optional[np.ndarray]:
     """The condylar head's centre (3,) LPS mm on ``side`` ("left" or "right") of ``plane``, or None
-    when the mesh has no bone that far out on that side (the condyle is gone)."""
+    when the mesh has no bone that far out on that side (the condyle is gone).
+
+    The head's top is the most superior-posterior vertex over ``POSTURE_CONDYLE_LATERAL_MM`` from the
+    plane, unless a process behind it rises out of a notch (:func:`_posterior_process`): then that one.
+    A coronoid taller than the condyle (a head tilted chin-down, a contour drawn higher in front) wins
+    the score; the condyle is still the process behind the sigmoid notch."""
     n = unit(plane["normal"])
     n = n if n[0] >= 0 else -n
     sign = 1.0 if side == "left" else -1.0
@@ -63,10 +69,46 @@ def condyle_centre(mesh: trimesh.Trimesh, plane: dict, side: str) -> Optional[np
     out = sign * ((v - np.asarray(plane["point"], float)) @ n) > tol.POSTURE_CONDYLE_LATERAL_MM
     if out.sum() < 10:
         return None
-    score = v @ si + 0.5 * (v @ ap)
-    top = v[np.flatnonzero(out)[np.argmax(score[out])]]
-    head = out & (np.linalg.norm(v - top, axis=1) < tol.POSTURE_CONDYLE_HEAD_MM)
+    idx = np.flatnonzero(out)
+    score = v[idx] @ si + 0.5 * (v[idx] @ ap)
+    top = idx[np.argmax(score)]
+    top = _posterior_process(v[idx], v[top], ap, si, idx) if len(idx) else top
+    head = out & (np.linalg.norm(v - v[top], axis=1) < tol.POSTURE_CONDYLE_HEAD_MM)
     return v[head].mean(axis=0)
+
+
+def _posterior_process(v: np.ndarray, top: np.ndarray, ap: np.ndarray, si: np.ndarray, idx: np.ndarray) -> int:
+    """The index (into the mesh) of the condyle's top: the highest vertex of a process behind ``top``
+    (at least ``POSTURE_CONDYLE_PROCESS_GAP_MM`` further back) whose upper envelope between the two
+    dips ``POSTURE_CONDYLE_NOTCH_MM`` below both (the sigmoid notch), else ``top``'s own index.
+    ``v`` (k, 3) the vertices on the side with mesh indices ``idx``; ``ap``, ``si`` the plane's
+    posterior and superior directions."""
+    a, h = v @ ap, v @ si
+    a0, h0 = float(top @ ap), float(top @ si)
+    w = tol.POSTURE_CONDYLE_ENVELOPE_BIN_MM
+    behind = a > a0 - 0.5 * w
+    if not behind.any():
+        return int(idx[np.argmin(np.linalg.norm(v - top, axis=1))])
+    b = np.floor((a[behind] - a0) / w + 0.5).astype(int)
+    env = np.full(b.max() + 1, -np.inf)
+    np.maximum.at(env, b, h[behind])
+    # bins the section misses (a coarse grid) take no part in the notch
+    seen = np.isfinite(env)
+    best, best_h = None, -np.inf
+    low = np.inf
+    for k in range(1, len(env)):
+        if not seen[k]:
+            continue
+        low = min(low, env[k])
+        far = k * w >= tol.POSTURE_CONDYLE_PROCESS_GAP_MM
+        notch = min(h0, env[k]) - low >= tol.POSTURE_CONDYLE_NOTCH_MM
+        if far and notch and env[k] > best_h:
+            best, best_h = k, env[k]
+    me = int(idx[np.argmin(np.linalg.norm(v - top, axis=1))])
+    if best is None:
+        return me
+    cand = np.flatnonzero(behind)[b == best]
+    return int(idx[cand[np.argmax(h[cand])]])
 
 
 def condyle_posture(original: trimesh.Trimesh, repaired: trimesh.Trimesh, plane: dict, side: str) -> Optional[dict]:
