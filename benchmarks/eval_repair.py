@@ -981,7 +981,8 @@ def _source_rows(plane: dict, plane0: dict) -> dict:
     disagreed (repair.plane_sources), from a repair's plane dict."""
     out = {f"plane_{src['source']}_deg": plane_angle_deg(src["normal"], plane0["normal"])
            for src in plane.get("sources") or []}
-    if plane.get("agreement"):
+    # a given plane (repair.plane) carries its own agreement with the bone (a dict), not the sources' pairs
+    if isinstance(plane.get("agreement"), list) and plane["agreement"]:
         out.update(sources_angle_deg=plane["agreement"][0]["angle_deg"],
                    sources_offset_mm=plane["agreement"][0]["offset_mm"], sources_disagree=bool(plane["disagrees"]))
     return out
