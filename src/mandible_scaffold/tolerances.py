@@ -780,6 +780,9 @@ POSTURE_CONDYLE_LATERAL_MM = 20.0
 #: along the plane's posterior direction) at least POSTURE_CONDYLE_NOTCH_MM below both (the sigmoid
 #: notch is 10-15 mm deep; 5 mm is two slices of a 2.5 mm grid, so a stair of a stepped surface is not one).
 POSTURE_CONDYLE_PROCESS_GAP_MM = 10.0
+#: ... and at most this far back: a ramus is 30-35 mm wide, so bone farther behind is none of its processes
+#: (a segmentation run on into the temporal bone).
+POSTURE_CONDYLE_PROCESS_MAX_GAP_MM = 45.0
 POSTURE_CONDYLE_NOTCH_MM = 5.0
 POSTURE_CONDYLE_ENVELOPE_BIN_MM = 1.5
 #: Bounds of the posture warning (repair_posture), above what intact mandibles in real CTs give, all of

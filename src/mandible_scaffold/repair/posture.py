@@ -69,46 +69,37 @@ def condyle_centre(mesh: trimesh.Trimesh, plane: dict, side: str) -> Optional[np
     out = sign * ((v - np.asarray(plane["point"], float)) @ n) > tol.POSTURE_CONDYLE_LATERAL_MM
     if out.sum() < 10:
         return None
-    idx = np.flatnonzero(out)
-    score = v[idx] @ si + 0.5 * (v[idx] @ ap)
-    top = idx[np.argmax(score)]
-    top = _posterior_process(v[idx], v[top], ap, si, idx) if len(idx) else top
-    head = out & (np.linalg.norm(v - v[top], axis=1) < tol.POSTURE_CONDYLE_HEAD_MM)
+    side_v = v[out]
+    score = side_v @ si + 0.5 * (side_v @ ap)
+    top = side_v[_posterior_process(side_v, int(np.argmax(score)), ap, si)]
+    head = out & (np.linalg.norm(v - top, axis=1) < tol.POSTURE_CONDYLE_HEAD_MM)
     return v[head].mean(axis=0)
 
 
-def _posterior_process(v: np.ndarray, top: np.ndarray, ap: np.ndarray, si: np.ndarray, idx: np.ndarray) -> int:
-    """The index (into the mesh) of the condyle's top: the highest vertex of a process behind ``top``
-    (at least ``POSTURE_CONDYLE_PROCESS_GAP_MM`` further back) whose upper envelope between the two
-    dips ``POSTURE_CONDYLE_NOTCH_MM`` below both (the sigmoid notch), else ``top``'s own index.
-    ``v`` (k, 3) the vertices on the side with mesh indices ``idx``; ``ap``, ``si`` the plane's
-    posterior and superior directions."""
+def _posterior_process(v: np.ndarray, top: int, ap: np.ndarray, si: np.ndarray) -> int:
+    """The condyle's top, an index into ``v`` (k, 3), the vertices on one side: the highest vertex of
+    a process behind vertex ``top`` (``POSTURE_CONDYLE_PROCESS_GAP_MM`` to
+    ``POSTURE_CONDYLE_PROCESS_MAX_GAP_MM`` further back) whose upper envelope between the two dips
+    ``POSTURE_CONDYLE_NOTCH_MM`` below both (the sigmoid notch), else ``top``. ``ap``, ``si``: the
+    plane's posterior and superior directions."""
     a, h = v @ ap, v @ si
-    a0, h0 = float(top @ ap), float(top @ si)
     w = tol.POSTURE_CONDYLE_ENVELOPE_BIN_MM
-    behind = a > a0 - 0.5 * w
-    if not behind.any():
-        return int(idx[np.argmin(np.linalg.norm(v - top, axis=1))])
-    b = np.floor((a[behind] - a0) / w + 0.5).astype(int)
+    behind = np.flatnonzero(a > a[top] - 0.5 * w)        # holds ``top`` itself
+    b = np.floor((a[behind] - a[top]) / w + 0.5).astype(int)
     env = np.full(b.max() + 1, -np.inf)
     np.maximum.at(env, b, h[behind])
-    # bins the section misses (a coarse grid) take no part in the notch
-    seen = np.isfinite(env)
-    best, best_h = None, -np.inf
-    low = np.inf
-    for k in range(1, len(env)):
-        if not seen[k]:
-            continue
+    best, best_h, low = None, -np.inf, np.inf
+    for k in np.flatnonzero(np.isfinite(env[1:])) + 1:   # bins a coarse grid misses take no part
+        if k * w > tol.POSTURE_CONDYLE_PROCESS_MAX_GAP_MM:
+            break
         low = min(low, env[k])
-        far = k * w >= tol.POSTURE_CONDYLE_PROCESS_GAP_MM
-        notch = min(h0, env[k]) - low >= tol.POSTURE_CONDYLE_NOTCH_MM
-        if far and notch and env[k] > best_h:
+        notch = min(h[top], env[k]) - low >= tol.POSTURE_CONDYLE_NOTCH_MM
+        if k * w >= tol.POSTURE_CONDYLE_PROCESS_GAP_MM and notch and env[k] > best_h:
             best, best_h = k, env[k]
-    me = int(idx[np.argmin(np.linalg.norm(v - top, axis=1))])
     if best is None:
-        return me
-    cand = np.flatnonzero(behind)[b == best]
-    return int(idx[cand[np.argmax(h[cand])]])
+        return top
+    cand = behind[b == best]
+    return int(cand[np.argmax(h[cand])])
 
 
 def condyle_posture(original: trimesh.Trimesh, repaired: trimesh.Trimesh, plane: dict, side: str) -> Optional[dict]:
