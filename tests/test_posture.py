@@ -108,3 +108,29 @@ def test_condyle_is_the_process_behind_a_taller_coronoid():
     pts = _ramus_points(72.0)
     score = pts[:, 2] + 0.5 * pts[:, 1]
     assert pts[np.argmax(score), 1] < 12.0
+
+
+def test_condyle_centre_agrees_between_two_annotators_of_one_patient():
+    """Real masks (Nikolov et al., CC BY 4.0; 2.5 mm slices): the two annotators of one patient draw
+    the same joints, so their condyle centres must agree. A ball round the head's top vertex gave
+    centres 7.2 mm (0522c0727b, left) and 9.0 mm (TCGA-CV-5978, right) apart, the top lying anywhere
+    along a head flattened by the slices; the head's whole top: 1.9 and 2.8 mm (3 mm bound)."""
+    import importlib.util
+    from pathlib import Path
+
+    from conftest import shared_path
+
+    from mandible_scaffold.repair.symmetry import find_symmetry_plane
+
+    spec = importlib.util.spec_from_file_location(
+        "eval_repair_for_posture", Path(__file__).resolve().parents[1] / "benchmarks" / "eval_repair.py")
+    ev = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ev)
+    for case in ("0522c0727b", "TCGA-CV-5978"):
+        centres = {}
+        for annotator in ("oncologist", "radiographer"):
+            mesh = ev.mask_mesh(shared_path("mandible_masks", f"validation_{annotator}_{case}.nrrd"))
+            plane = find_symmetry_plane(mesh)
+            centres[annotator] = [condyle_centre(mesh, plane, side) for side in ("left", "right")]
+        for a, b in zip(centres["oncologist"], centres["radiographer"]):
+            assert np.linalg.norm(a - b) < 3.0, case

@@ -770,8 +770,9 @@ CUT_FACE_MAX_STEP_MM = 20.0
 #: A step over this within the bounds is a note (prosthesis_cut_face_step): 3 of the 70 normal cuts
 #: (oncologist 0522c0576's lateral, midline and half: 12.8-16.3 mm), 0 of the sample cases.
 CUT_FACE_NOTE_STEP_MM = 6.0
-#: Posture (repair.posture): the condylar head is the vertices within POSTURE_CONDYLE_HEAD_MM of the most
-#: superior-posterior point among those over POSTURE_CONDYLE_LATERAL_MM from the mid-sagittal plane.
+#: Posture (repair.posture): the condylar head is the vertices within POSTURE_CONDYLE_HEAD_MM below the most
+#: superior-posterior point among those over POSTURE_CONDYLE_LATERAL_MM from the mid-sagittal plane, and
+#: as far from it front to back (its whole width: a ball round the top vertex moved with the slices).
 POSTURE_CONDYLE_HEAD_MM = 6.0
 POSTURE_CONDYLE_LATERAL_MM = 20.0
 #: ... unless a process rises behind that point out of a notch (the condyle behind a taller coronoid):

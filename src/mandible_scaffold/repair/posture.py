@@ -15,8 +15,8 @@ against the native one: in a healthy jaw both condyles sit at about the same hei
 * ``turn_deg``: its rotation about the superior axis (z), the angle of its normal out of the coronal
   plane; + when the normal points back, i.e. the face turns to the patient's left.
 * ``condyle``: the native condyle (the side the bone keeps) and the rebuilt one (the defect side of
-  the repair model): each the mean of the vertices within ``POSTURE_CONDYLE_HEAD_MM`` of that side's
-  most superior-posterior point, found among the vertices over ``POSTURE_CONDYLE_LATERAL_MM`` from
+  the repair model): each the mean of the vertices within ``POSTURE_CONDYLE_HEAD_MM`` below and
+  beside (front to back) that side's most superior-posterior point, found among the vertices over ``POSTURE_CONDYLE_LATERAL_MM`` from
   the plane, or of the process behind it where one rises out of a notch (the condylar head, not a
   taller coronoid in front of it); the rebuilt minus the native, in the
   scanner's axes: ``height_diff_mm`` (+: rebuilt higher, along S), ``ap_diff_mm`` (+: further back,
@@ -59,7 +59,9 @@ def condyle_centre(mesh: trimesh.Trimesh, plane: dict, side: str) -> Optional[np
     The head's top is the most superior-posterior vertex over ``POSTURE_CONDYLE_LATERAL_MM`` from the
     plane, unless a process behind it rises out of a notch (:func:`_posterior_process`): then that one.
     A coronoid taller than the condyle (a head tilted chin-down, a contour drawn higher in front) wins
-    the score; the condyle is still the process behind the sigmoid notch."""
+    the score; the condyle is still the process behind the sigmoid notch. The centre is the mean of
+    the side's vertices within ``POSTURE_CONDYLE_HEAD_MM`` below that top and as far from it along the
+    plane's posterior direction: the head across its whole width."""
     n = unit(plane["normal"])
     n = n if n[0] >= 0 else -n
     sign = 1.0 if side == "left" else -1.0
@@ -71,9 +73,13 @@ def condyle_centre(mesh: trimesh.Trimesh, plane: dict, side: str) -> Optional[np
         return None
     side_v = v[out]
     score = side_v @ si + 0.5 * (side_v @ ap)
-    top = side_v[_posterior_process(side_v, int(np.argmax(score)), ap, si)]
-    head = out & (np.linalg.norm(v - top, axis=1) < tol.POSTURE_CONDYLE_HEAD_MM)
-    return v[head].mean(axis=0)
+    top = _posterior_process(side_v, int(np.argmax(score)), ap, si)
+    # the head: the whole top of the process, not a ball round its highest vertex, which on a head
+    # flattened by 2.5 mm slices lies anywhere along its width (the two annotators of one patient
+    # then gave centres up to 9 mm apart; with the box, at most 2.8 mm)
+    a, h = side_v @ ap, side_v @ si
+    head = (h >= h[top] - tol.POSTURE_CONDYLE_HEAD_MM) & (np.abs(a - a[top]) <= tol.POSTURE_CONDYLE_HEAD_MM)
+    return side_v[head].mean(axis=0)
 
 
 def _posterior_process(v: np.ndarray, top: int, ap: np.ndarray, si: np.ndarray) -> int:
