@@ -110,8 +110,40 @@ def test_hole_fill_uses_the_mirror_where_it_can(mandible):
     covered = [g for g in report["gap_planes"] if g["mirror_covered"]]
     assert len(covered) == 1 and covered[0]["mirror_depth_mm"] > 10
     assert report["mirror_cover_volume_mm3"] > 1000
+    assert covered[0]["mirror_step_mm"] < 0.5        # a symmetric mandible: the cover meets its stump
     assert rep.is_volume and len(rep.split(only_watertight=False)) == 1
     assert _distances_in_region(rep, mandible, region).mean() < 0.5
+
+
+def _seam_step(mesh, p, n, half=0.5):
+    """The largest distance between a mesh's sections ``half`` mm either side of a cut (mm)."""
+    from mandible_scaffold.repair.defect import loop_gaps, pick_loop, section_loops
+
+    p, n = np.asarray(p, float), np.asarray(n, float) / np.linalg.norm(n)
+    a, b = (pick_loop(section_loops(mesh, p + o * n, n), p, n, 10.0) for o in (-half, half))
+    a, b = (lp - np.outer((lp - p) @ n, n) for lp in (a, b))
+    return max(loop_gaps(a, b).max(), loop_gaps(b, a).max())
+
+
+def test_hole_fill_drops_a_cover_that_steps_at_its_stump(mandible):
+    """An asymmetric patient (the right half 4 mm lower, smoothly from the midline) with the gap of
+    the test above: the mirror's cover of the left part of the gap is the right side's lower bone, so
+    it meets the left stump with a 1.95 mm step (largest distance between the sections). The cover is dropped and the fill starts from the
+    stump's own section: the step there stays under 1 mm (the old rule kept the cover: 1.9 mm)."""
+    asym = mandible.copy()
+    h = np.clip(-asym.vertices[:, 0] / 20.0, 0, 1)
+    asym.vertices[:, 2] -= 4.0 * (3 * h ** 2 - 2 * h ** 3)
+    d = DefectSettings(planes=[dict(point=[25, -34.5, 0], normal=[1, 0.6, 0]),
+                               dict(point=[-10, -44.6, 0], normal=[-1, 0.2, 0])])
+    cut, region = _cut(asym, d)
+    rep, _, report = repair_model(cut, d, RepairSettings(plane=MID, symmetry=SymmetrySettings(n_samples=3000)))
+    left = report["gap_planes"][0]
+    assert not any(g["mirror_covered"] for g in report["gap_planes"])
+    assert left["mirror_depth_mm"] > 10 and left["mirror_step_mm"] > tol.REPAIR_MIRROR_COVER_MAX_STEP_MM
+    assert "mirror_cover_volume_mm3" not in report
+    assert rep.is_volume and len(rep.split(only_watertight=False)) == 1
+    sec = region.sections[0]
+    assert _seam_step(rep, sec.point, sec.normal) < 1.0
 
 
 def test_hole_fill_drops_a_mirror_sliver(mandible):

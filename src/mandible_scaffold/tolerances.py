@@ -644,6 +644,12 @@ REPAIR_PLANE_SPREAD_WARN_MM = 2.0
 #: plane is trusted to (REPAIR_PLANE_SPREAD_WARN_MM) can be the plane's error alone. Such slivers
 #: (2-4 mm at 50 of 56 centred cuts on the shared masks) put the other side's face at the cut.
 REPAIR_MIRROR_COVER_MIN_DEPTH_MM = 2.0 * REPAIR_PLANE_SPREAD_WARN_MM
+#: ... and only where it meets the stump within this step (mm): the largest distance between the
+#: stump's section at the cut and the mirror's section as far into the gap (issue 27: no step over
+#: 1 mm at a stump). Beyond it the fill starts from the stump's own section, which has no step.
+REPAIR_MIRROR_COVER_MAX_STEP_MM = 1.0
+#: The two sections of that step lie this far either side of the cut (mm): 1 mm apart, as the step is measured.
+REPAIR_COVER_STEP_HALF_MM = 0.5
 #: With a defect, the candidate planes also pass through the centroid of the bone within this
 #: distance (mm, LPS y) of the most anterior point (the chin's front, both sides of the midline).
 SYMMETRY_FRONT_SLAB_MM = 10.0

@@ -163,6 +163,19 @@ def pick_loop(loops, point, normal, max_dist: float) -> Optional[np.ndarray]:
     return loops[k] if dists[k] <= max_dist else None
 
 
+def loop_gaps(a, b, spacing_mm: float = 0.1) -> np.ndarray:
+    """Distances (mm) from the vertices of loop ``a`` (m, 3) to the closed polyline of loop ``b``,
+    densified to ``spacing_mm`` (so a long edge of ``b`` is not read as a gap)."""
+    from scipy.spatial import cKDTree
+
+    b = np.asarray(b, float)
+    seg = np.roll(b, -1, axis=0) - b
+    k = np.maximum(1, np.ceil(np.linalg.norm(seg, axis=1) / spacing_mm).astype(int))
+    t = np.concatenate([np.arange(m) / m for m in k])
+    dense = np.repeat(b, k, axis=0) + t[:, None] * np.repeat(seg, k, axis=0)
+    return cKDTree(dense).query(np.asarray(a, float))[0]
+
+
 def resample_loop(loop3d, n: int) -> np.ndarray:
     """Resample a closed loop to ``n`` points evenly spaced by arc length."""
     closed = np.vstack([loop3d, loop3d[:1]])

@@ -25,8 +25,8 @@ from scipy.spatial import cKDTree
 
 from mandible_scaffold import tolerances as tol
 from mandible_scaffold.repair.defect import (DefectRegion, _plane_basis, _point_loop_distance, build_region, check_manifold,
-                     classify_position, loft_mesh, mirror_margin, section_loops, stump_section, sweep_sections,
-                     to_manifold, to_trimesh, unit)
+                     classify_position, loft_mesh, loop_gaps, mirror_margin, pick_loop, section_loops, stump_section,
+                     sweep_sections, to_manifold, to_trimesh, unit)
 from mandible_scaffold.errors import ConfigError, InputError, QAError
 from mandible_scaffold.meshqa import self_intersecting_faces, shells
 from mandible_scaffold.repair.symmetry import find_symmetry_plane, jackknife_spread, plane_agreement, plane_dict, trimmed_icp
@@ -943,15 +943,28 @@ def _hole_fill_union(A, mm, grown, region: DefectRegion, M, defect_settings, rs,
     if region.kind != "planes":
         raise ConfigError("repair.method = hole_fill needs two defect.planes (the loft runs between two "
                           "stumps); a one-stump defect or a box is repaired by mirroring (repair.method: mirror)")
-    # 1. what the mirror covers: mirrored bone whose source is healthy
+    # 1. what the mirror covers: mirrored bone whose source is healthy, where it meets the stump
     gaps = _gap_planes(region, M)
+    steps = [None] * len(gaps)
+    if any(g[2] for g in gaps):
+        stumps, mirror = to_trimesh(A), to_trimesh(mm)
+        steps = [_cover_step(stumps, mirror, region.sections[k], defect_settings) if g[2] else None
+                 for k, g in enumerate(gaps)]
+    for k, step in enumerate(steps):
+        if step is not None and not step <= tol.REPAIR_MIRROR_COVER_MAX_STEP_MM:
+            p, n = region.planes()[k]
+            gaps[k] = (p, n, False, gaps[k][3])
     pieces = [A]
     if sum(g[2] for g in gaps) > 0:
         Mr = _manifold_transform(region.manifold, M)
-        B = (mm ^ grown) - Mr
-        check_manifold(B, "mirror cover")
-        pieces.append(B)
-        report["mirror_cover_volume_mm3"] = float(B.volume())
+        B, held = _covers_kept((mm ^ grown) - Mr, region, [g[2] for g in gaps])
+        for k, g in enumerate(gaps):
+            if g[2] and not held[k]:       # its bone went with a dropped cut's piece
+                gaps[k] = (*region.planes()[k], False, g[3])
+        if any(held):
+            check_manifold(B, "mirror cover")
+            pieces.append(B)
+            report["mirror_cover_volume_mm3"] = float(B.volume())
     base_m = check_manifold(pieces[0] + pieces[1] if len(pieces) > 1 else pieces[0], "stumps with mirror cover")
     base = to_trimesh(base_m)
     # 2. the rest: a loft between the gap's two stump sections
@@ -988,8 +1001,44 @@ def _hole_fill_union(A, mm, grown, region: DefectRegion, M, defect_settings, rs,
     check_manifold(U, "repair union")
     shell, lost, ncomp = _largest_shell(U, "repair (hole filling)", patch.volume(), "defect.planes")
     report.update(gap_planes=[{"point": g[0].tolist(), "normal": g[1].tolist(), "mirror_covered": g[2],
-                               "mirror_depth_mm": g[3]} for g in gaps], hole_fill_method=hf.method)
+                               "mirror_depth_mm": g[3], "mirror_step_mm": st} for g, st in zip(gaps, steps)],
+                  hole_fill_method=hf.method)
     return shell, lost, ncomp
+
+
+def _cover_step(stumps: trimesh.Trimesh, mirror: trimesh.Trimesh, section, defect_settings) -> Optional[float]:
+    """The step (mm) where the mirror's cover would meet a stump (issue 27's sense, as
+    ``benchmarks/eval_repair.seam_steps`` measures a repair): the largest distance, either way,
+    between the stump's section ``REPAIR_COVER_STEP_HALF_MM`` behind the cut and the mirror's as far
+    into the gap, both projected onto the cut's plane; None when either has no section there near
+    the stump's centroid."""
+    n, p, h = unit(section.normal), np.asarray(section.point, float), tol.REPAIR_COVER_STEP_HALF_MM
+    loops = []
+    for mesh, at in ((stumps, p - h * n), (mirror, p + h * n)):
+        lp = pick_loop(section_loops(mesh, at, n), section.centroid, n, defect_settings.max_point_distance_mm)
+        if lp is None:
+            return None
+        loops.append(lp - np.outer((lp - p) @ n, n))
+    a, b = loops
+    return float(max(loop_gaps(a, b).max(), loop_gaps(b, a).max()))
+
+
+def _covers_kept(cover, region: DefectRegion, kept: list):
+    """Of the mirror's cover (Manifold: all its healthy-sourced bone in the region), the pieces at the
+    cuts whose cover is kept (``kept[k]``): each piece goes with the cut it lies nearest to (its
+    vertices' centroid's depth past that cut's plane). A dropped cut's piece would put the other
+    side's face where the fill starts from the stump. Returns (Manifold, [cut k has a piece])."""
+    import manifold3d as m3
+
+    planes = region.planes()
+    keep, held = [], [False] * len(planes)
+    for piece in cover.decompose():
+        c = np.asarray(piece.to_mesh().vert_properties, float)[:, :3].mean(axis=0)
+        k = int(np.argmin([(c - p) @ n for p, n in planes]))
+        if kept[k]:
+            keep.append(piece)
+            held[k] = True
+    return (m3.Manifold.batch_boolean(keep, m3.OpType.Add) if keep else m3.Manifold()), held
 
 
 def _shape_model_patch(base: trimesh.Trimesh, region: DefectRegion, secs, sw, defect_settings, rs, report: dict):
