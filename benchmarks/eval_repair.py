@@ -55,7 +55,8 @@ import trimesh
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
-from mandible_scaffold.repair.defect import defect_region, section_loops, to_manifold, to_trimesh, unit  # noqa: E402
+from mandible_scaffold.repair.defect import (defect_region, loop_gaps, section_loops, to_manifold,  # noqa: E402
+                                             to_trimesh, unit)
 from mandible_scaffold.errors import ScaffoldError  # noqa: E402
 from mandible_scaffold.repair.model import repair_model  # noqa: E402
 from mandible_scaffold.config import DefectSettings, HoleFillSettings, RepairSettings  # noqa: E402
@@ -809,16 +810,6 @@ def _seam_loop(mesh, p, n, onto, reach_mm: float = 25.0):
     return None if lp is None else lp - np.outer((lp - onto) @ n, n)
 
 
-def _loop_gap(a, b, spacing_mm: float = 0.1):
-    """Distances (mm) from the vertices of loop ``a`` to the polyline of loop ``b`` (densified)."""
-    from scipy.spatial import cKDTree
-
-    seg = np.roll(b, -1, axis=0) - b
-    k = np.maximum(1, np.ceil(np.linalg.norm(seg, axis=1) / spacing_mm).astype(int))
-    dense = np.concatenate([b[i] + np.linspace(0, 1, k[i], endpoint=False)[:, None] * seg[i] for i in range(len(b))])
-    return cKDTree(dense).query(a)[0]
-
-
 def seam_steps(rep, intact, arch_, half: float, across_mm: float = 1.0) -> list[dict]:
     """The step of the surface where a midline fill meets each stump (issue 27's sense: the fill's end
     against the stump's face): the repair's cross-sections ``across_mm`` apart, centred on each cut
@@ -836,7 +827,7 @@ def seam_steps(rep, intact, arch_, half: float, across_mm: float = 1.0) -> list[
             if a is None or b is None:
                 row.update({key + "max_mm": float("nan"), key + "mean_mm": float("nan")})
                 continue
-            d = np.r_[_loop_gap(a, b), _loop_gap(b, a)]
+            d = np.r_[loop_gaps(a, b), loop_gaps(b, a)]
             row.update({key + "max_mm": float(d.max()), key + "mean_mm": float(d.mean())})
         out.append(row)
     return out

@@ -94,8 +94,9 @@ def _ramus_points(coronoid_top_mm: float) -> np.ndarray:
 
 def test_condyle_is_the_process_behind_a_taller_coronoid():
     """A coronoid that out-scores the condyle (tip 72 mm against the head's 52: the case of a head
-    tilted chin-down, or a contour drawn higher in front: 7 sides of 250 in the shared masks and OpenKBP contours) is not taken: the
-    condyle is the process behind the sigmoid notch. With a lower coronoid nothing changes."""
+    tilted chin-down, or a contour drawn higher in front: 7 sides of 250 in the shared masks and
+    OpenKBP contours) is not taken: the condyle is the process behind the sigmoid notch. With a lower
+    coronoid nothing changes."""
     import trimesh
 
     plane = {"point": [0, 0, 0], "normal": [1, 0, 0]}

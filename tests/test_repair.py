@@ -128,8 +128,9 @@ def _seam_step(mesh, p, n, half=0.5):
 def test_hole_fill_drops_a_cover_that_steps_at_its_stump(mandible):
     """An asymmetric patient (the right half 4 mm lower, smoothly from the midline) with the gap of
     the test above: the mirror's cover of the left part of the gap is the right side's lower bone, so
-    it meets the left stump with a 1.95 mm step (largest distance between the sections). The cover is dropped and the fill starts from the
-    stump's own section: the step there stays under 1 mm (the old rule kept the cover: 1.9 mm)."""
+    it meets the left stump with a 1.95 mm step (largest distance between the sections). The cover is
+    dropped and the fill starts from the stump's own section: the step there stays under 1 mm
+    (measured 0.31 mm; the old rule kept the cover: 1.93 mm)."""
     asym = mandible.copy()
     h = np.clip(-asym.vertices[:, 0] / 20.0, 0, 1)
     asym.vertices[:, 2] -= 4.0 * (3 * h ** 2 - 2 * h ** 3)

@@ -787,11 +787,11 @@ POSTURE_CONDYLE_LATERAL_MM = 20.0
 #: along the plane's posterior direction) at least POSTURE_CONDYLE_NOTCH_MM below both (the sigmoid
 #: notch is 10-15 mm deep; 5 mm is two slices of a 2.5 mm grid, so a stair of a stepped surface is not one).
 POSTURE_CONDYLE_PROCESS_GAP_MM = 10.0
+POSTURE_CONDYLE_NOTCH_MM = 5.0
+POSTURE_CONDYLE_ENVELOPE_BIN_MM = 1.5
 #: ... and at most this far back: a ramus is 30-35 mm wide, so bone farther behind is none of its processes
 #: (a segmentation run on into the temporal bone).
 POSTURE_CONDYLE_PROCESS_MAX_GAP_MM = 45.0
-POSTURE_CONDYLE_NOTCH_MM = 5.0
-POSTURE_CONDYLE_ENVELOPE_BIN_MM = 1.5
 #: Bounds of the posture warning (repair_posture), above what intact mandibles in real CTs give, all of
 #: it the head's posture in the scanner: the 14 shared masks (benchmarks/eval_cut_faces.py, intact
 #: rows) roll up to 4.4 deg, turn up to 7.5 deg, left minus right condyle height up to 7.4 mm and

@@ -950,17 +950,19 @@ def _hole_fill_union(A, mm, grown, region: DefectRegion, M, defect_settings, rs,
         stumps, mirror = to_trimesh(A), to_trimesh(mm)
         steps = [_cover_step(stumps, mirror, region.sections[k], defect_settings) if g[2] else None
                  for k, g in enumerate(gaps)]
+    def uncover(k):        # the fill starts from the stump's own cut
+        gaps[k] = (*region.planes()[k], False, gaps[k][3])
+
     for k, step in enumerate(steps):
         if step is not None and not step <= tol.REPAIR_MIRROR_COVER_MAX_STEP_MM:
-            p, n = region.planes()[k]
-            gaps[k] = (p, n, False, gaps[k][3])
+            uncover(k)
     pieces = [A]
     if sum(g[2] for g in gaps) > 0:
         Mr = _manifold_transform(region.manifold, M)
         B, held = _covers_kept((mm ^ grown) - Mr, region, [g[2] for g in gaps])
         for k, g in enumerate(gaps):
             if g[2] and not held[k]:       # its bone went with a dropped cut's piece
-                gaps[k] = (*region.planes()[k], False, g[3])
+                uncover(k)
         if any(held):
             check_manifold(B, "mirror cover")
             pieces.append(B)

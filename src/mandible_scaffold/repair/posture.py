@@ -16,10 +16,10 @@ against the native one: in a healthy jaw both condyles sit at about the same hei
   plane; + when the normal points back, i.e. the face turns to the patient's left.
 * ``condyle``: the native condyle (the side the bone keeps) and the rebuilt one (the defect side of
   the repair model): each the mean of the vertices within ``POSTURE_CONDYLE_HEAD_MM`` below and
-  beside (front to back) that side's most superior-posterior point, found among the vertices over ``POSTURE_CONDYLE_LATERAL_MM`` from
-  the plane, or of the process behind it where one rises out of a notch (the condylar head, not a
-  taller coronoid in front of it); the rebuilt minus the native, in the
-  scanner's axes: ``height_diff_mm`` (+: rebuilt higher, along S), ``ap_diff_mm`` (+: further back,
+  beside (front to back) that side's most superior-posterior point, found among the vertices over
+  ``POSTURE_CONDYLE_LATERAL_MM`` from the plane, or of the process behind it where one rises out of
+  a notch (the condylar head, not a taller coronoid in front of it); the rebuilt minus the native, in
+  the scanner's axes: ``height_diff_mm`` (+: rebuilt higher, along S), ``ap_diff_mm`` (+: further back,
   along P), ``lr_offset_diff_mm`` (the rebuilt's distance from the plane minus the native's).
 
 Beyond ``POSTURE_MAX_ROLL_DEG`` / ``POSTURE_MAX_TURN_DEG``, or a condyle height or AP difference
