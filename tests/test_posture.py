@@ -111,6 +111,44 @@ def test_condyle_is_the_process_behind_a_taller_coronoid():
     assert pts[np.argmax(score), 1] < 12.0
 
 
+def _tilted_ramus_points(coronoid_top_mm: float) -> np.ndarray:
+    """As :func:`_ramus_points`, but the condylar process's upper edge rises forward from its round
+    back (top z 52 mm at y 26) to z 54 at y 16 (0.2 mm per mm: a head tilted as on a coarse contour),
+    so its highest point lies 10 mm in front of its most superior-posterior one."""
+    y, z = np.meshgrid(np.arange(0.0, 32.0, 0.5), np.arange(0.0, 80.0, 0.5), indexing="ij")
+    y, z = y.ravel(), z.ravel()
+    ramus = z <= 40.0
+    coronoid = (z <= coronoid_top_mm - 3.0 * np.abs(y - 5.0)) & (y < 12)
+    notch = (y >= 8) & (y < 16) & (z <= 42.0)
+    front = (y >= 16) & (y <= 26) & (z <= 52.0 + 0.2 * (26.0 - y))
+    back = (y > 26) & ((y - 26.0) ** 2 + (z - 48.0) ** 2 <= 16.0)
+    keep = ramus | coronoid | notch | front | back | ((y > 26) & (y <= 30) & (z <= 48.0))
+    return np.vstack([np.c_[np.full(keep.sum(), x), y[keep], z[keep]] for x in (30.0, 35.0, 40.0)])
+
+
+def test_condyle_centre_does_not_jump_when_the_coronoid_starts_to_win():
+    """Coronoid and condyle scoring nearly alike (pt_37 of OpenKBP): a coronoid tip 1.5 mm lower or
+    higher decides which wins the score, and the centre must not move with it. The process behind
+    the notch is searched by the same score as the condyle itself; its highest vertex (the old rule)
+    lies 10 mm in front, and a 1.5 mm bend of a rebuilt ramus moved the centre by 11 mm there."""
+    import trimesh
+
+    plane = {"point": [0, 0, 0], "normal": [1, 0, 0]}
+    centres = []
+    for tip in (61.5, 63.5):      # the condyle's score is 52 + 26 / 2 = 65, the tip's tip + 5 / 2
+        pts = _tilted_ramus_points(tip)
+        cloud = trimesh.Trimesh(vertices=pts, faces=np.zeros((0, 3), int), process=False)
+        centres.append(condyle_centre(cloud, plane, "left"))
+        score = pts[:, 2] + 0.5 * pts[:, 1]
+        assert (pts[np.argmax(score), 1] < 12.0) == (tip > 62.5)       # which one wins, as designed
+    assert np.linalg.norm(centres[0] - centres[1]) < 1.0, centres
+    assert 22.0 < centres[1][1] < 30.0, centres[1]
+    # the old rule's pick behind the notch, the process's highest vertex, lies 10 mm in front
+    pts = _tilted_ramus_points(63.5)
+    proc = pts[pts[:, 1] >= 16.0]
+    assert proc[np.argmax(proc[:, 2]), 1] < 17.0
+
+
 def test_condyle_centre_agrees_between_two_annotators_of_one_patient():
     """Real masks (Nikolov et al., CC BY 4.0; 2.5 mm slices): the two annotators of one patient draw
     the same joints, so their condyle centres must agree. A ball round the head's top vertex gave

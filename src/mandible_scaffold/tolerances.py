@@ -781,6 +781,9 @@ CUT_FACE_NOTE_STEP_MM = 6.0
 #: as far from it front to back (its whole width: a ball round the top vertex moved with the slices).
 POSTURE_CONDYLE_HEAD_MM = 6.0
 POSTURE_CONDYLE_LATERAL_MM = 20.0
+#: ... "superior-posterior": the score height + POSTURE_CONDYLE_POSTERIOR_WEIGHT x depth (posterior), on
+#: either side of a notch (a process behind a taller coronoid is searched by the same score).
+POSTURE_CONDYLE_POSTERIOR_WEIGHT = 0.5
 #: ... unless a process rises behind that point out of a notch (the condyle behind a taller coronoid):
 #: at least POSTURE_CONDYLE_PROCESS_GAP_MM further back (the coronoid's tip lies 25-35 mm in front of
 #: the condyle's in adults), the upper envelope between them (bins of POSTURE_CONDYLE_ENVELOPE_BIN_MM

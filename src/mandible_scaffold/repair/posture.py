@@ -72,7 +72,7 @@ def condyle_centre(mesh: trimesh.Trimesh, plane: dict, side: str) -> Optional[np
     if out.sum() < 10:
         return None
     side_v = v[out]
-    score = side_v @ si + 0.5 * (side_v @ ap)
+    score = side_v @ si + tol.POSTURE_CONDYLE_POSTERIOR_WEIGHT * (side_v @ ap)
     top = _posterior_process(side_v, int(np.argmax(score)), ap, si)
     # the head: the whole top of the process, not a ball round its highest vertex, which on a head
     # flattened by 2.5 mm slices lies anywhere along its width (the two annotators of one patient
@@ -83,29 +83,34 @@ def condyle_centre(mesh: trimesh.Trimesh, plane: dict, side: str) -> Optional[np
 
 
 def _posterior_process(v: np.ndarray, top: int, ap: np.ndarray, si: np.ndarray) -> int:
-    """The condyle's top, an index into ``v`` (k, 3), the vertices on one side: the highest vertex of
-    a process behind vertex ``top`` (``POSTURE_CONDYLE_PROCESS_GAP_MM`` to
-    ``POSTURE_CONDYLE_PROCESS_MAX_GAP_MM`` further back) whose upper envelope between the two dips
-    ``POSTURE_CONDYLE_NOTCH_MM`` below both (the sigmoid notch), else ``top``. ``ap``, ``si``: the
-    plane's posterior and superior directions."""
+    """The condyle's top, an index into ``v`` (k, 3), the vertices on one side: where a process rises
+    behind vertex ``top`` (``POSTURE_CONDYLE_PROCESS_GAP_MM`` to ``POSTURE_CONDYLE_PROCESS_MAX_GAP_MM``
+    further back) out of an upper envelope that dips ``POSTURE_CONDYLE_NOTCH_MM`` below both (the
+    sigmoid notch), the most superior-posterior vertex behind the notch's bottom (the same score as
+    :func:`condyle_centre`'s), else ``top``. ``ap``, ``si``: the plane's posterior and superior directions.
+
+    The same score on both sides of the notch keeps the pick where it is when the coronoid and the
+    condyle score nearly alike: the process's highest vertex instead lay 12 mm in front of the
+    condyle's top on a tilted OpenKBP head (pt_37), so a 1.5 mm bend that let the coronoid win moved
+    the centre by 11 mm."""
     a, h = v @ ap, v @ si
     w = tol.POSTURE_CONDYLE_ENVELOPE_BIN_MM
     behind = np.flatnonzero(a > a[top] - 0.5 * w)        # holds ``top`` itself
     b = np.floor((a[behind] - a[top]) / w + 0.5).astype(int)
     env = np.full(b.max() + 1, -np.inf)
     np.maximum.at(env, b, h[behind])
-    best, best_h, low = None, -np.inf, np.inf
+    low, k_low, notch_at = np.inf, 0, None
     for k in np.flatnonzero(np.isfinite(env[1:])) + 1:   # bins a coarse grid misses take no part
         if k * w > tol.POSTURE_CONDYLE_PROCESS_MAX_GAP_MM:
             break
-        low = min(low, env[k])
-        notch = min(h[top], env[k]) - low >= tol.POSTURE_CONDYLE_NOTCH_MM
-        if k * w >= tol.POSTURE_CONDYLE_PROCESS_GAP_MM and notch and env[k] > best_h:
-            best, best_h = k, env[k]
-    if best is None:
+        if env[k] < low:
+            low, k_low = env[k], k
+        if k * w >= tol.POSTURE_CONDYLE_PROCESS_GAP_MM and min(h[top], env[k]) - low >= tol.POSTURE_CONDYLE_NOTCH_MM:
+            notch_at = k_low if notch_at is None else notch_at
+    if notch_at is None:
         return top
-    cand = behind[b == best]
-    return int(cand[np.argmax(h[cand])])
+    cand = behind[(b > notch_at) & (b * w <= tol.POSTURE_CONDYLE_PROCESS_MAX_GAP_MM)]
+    return int(cand[np.argmax(h[cand] + tol.POSTURE_CONDYLE_POSTERIOR_WEIGHT * a[cand])])
 
 
 def condyle_posture(original: trimesh.Trimesh, repaired: trimesh.Trimesh, plane: dict, side: str) -> Optional[dict]:
