@@ -3,6 +3,8 @@ tests that need it are skipped cleanly when it is absent."""
 
 from __future__ import annotations
 
+import functools
+import importlib.util
 import re
 import tarfile
 from pathlib import Path
@@ -12,6 +14,16 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
+
+
+@functools.lru_cache(maxsize=None)
+def benchmark_module(name: str):
+    """The script ``benchmarks/<name>.py`` loaded as a module (once per session): the tests check the
+    benchmarks' own placement and measures, not copies of them."""
+    spec = importlib.util.spec_from_file_location(f"{name}_for_tests", ROOT / "benchmarks" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
 def shared_path(*parts: str) -> Path:

@@ -70,13 +70,12 @@ def test_a_source_without_a_spread_is_refused():
 def _real_half(name, sign):
     """A shared mask (Nikolov et al., CC BY 4.0) with the half behind a body cut 25 mm of arch from the
     symphysis cut away, as benchmarks/eval_repair.py cuts it; (ev, intact, plane0, cut, region0)."""
-    from conftest import shared_path
+    from conftest import benchmark_module, shared_path
 
-    from test_repair import _eval_module
     from mandible_scaffold.config import DefectSettings
     from mandible_scaffold.repair.defect import build_region, defect_region, to_manifold, to_trimesh
 
-    ev = _eval_module()
+    ev = benchmark_module("eval_repair")
     intact = ev.mask_mesh(shared_path("mandible_masks", f"validation_{name}.nrrd"))
     plane0 = ev.find_symmetry_plane(intact)
     ds = DefectSettings(**ev.defects_for(intact, plane0, sign)["half"])

@@ -154,17 +154,11 @@ def test_condyle_centre_agrees_between_two_annotators_of_one_patient():
     the same joints, so their condyle centres must agree. A ball round the head's top vertex gave
     centres 7.2 mm (0522c0727b, left) and 9.0 mm (TCGA-CV-5978, right) apart, the top lying anywhere
     along a head flattened by the slices; the head's whole top: 1.9 and 2.8 mm (3 mm bound)."""
-    import importlib.util
-    from pathlib import Path
-
-    from conftest import shared_path
+    from conftest import benchmark_module, shared_path
 
     from mandible_scaffold.repair.symmetry import find_symmetry_plane
 
-    spec = importlib.util.spec_from_file_location(
-        "eval_repair_for_posture", Path(__file__).resolve().parents[1] / "benchmarks" / "eval_repair.py")
-    ev = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(ev)
+    ev = benchmark_module("eval_repair")
     for case in ("0522c0727b", "TCGA-CV-5978"):
         centres = {}
         for annotator in ("oncologist", "radiographer"):

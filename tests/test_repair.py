@@ -397,14 +397,9 @@ def test_uncertainty_of_an_exactly_symmetric_one_stump_repair_is_small(mandible)
 
 
 def _eval_module():
-    import importlib.util
-    from pathlib import Path
+    from conftest import benchmark_module
 
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "eval_repair.py"
-    spec = importlib.util.spec_from_file_location("eval_repair_for_tests", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return benchmark_module("eval_repair")
 
 
 def _real_half(name, sign):
@@ -766,14 +761,9 @@ def test_normal_match_keeps_every_point_of_a_finely_sampled_loop():
 
 
 def _sweep_module():
-    import importlib.util
-    from pathlib import Path
+    from conftest import benchmark_module
 
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "sweep_repair.py"
-    spec = importlib.util.spec_from_file_location("sweep_repair_for_tests", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return benchmark_module("sweep_repair")
 
 
 def test_sweep_of_real_cuts_ends_in_a_repair_or_a_reason():

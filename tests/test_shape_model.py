@@ -100,14 +100,13 @@ def test_real_midline_gap_filled_by_the_shape_model():
     2.50), no fold, no step of its own at the stumps. The packaged model holds this patient, so this is
     not a leave-one-patient-out figure (those: eval_repair.py --shape-model, docs/repair.md); its
     symphysis height measured +2.98 mm here (the loft +1.30 mm), so it is not asserted."""
-    from conftest import shared_path
+    from conftest import benchmark_module, shared_path
 
-    from test_repair import _eval_module
     from mandible_scaffold.config import DefectSettings, HoleFillSettings, RepairSettings
     from mandible_scaffold.repair.defect import defect_region, to_manifold, to_trimesh
     from mandible_scaffold.repair.model import repair_model
 
-    ev = _eval_module()
+    ev = benchmark_module("eval_repair")
     intact = ev.mask_mesh(shared_path("mandible_masks", "validation_radiographer_0522c0519.nrrd"))
     plane0 = ev.find_symmetry_plane(intact)
     ds = DefectSettings(**ev.defects_for(intact, plane0, -1)["midline"])
