@@ -105,8 +105,10 @@ def _posterior_process(v: np.ndarray, top: int, ap: np.ndarray, si: np.ndarray) 
             break
         if env[k] < low:
             low, k_low = env[k], k
-        if k * w >= tol.POSTURE_CONDYLE_PROCESS_GAP_MM and min(h[top], env[k]) - low >= tol.POSTURE_CONDYLE_NOTCH_MM:
-            notch_at = k_low if notch_at is None else notch_at
+        rise = min(h[top], env[k]) - low
+        if k * w >= tol.POSTURE_CONDYLE_PROCESS_GAP_MM and rise >= tol.POSTURE_CONDYLE_NOTCH_MM:
+            notch_at = k_low          # the notch's bottom: the process is the bone behind it
+            break
     if notch_at is None:
         return top
     cand = behind[(b > notch_at) & (b * w <= tol.POSTURE_CONDYLE_PROCESS_MAX_GAP_MM)]
