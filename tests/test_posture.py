@@ -153,7 +153,8 @@ def test_condyle_centre_agrees_between_two_annotators_of_one_patient():
     """Real masks (Nikolov et al., CC BY 4.0; 2.5 mm slices): the two annotators of one patient draw
     the same joints, so their condyle centres must agree. A ball round the head's top vertex gave
     centres 7.2 mm (0522c0727b, left) and 9.0 mm (TCGA-CV-5978, right) apart, the top lying anywhere
-    along a head flattened by the slices; the head's whole top: 1.9 and 2.8 mm (3 mm bound)."""
+    along a head flattened by the slices; the head's whole top: 1.9 and 2.4 mm (2.8 mm while the
+    process behind a taller coronoid was taken at its highest vertex; 3 mm bound)."""
     from conftest import benchmark_module, shared_path
 
     from mandible_scaffold.repair.symmetry import find_symmetry_plane
