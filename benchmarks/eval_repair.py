@@ -572,7 +572,7 @@ def main(argv=None):
     ap.add_argument("--skip-loft", action="store_true", help="midline: not the loft (with --shape-model: only the model)")
     ap.add_argument("--midline-widths", default="", help="comma list of midline cut widths, mm of arch centred on the "
                                                           "mid-sagittal plane (e.g. 30,35,40,45; default: the one 34 mm cut)")
-    ap.add_argument("--shape-model-fit", choices=["modes", "mean"], default="modes",
+    ap.add_argument("--shape-model-fit", choices=["modes", "mean", "atlas"], default="modes",
                     help="with --shape-model: repair.hole_fill.shape_model_fit (modes: fitted; mean: the mean shape "
                          "posed and scaled, no modes)")
     ap.add_argument("--annotator-floor", action="store_true",
@@ -624,6 +624,7 @@ def main(argv=None):
                     [("poisson", "poisson")] if ci < args.poisson_cases else [])
                 if args.shape_model:
                     loo_shape_model(name)
+                    loo_atlas(name)
                     variants.append(("shape_model", "shape_model"))
             if kind in ONE_STUMP and args.given_plane:
                 variants.append(("given-plane", None))
@@ -701,9 +702,12 @@ def main(argv=None):
                                                  if g["mirror_covered"]],
                                    mirror_depth_mm=[g.get("mirror_depth_mm") for g in rpt.get("gap_planes") or []])
                         if "shape_model" in rpt:
-                            row.update(fit_seconds=rpt["shape_model"]["seconds"], fit_rms_mm=rpt["shape_model"]["rms_mm"],
-                                       fit_mahalanobis=rpt["shape_model"]["mahalanobis"],
-                                       residual_max_mm=rpt["shape_model"].get("residual_max_mm"))
+                            smr = rpt["shape_model"]
+                            row.update(fit_seconds=smr.get("seconds", smr.get("atlas_seconds")),
+                                       fit_rms_mm=smr.get("rms_mm"), fit_mahalanobis=smr.get("mahalanobis"),
+                                       residual_max_mm=smr.get("residual_max_mm"), atlas_shapes=smr.get("atlas_shapes"),
+                                       atlas_skipped=len(smr.get("atlas_skipped") or []),
+                                       unfold_attempts=smr.get("unfold_attempts"))
                     if wanted or ci < 2 or kind == "midline":   # masks asked for by name and every midline: always
                         render([cut, mir, rep, intact], ["cut + region", "mirror", f"repair ({label})", "intact"],
                                Path(args.png) / f"eval_{name}_{key}_{label}.png", region=region.mesh)
@@ -789,6 +793,19 @@ def loo_shape_model(name: str) -> Path:
                                  cached_only=True)
         print(f"# shape model without {patient}: {info['shapes']} shapes, {info['modes']} modes", flush=True)
     sm.MODEL_FILE = out
+    return out
+
+
+def loo_atlas(name: str) -> Path:
+    """The symphysis atlas without this mask's patient (as :func:`loo_shape_model`), made the one the
+    repair loads (``symphysis_atlas.ATLAS_FILE``)."""
+    from mandible_scaffold.repair import symphysis_atlas as sa
+
+    patient = "nikolov_" + name.split("_", 1)[1].rstrip("ab")
+    packaged = Path(sa.__file__).resolve().parents[1] / "data" / "symphysis_atlas.npz"
+    out = ROOT / "benchmarks" / "out" / "symphysis_atlas" / f"loo_{patient}.npz"
+    sa.save_atlas(sa.load_atlas(packaged, exclude_patients=(patient,), mirrored=False), out)
+    sa.ATLAS_FILE = out
     return out
 
 

@@ -595,11 +595,12 @@ class HoleFillSettings(StrictModel):
                             "the packaged statistical shape model of the mandible, fitted to the bone left, has beyond a "
                             "loft through its own sections (the chin relative to the stumps; zero at the cuts). On the 14 "
                             "shared masks the loft measures better (docs/repair.md), so it stays the default.")
-    shape_model_fit: Literal["modes", "mean"] = Field(
+    shape_model_fit: Literal["modes", "mean", "atlas"] = Field(
         "modes", description="method shape_model only. modes: the model fitted to the bone left (pose, scale and its "
                              "modes), the chin it predicts for this patient; mean: its mean mandible posed and scaled "
-                             "onto the bone left, no modes: the population's chin beyond a loft (docs/repair.md has "
-                             "both measured).")
+                             "onto the bone left, no modes: the population's chin beyond a loft; atlas: the median, "
+                             "over the packaged clinical shapes (repair.symphysis_atlas), of what each one's own chin adds "
+                             "to its own loft across the same gap (docs/repair.md has all three measured).")
     n_sections: int = Field(40, ge=4, le=400, description="Cross-sections of the loft.")
     n_points: int = Field(96, ge=16, le=1024, description="Points per loft cross-section.")
     tangent_length_mm: float = Field(12.0, gt=0, le=40,

@@ -620,6 +620,13 @@ SHAPE_MODEL_RESIDUAL_SMOOTH = (1.5, 2.0)
 #: Rounds against a fill that crosses itself: the first half double the smoothing around the
 #: sections each round, the next also halve the residual each round, the last drops it (the loft alone).
 SHAPE_MODEL_UNFOLD_ROUNDS = 4
+#: The symphysis atlas (repair.symphysis_atlas): each clinical mask's surface decimated to this many
+#: triangles (edges ~1.5 mm; the masks' voxels are ~1 x 1 x 2.5 mm), and kept within this arch length
+#: (mm) of its midline: a 60 mm gap plus hole_fill.tangent_length_mm (12) behind each cut, and margin.
+ATLAS_FACES = 16000
+ATLAS_REACH_MM = 50.0
+#: Fewest atlas shapes (with mirrors) the gap must cut for their median to stand for a population.
+ATLAS_MIN_SHAPES = 6
 #: Most local smoothing passes over a warp or morph's displacement where it turns faces over
 #: (repair.unfold); each pass moves the fold's vertices and their neighbours to their neighbourhood mean.
 REPAIR_UNFOLD_ITERATIONS = 200

@@ -27,7 +27,7 @@ from mandible_scaffold import tolerances as tol
 from mandible_scaffold.repair.defect import (DefectRegion, _plane_basis, _point_loop_distance, build_region, check_manifold,
                      classify_position, loft_mesh, loop_gaps, mirror_margin, pick_loop, section_loops, stump_section,
                      sweep_sections, to_manifold, to_trimesh, unit)
-from mandible_scaffold.errors import ConfigError, InputError, QAError
+from mandible_scaffold.errors import ConfigError, InputError, QAError, ScaffoldError
 from mandible_scaffold.meshqa import self_intersecting_faces, shells
 from mandible_scaffold.repair.symmetry import find_symmetry_plane, jackknife_spread, plane_agreement, plane_dict, trimmed_icp
 
@@ -937,7 +937,8 @@ def _mirror_union(A, mm, grown, report: dict):
     return shell, lost, ncomp
 
 
-def _hole_fill_union(A, mm, grown, region: DefectRegion, M, defect_settings, rs, seams: list, report: dict):
+def _hole_fill_union(A, mm, grown, region: DefectRegion, M, defect_settings, rs, seams: list, report: dict,
+                     plane: dict | None = None):
     """Position 3: the mirror where it covers, the rest bridged between the gap's stumps (loft, or a
     Poisson surface on it); appends the covered gaps' seams to ``seams``; (shell, lost mm³, pieces)."""
     if region.kind != "planes":
@@ -987,7 +988,7 @@ def _hole_fill_union(A, mm, grown, region: DefectRegion, M, defect_settings, rs,
                       "sections?); try fewer repair.hole_fill.n_points or check the planes")
     patch = to_manifold(loft, "loft")
     if hf.method == "shape_model":
-        patch = _shape_model_patch(base, region, secs, sw, defect_settings, rs, report)
+        patch = _shape_model_patch(base, region, secs, sw, defect_settings, rs, report, plane=plane)
         if patch.volume() < 0.5 * loft.volume:
             raise QAError(f"hole filling (shape_model): the fitted mandible fills only {patch.volume():.0f} mm³ of the "
                           f"gap (the loft: {loft.volume:.0f} mm³); use repair.hole_fill.method = loft")
@@ -1043,20 +1044,62 @@ def _covers_kept(cover, region: DefectRegion, kept: list):
     return (m3.Manifold.batch_boolean(keep, m3.OpType.Add) if keep else m3.Manifold()), held
 
 
-def _shape_model_patch(base: trimesh.Trimesh, region: DefectRegion, secs, sw, defect_settings, rs, report: dict):
-    """The gap filled by the loft between the patient's stumps plus the shape model's residual.
+def _shape_model_patch(base: trimesh.Trimesh, region: DefectRegion, secs, sw, defect_settings, rs, report: dict,
+                       plane: dict | None = None):
+    """The gap filled by the loft between the patient's stumps plus what a chin adds to a loft.
 
-    The statistical shape model (:mod:`repair.shape_model`) is fitted to the bone left (the stumps
-    and the mirror's cover, without the region and ``tol.SHAPE_MODEL_FIT_MARGIN_MM`` around it, so
-    no cut face). The fitted instance is cut by the same gap planes and lofted between its own
-    stump sections exactly as the patient's are (:func:`defect.sweep_sections`); what the instance
-    has and its own loft lacks, section by section (the symphysis's height, the mental
-    protuberance, the lingual contour), is the residual (:func:`_model_residual`). Added to the
-    patient's loft ``sw`` in each section's own frame, it gives the chin relative to the stumps,
-    while the sections at the cuts stay the stumps' own (the residual is zero there): no step.
-    Returns the patch (Manifold, closed)."""
-    from mandible_scaffold.repair import shape_model as sm
+    ``repair.hole_fill.shape_model_fit`` says whose chin: ``modes`` or ``mean``, the statistical
+    shape model (:mod:`repair.shape_model`) fitted to the bone left (the stumps and the mirror's
+    cover, without the region and ``tol.SHAPE_MODEL_FIT_MARGIN_MM`` around it, so no cut face), cut
+    by the same gap planes and lofted between its own stump sections exactly as the patient's are
+    (:func:`defect.sweep_sections`); ``atlas``, the median over the clinical shapes of
+    :mod:`repair.symphysis_atlas`, each cut across the same gap by arc length from its own midline
+    (:func:`_atlas_residual`; needs the mid-sagittal ``plane``). What the shape has and its own loft
+    lacks, section by section (the symphysis's height, the mental protuberance, the lingual
+    contour), is the residual (:func:`_model_residual`). Added to the patient's loft ``sw`` in each
+    section's own frame, it gives the chin relative to the stumps, while the sections at the cuts
+    stay the stumps' own (the residual is zero there): no step. Returns the patch (Manifold, closed)."""
     from mandible_scaffold.repair.defect import Sweep
+
+    hf = rs.hole_fill
+    if hf.shape_model_fit == "atlas":
+        if plane is None:
+            raise ConfigError("repair.hole_fill.shape_model_fit = atlas needs the mid-sagittal plane")
+        residual, info = _atlas_residual(base, secs, plane, defect_settings, rs)
+    else:
+        residual, info = _fitted_instance_residual(base, region, secs, defect_settings, rs)
+    if not tol.LOFT_PLANE_FRAMES:      # the residual is carried in the planar sections' frames
+        sw = sweep_sections(secs[0], secs[1], n_sections=hf.n_sections, n_points=hf.n_points, extend=(1.5, 1.5),
+                            shrink_ends=0.2, plane_frames=True)
+    fa, fb = _ring_frames(secs[0], secs[1], sw.params)
+    # carried onto the patient's rings, a residual matched by arc length on another shape can slide
+    # round a ring and fold it (a crossing sheet over a dozen sections in 13 of 56 real-mask
+    # repairs): smoothed more around the sections, then damped, until the fill does not cross
+    smooth = tol.SHAPE_MODEL_RESIDUAL_SMOOTH
+    for attempt in range(tol.SHAPE_MODEL_UNFOLD_ROUNDS + 1):
+        res, rinfo = residual(smooth)
+        half = tol.SHAPE_MODEL_UNFOLD_ROUNDS // 2
+        damp = 0.0 if attempt == tol.SHAPE_MODEL_UNFOLD_ROUNDS else 0.5 ** max(0, attempt - half)
+        rings = sw.rings + damp * (res[:, :, :1] * fa[:, None, :] + res[:, :, 1:2] * fb[:, None, :])
+        fill = loft_mesh(Sweep(rings, sw.curve, sw.params))
+        crossing = int(self_intersecting_faces(fill.vertices, fill.faces).sum()) if fill.is_volume else -1
+        if crossing == 0:
+            break
+        smooth = (smooth[0], 2.0 * smooth[1])
+    rinfo.update(crossing_faces=crossing, around_smoothing_points=smooth[1], residual_damping=damp,
+                 unfold_attempts=attempt)
+    if not fill.is_volume:
+        raise QAError("hole filling (shape_model): the loft with the shape model's residual is not a closed volume "
+                      "(its sections cross); use repair.hole_fill.method = loft")
+    patch = to_manifold(fill, "shape model loft")
+    report["shape_model"] = {**info, **rinfo, "fit": hf.shape_model_fit, "volume_mm3": float(patch.volume())}
+    return patch
+
+
+def _fitted_instance_residual(base: trimesh.Trimesh, region: DefectRegion, secs, defect_settings, rs):
+    """``(residual(smooth) -> (res, info), fit info)`` of the shape model fitted to the bone left
+    (``shape_model_fit`` modes or mean; see :func:`_shape_model_patch`)."""
+    from mandible_scaffold.repair import shape_model as sm
 
     model = sm.load_model()
     margin = tol.SHAPE_MODEL_FIT_MARGIN_MM
@@ -1079,32 +1122,56 @@ def _shape_model_patch(base: trimesh.Trimesh, region: DefectRegion, secs, sw, de
              for k, s in enumerate(secs)]
     isw = sweep_sections(isecs[0], isecs[1], n_sections=hf.n_sections, n_points=hf.n_points,
                          extend=(1.5, 1.5), shrink_ends=0.2, plane_frames=True)
-    if not tol.LOFT_PLANE_FRAMES:      # the residual is carried in the planar sections' frames
-        sw = sweep_sections(secs[0], secs[1], n_sections=hf.n_sections, n_points=hf.n_points, extend=(1.5, 1.5),
-                            shrink_ends=0.2, plane_frames=True)
-    fa, fb = _ring_frames(secs[0], secs[1], sw.params)
-    # carried onto the patient's rings, a residual matched by arc length on the instance can slide
-    # round a ring of another shape and fold it (a crossing sheet over a dozen sections in 13 of 56
-    # real-mask repairs): smoothed more around the sections, then damped, until the fill does not cross
-    smooth = tol.SHAPE_MODEL_RESIDUAL_SMOOTH
-    for attempt in range(tol.SHAPE_MODEL_UNFOLD_ROUNDS + 1):
-        res, rinfo = _model_residual(inst, isw, isecs, smooth)
-        half = tol.SHAPE_MODEL_UNFOLD_ROUNDS // 2
-        damp = 0.0 if attempt == tol.SHAPE_MODEL_UNFOLD_ROUNDS else 0.5 ** max(0, attempt - half)
-        rings = sw.rings + damp * (res[:, :, :1] * fa[:, None, :] + res[:, :, 1:2] * fb[:, None, :])
-        fill = loft_mesh(Sweep(rings, sw.curve, sw.params))
-        crossing = int(self_intersecting_faces(fill.vertices, fill.faces).sum()) if fill.is_volume else -1
-        if crossing == 0:
-            break
-        smooth = (smooth[0], 2.0 * smooth[1])
-    rinfo.update(crossing_faces=crossing, around_smoothing_points=smooth[1], residual_damping=damp,
-                 unfold_attempts=attempt)
-    if not fill.is_volume:
-        raise QAError("hole filling (shape_model): the loft with the shape model's residual is not a closed volume "
-                      "(its sections cross); use repair.hole_fill.method = loft")
-    patch = to_manifold(fill, "shape model loft")
-    report["shape_model"] = {**info, **rinfo, "fit_points": int(len(pts)), "volume_mm3": float(patch.volume())}
-    return patch
+    info["fit_points"] = int(len(pts))
+    return (lambda smooth: _model_residual(inst, isw, isecs, smooth)), info
+
+
+def _atlas_residual(base: trimesh.Trimesh, secs, plane: dict, defect_settings, rs):
+    """``(residual(smooth) -> (res, info), info)``: the median, over the shapes of
+    :mod:`repair.symphysis_atlas` (each also mirrored), of what each shape's own chin adds to its own
+    loft across the patient's gap. The gap is placed on each shape by the arc lengths of the
+    patient's two cuts from the midline (:func:`arch.arch_centreline` of the bone left about
+    ``plane``, at each stump section's centroid), perpendicular to its arch. A shape whose
+    sections the gap's planes do not meet is skipped (counted). The median, not the mean: where the
+    chins differ (their heights over the parasymphyses span -4 to +12 mm on the shared masks), a
+    mean smooths the protuberance away."""
+    import time
+
+    from mandible_scaffold.repair import symphysis_atlas as sa
+    from mandible_scaffold.repair.arch import arch_centreline
+
+    t0 = time.perf_counter()
+    line = arch_centreline(base, plane)
+    arcs = [sa.arc_length_of(line, s.centroid) for s in secs]
+    hf = rs.hole_fill
+    shapes = sa.load_atlas()
+    cuts, skipped = [], []
+    for sh in shapes:
+        try:
+            planes = sa.cut_planes(sh, arcs)
+            isecs = [stump_section(sh.mesh, p, n, k, defect_settings, tangent_length=hf.tangent_length_mm,
+                                   what=f"hole filling (atlas): {sh.name} at gap stump") for k, (p, n) in enumerate(planes)]
+            isw = sweep_sections(isecs[0], isecs[1], n_sections=hf.n_sections, n_points=hf.n_points,
+                                 extend=(1.5, 1.5), shrink_ends=0.2, plane_frames=True)
+            _model_residual(sh.mesh, isw, isecs)          # fails here, not later, on a shape it cannot cut
+            cuts.append((sh, isw, isecs))
+        except ScaffoldError as e:
+            skipped.append(f"{sh.name}: {str(e).splitlines()[0][:160]}")
+    if len(cuts) < tol.ATLAS_MIN_SHAPES:
+        raise QAError(f"hole filling (atlas): only {len(cuts)} of {len(shapes)} atlas shapes could be cut across this gap "
+                      f"(cuts at {arcs[0]:+.1f} / {arcs[1]:+.1f} mm of arch from the midline; at least "
+                      f"{tol.ATLAS_MIN_SHAPES} needed); use repair.hole_fill.shape_model_fit = modes or method = loft")
+    info = {"atlas_shapes": len(cuts), "atlas_skipped": skipped, "cut_arcs_mm": [round(a, 2) for a in arcs]}
+
+    def residual(smooth):
+        per = [_model_residual(sh.mesh, isw, isecs, smooth)[0] for sh, isw, isecs in cuts]
+        res = np.median(np.stack(per), axis=0)
+        mag = np.linalg.norm(res, axis=2)
+        return res, {"residual_max_mm": float(mag.max()), "residual_mean_mm": float(mag.mean()),
+                     "atlas_spread_mm": float(np.median(np.std(np.stack(per), axis=0))),
+                     "atlas_seconds": time.perf_counter() - t0}
+
+    return residual, info
 
 
 def _ring_frames(sec_a, sec_b, params) -> tuple[np.ndarray, np.ndarray]:
@@ -1234,7 +1301,8 @@ def repair_model(original: trimesh.Trimesh, defect_settings, repair_settings=Non
     if method == "mirror":
         shell, lost, ncomp = _mirror_union(A, mm, grown, report)
     else:
-        shell, lost, ncomp = _hole_fill_union(A, mm, grown, region, M, defect_settings, rs, seams, report)
+        shell, lost, ncomp = _hole_fill_union(A, mm, grown, region, M, defect_settings, rs, seams, report,
+                                              plane=plane)
     rep, nsm = _smoothed_repair(shell, seams, rs, report)
     report.update(repair_volume_mm3=float(rep.volume), original_volume_mm3=float(original.volume),
                   discarded_volume_mm3=lost, n_components_before_keep=ncomp, seam_vertices_smoothed=nsm,
