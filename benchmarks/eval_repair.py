@@ -876,17 +876,19 @@ def open_midline_case(name: str, length_mm: float = 45.0, png: str = "/tmp/repai
     inp = load_case(ROOT / "config" / "cases" / "mesh_0522c0014.yaml").input.model_copy(update={"path": path})
     original, _ = import_mesh(path, inp)
     loo_shape_model(name)
+    loo_atlas(name)
     region = defect_region(intact, ds, plane0)
     rows = []
     for label, meth, fit in (("loft", "loft", "modes"), ("shape_model", "shape_model", "modes"),
-                             ("shape_model_mean", "shape_model", "mean")):
+                             ("shape_model_mean", "shape_model", "mean"), ("shape_model_atlas", "shape_model", "atlas")):
         rep, _, rpt = repair_model(original, ds, RepairSettings(hole_fill=HoleFillSettings(method=meth,
                                                                                           shape_model_fit=fit)))
         row = dict(case=name, defect=f"open midline {length_mm:g} mm", method=label, **surface_metrics(rep, intact, region),
                    **shape_measures(rep, intact, plane0, arch_, -half - 5.0, half + 5.0))
         row.update(stump_steps_mm=stump_steps(rep, intact, arch_, half, e_si),
                    seam_steps=seam_steps(rep, intact, arch_, half),
-                   fit_seconds=(rpt.get("shape_model") or {}).get("seconds"))
+                   fit_seconds=(rpt.get("shape_model") or {}).get("seconds",
+                                                                   (rpt.get("shape_model") or {}).get("atlas_seconds")))
         rows.append(row)
         render([original, rep, intact], ["open mesh, imported", f"repair ({label})", "intact"],
                Path(png) / f"open_midline_{name}_{label}.png", region=region.mesh)

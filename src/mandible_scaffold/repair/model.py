@@ -1129,42 +1129,49 @@ def _fitted_instance_residual(base: trimesh.Trimesh, region: DefectRegion, secs,
 def _atlas_residual(base: trimesh.Trimesh, secs, plane: dict, defect_settings, rs):
     """``(residual(smooth) -> (res, info), info)``: the median, over the shapes of
     :mod:`repair.symphysis_atlas` (each also mirrored), of what each shape's own chin adds to its own
-    loft across the patient's gap. The gap is placed on each shape by the arc lengths of the
-    patient's two cuts from the midline (:func:`arch.arch_centreline` of the bone left about
-    ``plane``, at each stump section's centroid), perpendicular to its arch. A shape whose
-    sections the gap's planes do not meet is skipped (counted). The median, not the mean: where the
+    loft across the patient's gap. The gap is placed on each shape where its arch centreline is as
+    far from its mid-sagittal plane as the patient's stump sections' centroids are from ``plane``
+    (:func:`symphysis_atlas.arcs_at_offsets`), perpendicular to its arch. A shape whose
+    sections the gap's planes do not meet is skipped (counted). Each shape's residual is scaled by
+    the patient's stump sections' RMS radius over the shape's own (a larger jaw, a larger chin). The
+    median, not the mean: where the
     chins differ (their heights over the parasymphyses span -4 to +12 mm on the shared masks), a
     mean smooths the protuberance away."""
     import time
 
     from mandible_scaffold.repair import symphysis_atlas as sa
-    from mandible_scaffold.repair.arch import arch_centreline
+    from mandible_scaffold.repair.arch import mandible_frame
 
     t0 = time.perf_counter()
-    line = arch_centreline(base, plane)
-    arcs = [sa.arc_length_of(line, s.centroid) for s in secs]
+    e_lr = mandible_frame(plane)[0]
+    offsets = [float((s.centroid - np.asarray(plane["point"], float)) @ e_lr) for s in secs]
     hf = rs.hole_fill
     shapes = sa.load_atlas()
     cuts, skipped = [], []
     for sh in shapes:
         try:
+            arcs = sa.arcs_at_offsets(sh.line, offsets)
             planes = sa.cut_planes(sh, arcs)
             isecs = [stump_section(sh.mesh, p, n, k, defect_settings, tangent_length=hf.tangent_length_mm,
                                    what=f"hole filling (atlas): {sh.name} at gap stump") for k, (p, n) in enumerate(planes)]
             isw = sweep_sections(isecs[0], isecs[1], n_sections=hf.n_sections, n_points=hf.n_points,
                                  extend=(1.5, 1.5), shrink_ends=0.2, plane_frames=True)
             _model_residual(sh.mesh, isw, isecs)          # fails here, not later, on a shape it cannot cut
-            cuts.append((sh, isw, isecs))
+            # a chin grows with the jaw: the shape's residual is scaled by the patient's stump sections'
+            # size over the shape's own at the same cuts
+            size = float(np.mean([s.radius for s in secs]) / np.mean([s.radius for s in isecs]))
+            cuts.append((sh, isw, isecs, size))
         except ScaffoldError as e:
             skipped.append(f"{sh.name}: {str(e).splitlines()[0][:160]}")
     if len(cuts) < tol.ATLAS_MIN_SHAPES:
         raise QAError(f"hole filling (atlas): only {len(cuts)} of {len(shapes)} atlas shapes could be cut across this gap "
-                      f"(cuts at {arcs[0]:+.1f} / {arcs[1]:+.1f} mm of arch from the midline; at least "
+                      f"(cuts {offsets[0]:+.1f} / {offsets[1]:+.1f} mm from the mid-sagittal plane; at least "
                       f"{tol.ATLAS_MIN_SHAPES} needed); use repair.hole_fill.shape_model_fit = modes or method = loft")
-    info = {"atlas_shapes": len(cuts), "atlas_skipped": skipped, "cut_arcs_mm": [round(a, 2) for a in arcs]}
+    info = {"atlas_shapes": len(cuts), "atlas_skipped": skipped, "cut_offsets_mm": [round(a, 2) for a in offsets],
+            "atlas_size_ratio_median": float(np.median([c[3] for c in cuts]))}
 
     def residual(smooth):
-        per = [_model_residual(sh.mesh, isw, isecs, smooth)[0] for sh, isw, isecs in cuts]
+        per = [size * _model_residual(sh.mesh, isw, isecs, smooth)[0] for sh, isw, isecs, size in cuts]
         res = np.median(np.stack(per), axis=0)
         mag = np.linalg.norm(res, axis=2)
         return res, {"residual_max_mm": float(mag.max()), "residual_mean_mm": float(mag.mean()),

@@ -3,8 +3,8 @@
 A loft between the two stumps of a gap across the midline flattens the arch's front: its chin lies
 behind the patient's and its symphysis follows the parasymphyses' height, not the chin's. What a
 real chin adds to a loft through its own stump sections, across a given gap, is measured on every
-shape of this atlas (:func:`cut_planes` places the same gap on each, by arc length from its own
-midline) and the median over the shapes is added to the patient's loft
+shape of this atlas (:func:`arcs_at_offsets` and :func:`cut_planes` place the same gap on each: its cuts where its
+arch is as far from its own mid-sagittal plane as the patient's stumps are from theirs) and the median over the shapes is added to the patient's loft
 (``repair.hole_fill.shape_model_fit: atlas``, :func:`repair.model._atlas_residual`).
 
 Why not the shape model's points: its correspondences lie ~2.8 mm apart and meet the masks within
@@ -142,6 +142,27 @@ def arc_length_of(line: ArchLine, point) -> float:
     grid = np.arange(line.s[0], line.s[-1], 0.1)
     pts = np.array([np.interp(grid, line.s, line.points[:, j]) for j in range(3)]).T
     return float(grid[int(np.argmin(np.linalg.norm(pts - np.asarray(point, float), axis=1)))])
+
+
+def arcs_at_offsets(line: ArchLine, offsets) -> list[float]:
+    """The signed arc lengths (mm) where the centreline first reaches each lateral ``offset`` (mm
+    from its mid-sagittal plane, + left) going out from the midline; the line's end where it never
+    does. How a patient's gap is placed on an atlas shape: the arc length of a cut cannot be read on
+    the patient's own line, whose span across the gap is a bridge (a Hermite curve between the
+    stumps, 35-40 % shorter than the arch it replaces on the shared masks)."""
+    e_lr = line.frame[0]
+    p0 = np.asarray(line.plane["point"], float)
+    grid = np.arange(line.s[0], line.s[-1], 0.1)
+    lateral = np.interp(grid, line.s, (line.points - p0) @ e_lr)
+    out = []
+    for x in offsets:
+        side = grid >= 0 if x >= 0 else grid <= 0
+        g, lat = grid[side], lateral[side]
+        order = np.argsort(np.abs(g))
+        g, lat = g[order], lat[order]
+        past = np.flatnonzero(np.sign(x) * lat >= abs(x))
+        out.append(float(g[past[0]] if len(past) else g[-1]))
+    return out
 
 
 def cut_planes(shape: AtlasShape, arcs) -> list[tuple[np.ndarray, np.ndarray]]:
