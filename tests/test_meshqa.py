@@ -335,6 +335,25 @@ def test_vertices_an_stl_would_weld_are_moved_apart():
 
 
 
+def test_separate_float32_coincident_parts_a_cluster_that_moves_together():
+    """Three vertices at one position, two of them with the same faces around (two copies of a box
+    touching a third at a corner): one round moves both copies' corners by the same vector, to one
+    float32 position again (as five vertices within 1e-6 mm of a Boolean's sliver did on a
+    real-chin midline prosthesis: the scaffold STL then had two edges of four faces). The rounds
+    repeat for the vertices still shared, so every float32 position is distinct."""
+    from mandible_scaffold.meshqa import separate_float32_coincident, weld_float32
+
+    a = trimesh.creation.box(extents=(1, 1, 1))
+    b = a.copy()
+    b.apply_translation((1, 1, 1))
+    mesh = trimesh.util.concatenate([a, b, b.copy()])
+    V, F = np.asarray(mesh.vertices, float), np.asarray(mesh.faces)
+    V2, moved = separate_float32_coincident(V, F)
+    assert len(weld_float32(V2)[0]) == len(V)
+    assert moved == 8 + 1 + 1          # the copy's 8, the first box's corner, then one of the pair again
+    assert np.linalg.norm(V2 - V, axis=1).max() < 2.5 * 1e-4
+
+
 def test_read_stl_solid_gives_trimesh_load_s_arrays(tmp_path):
     """The scaffold stage reads its prosthesis without trimesh: the same arrays trimesh.load gives."""
     import trimesh

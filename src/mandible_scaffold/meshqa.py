@@ -548,32 +548,40 @@ def weld_float32(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def separate_float32_coincident(vertices: np.ndarray, faces: np.ndarray,
                                 step: float = tol.BOOLEAN_SIMPLIFY_MM) -> tuple[np.ndarray, int]:
     """Vertices (V, 3) with those that share a float32 position moved apart; returns (vertices,
-    number moved). ``vertices`` itself when none do.
+    number of moves). ``vertices`` itself when none do.
 
     A closed float64 mesh can hold distinct vertices nanometres apart, or at one position where two
     sheets of its surface touch (a manifold3d Boolean where a cut grazes the surface). A binary STL
     welds them (:func:`snap_to_stl_precision`) and two edges then share four faces. All but the first
     vertex of each group move by ``step`` mm towards the centroid of their own faces (into their own
-    sheet), so the STL keeps them apart; far below any print resolution."""
-    uniq, inverse = weld_float32(vertices)
-    if len(uniq) == len(vertices):
-        return vertices, 0
+    sheet), so the STL keeps them apart; far below any print resolution. A cluster of tiny faces
+    (five vertices within 1e-6 mm, a Boolean's sliver) can send two members towards one centroid,
+    to one float32 position again: the moves repeat, for the vertices still shared only, up to
+    ``tol.FLOAT32_SEPARATION_ROUNDS`` times."""
     V = np.asarray(vertices, np.float64)
     F = np.asarray(faces, np.int64)
-    _, first = np.unique(inverse, return_index=True)
-    move = np.bincount(inverse)[inverse] > 1
-    move[first] = False
-    F = F[move[F].any(axis=1)]
-    toward = np.zeros((len(V), 3))
-    for k in range(3):
-        np.add.at(toward, F[:, k], 0.5 * (V[F[:, (k + 1) % 3]] + V[F[:, (k + 2) % 3]]) - V[F[:, k]])
-    idx = np.flatnonzero(move)
-    d = toward[idx]
-    norm = np.linalg.norm(d, axis=1)
-    ok = norm > 0
-    out = V.copy()
-    out[idx[ok]] += step * d[ok] / norm[ok, None]
-    return out, int(ok.sum())
+    out, total = V, 0
+    for _ in range(tol.FLOAT32_SEPARATION_ROUNDS):
+        uniq, inverse = weld_float32(out)
+        if len(uniq) == len(out):
+            break
+        _, first = np.unique(inverse, return_index=True)
+        move = np.bincount(inverse)[inverse] > 1
+        move[first] = False
+        Fm = F[move[F].any(axis=1)]
+        toward = np.zeros((len(out), 3))
+        for k in range(3):
+            np.add.at(toward, Fm[:, k], 0.5 * (out[Fm[:, (k + 1) % 3]] + out[Fm[:, (k + 2) % 3]]) - out[Fm[:, k]])
+        idx = np.flatnonzero(move)
+        d = toward[idx]
+        norm = np.linalg.norm(d, axis=1)
+        ok = norm > 0
+        if not ok.any():
+            break
+        out = out.copy()
+        out[idx[ok]] += step * d[ok] / norm[ok, None]
+        total += int(ok.sum())
+    return (vertices, 0) if total == 0 else (out, total)
 
 
 def snap_to_stl_precision(mesh: trimesh.Trimesh) -> trimesh.Trimesh:

@@ -42,6 +42,9 @@ SELF_INTERSECTION_DEPTH_MM = 1e-3
 #: non-manifold edge, are merged first. Vertices still at one float32 position after that are moved
 #: this far apart (meshqa.separate_float32_coincident).
 BOOLEAN_SIMPLIFY_MM = 1e-4
+#: ... repeated for the vertices still shared, at most this many times (a cluster's members can move
+#: to one position together).
+FLOAT32_SEPARATION_ROUNDS = 4
 #: Shells of a Boolean's result below this volume (mm³; a 0.1 mm cube) are dust where a cut plane
 #: grazes the surface, not pieces of bone: counted apart, never as cavities or fragments.
 BOOLEAN_DUST_MM3 = 1e-3
