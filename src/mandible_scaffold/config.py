@@ -590,13 +590,14 @@ class HoleFillSettings(StrictModel):
     """Bridging the part of a midline defect that the mirror cannot cover."""
 
     method: Literal["loft", "poisson", "shape_model"] = Field(
-        "loft", description="loft: cross-sections of the stumps lofted along a C1 spline of the arch; "
+        "shape_model", description="loft: cross-sections of the stumps lofted along a C1 spline of the arch; "
                             "poisson: screened Poisson surface on stump and loft points; shape_model: the loft plus what "
-                            "the packaged statistical shape model of the mandible, fitted to the bone left, has beyond a "
-                            "loft through its own sections (the chin relative to the stumps; zero at the cuts). On the 14 "
-                            "shared masks the loft measures better (docs/repair.md), so it stays the default.")
+                            "a chin adds to a loft through its own stump sections (zero at the cuts), from the shapes "
+                            "shape_model_fit names. The default: with the atlas it measured better than the loft on the "
+                            "14 shared masks, leave-one-patient-out (chin and symphysis height, the same surface "
+                            "distances; docs/repair.md). Where it cannot be built the loft is used, with a warning.")
     shape_model_fit: Literal["modes", "mean", "atlas"] = Field(
-        "modes", description="method shape_model only. modes: the model fitted to the bone left (pose, scale and its "
+        "atlas", description="method shape_model only. modes: the model fitted to the bone left (pose, scale and its "
                              "modes), the chin it predicts for this patient; mean: its mean mandible posed and scaled "
                              "onto the bone left, no modes: the population's chin beyond a loft; atlas: the median, "
                              "over the packaged clinical shapes (repair.symphysis_atlas), of what each one's own chin adds "

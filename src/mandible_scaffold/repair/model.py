@@ -987,12 +987,26 @@ def _hole_fill_union(A, mm, grown, region: DefectRegion, M, defect_settings, rs,
         raise QAError("hole filling: the loft between the stumps is not a closed volume (self-intersecting "
                       "sections?); try fewer repair.hole_fill.n_points or check the planes")
     patch = to_manifold(loft, "loft")
-    if hf.method == "shape_model":
-        patch = _shape_model_patch(base, region, secs, sw, defect_settings, rs, report, plane=plane)
-        if patch.volume() < 0.5 * loft.volume:
-            raise QAError(f"hole filling (shape_model): the fitted mandible fills only {patch.volume():.0f} mm³ of the "
-                          f"gap (the loft: {loft.volume:.0f} mm³); use repair.hole_fill.method = loft")
-    elif hf.method == "poisson":
+    method = hf.method
+    if method == "shape_model":
+        try:
+            patch = _shape_model_patch(base, region, secs, sw, defect_settings, rs, report, plane=plane)
+            if patch.volume() < 0.5 * loft.volume:
+                raise QAError(f"hole filling (shape_model): the fitted mandible fills only {patch.volume():.0f} mm³ of "
+                              f"the gap (the loft: {loft.volume:.0f} mm³)")
+        except QAError as e:
+            # the loft is a repair too (the chin's measures a little worse, docs/repair.md): the case
+            # goes on with it, and says so, rather than stopping
+            from mandible_scaffold.checks import warning
+
+            why = str(e).split("; use repair.hole_fill")[0]
+            patch, method = to_manifold(loft, "loft"), "loft"
+            report["shape_model"] = {"fit": hf.shape_model_fit, "failed": why}
+            report["plane"]["warnings"] = list(report["plane"].get("warnings") or []) + [warning(
+                "hole_fill_fell_back_to_loft", f"{why}: the gap was bridged by the plain loft between the stumps instead "
+                f"(repair.hole_fill.method: shape_model, shape_model_fit: {hf.shape_model_fit}); look at the chin, or "
+                "set repair.hole_fill.method: loft to silence this", serious=False)]
+    elif method == "poisson":
         pm = _poisson_patch(base, loft, region, rs)
         patch = to_manifold(pm, "poisson surface") ^ grown
         check_manifold(patch, "poisson patch")
@@ -1005,7 +1019,7 @@ def _hole_fill_union(A, mm, grown, region: DefectRegion, M, defect_settings, rs,
     shell, lost, ncomp = _largest_shell(U, "repair (hole filling)", patch.volume(), "defect.planes")
     report.update(gap_planes=[{"point": g[0].tolist(), "normal": g[1].tolist(), "mirror_covered": g[2],
                                "mirror_depth_mm": g[3], "mirror_step_mm": st} for g, st in zip(gaps, steps)],
-                  hole_fill_method=hf.method)
+                  hole_fill_method=method)
     return shell, lost, ncomp
 
 
@@ -1123,7 +1137,15 @@ def _fitted_instance_residual(base: trimesh.Trimesh, region: DefectRegion, secs,
     isw = sweep_sections(isecs[0], isecs[1], n_sections=hf.n_sections, n_points=hf.n_points,
                          extend=(1.5, 1.5), shrink_ends=0.2, plane_frames=True)
     info["fit_points"] = int(len(pts))
-    return (lambda smooth: _model_residual(inst, isw, isecs, smooth)), info
+    raw, raw_info = _raw_residual(inst, isw, isecs)
+    inner = (isw.params >= 0) & (isw.params <= 1)
+
+    def residual(smooth):
+        res = _smooth_residual(raw, isw.params, smooth)
+        mag = np.linalg.norm(res, axis=2)
+        return res, {**raw_info, "residual_max_mm": float(mag.max()), "residual_mean_mm": float(mag[inner].mean())}
+
+    return residual, info
 
 
 def _atlas_residual(base: trimesh.Trimesh, secs, plane: dict, defect_settings, rs):
@@ -1156,11 +1178,11 @@ def _atlas_residual(base: trimesh.Trimesh, secs, plane: dict, defect_settings, r
                                    what=f"hole filling (atlas): {sh.name} at gap stump") for k, (p, n) in enumerate(planes)]
             isw = sweep_sections(isecs[0], isecs[1], n_sections=hf.n_sections, n_points=hf.n_points,
                                  extend=(1.5, 1.5), shrink_ends=0.2, plane_frames=True)
-            _model_residual(sh.mesh, isw, isecs)          # fails here, not later, on a shape it cannot cut
+            raw, _ = _raw_residual(sh.mesh, isw, isecs)
             # a chin grows with the jaw: the shape's residual is scaled by the patient's stump sections'
             # size over the shape's own at the same cuts
             size = float(np.mean([s.radius for s in secs]) / np.mean([s.radius for s in isecs]))
-            cuts.append((sh, isw, isecs, size))
+            cuts.append((sh, isw, size * raw, size))
         except ScaffoldError as e:
             skipped.append(f"{sh.name}: {str(e).splitlines()[0][:160]}")
     if len(cuts) < tol.ATLAS_MIN_SHAPES:
@@ -1171,7 +1193,7 @@ def _atlas_residual(base: trimesh.Trimesh, secs, plane: dict, defect_settings, r
             "atlas_size_ratio_median": float(np.median([c[3] for c in cuts]))}
 
     def residual(smooth):
-        per = [size * _model_residual(sh.mesh, isw, isecs, smooth)[0] for sh, isw, isecs, size in cuts]
+        per = [_smooth_residual(raw, isw.params, smooth) for _, isw, raw, _ in cuts]
         res = np.median(np.stack(per), axis=0)
         mag = np.linalg.norm(res, axis=2)
         return res, {"residual_max_mm": float(mag.max()), "residual_mean_mm": float(mag.mean()),
@@ -1201,8 +1223,16 @@ def _model_residual(inst: trimesh.Trimesh, isw, isecs, smooth=tol.SHAPE_MODEL_RE
     Zero beyond the stumps and, by a correction linear along the curve, at both cuts; smoothed
     along and around the sections (``smooth``: sigmas, sections and points) so no facet of the model's
     mesh remains. A section the instance lacks (a plane that misses it) takes its neighbours'."""
-    from scipy.ndimage import gaussian_filter1d
+    raw, info = _raw_residual(inst, isw, isecs)
+    res = _smooth_residual(raw, isw.params, smooth)
+    mag = np.linalg.norm(res, axis=2)
+    inner = (isw.params >= 0) & (isw.params <= 1)
+    return res, {**info, "residual_max_mm": float(mag.max()), "residual_mean_mm": float(mag[inner].mean())}
 
+
+def _raw_residual(inst: trimesh.Trimesh, isw, isecs) -> tuple[np.ndarray, dict]:
+    """The residual of :func:`_model_residual` before the end correction and smoothing: (n_sections,
+    n_points, 2), zero beyond the stumps, a missed section filled from its nearest found one."""
     from mandible_scaffold.repair.defect import _local_coords, pick_loop
 
     u, w = _ring_frames(isecs[0], isecs[1], isw.params)
@@ -1228,7 +1258,19 @@ def _model_residual(inst: trimesh.Trimesh, isw, isecs, smooth=tol.SHAPE_MODEL_RE
     for k in missing:          # a plane that misses the instance: its nearest found neighbours
         near = inner[found[inner]]
         res[k] = res[near[np.argmin(np.abs(near - k))]]
-    s = isw.params[inner]
+    return res, {"sections_missed": int(len(missing)),
+                 "end_mismatch_mm": float(max(np.abs(res[inner[0]]).max(), np.abs(res[inner[-1]]).max()))}
+
+
+def _smooth_residual(raw: np.ndarray, params: np.ndarray, smooth) -> np.ndarray:
+    """``raw`` (:func:`_raw_residual`) made zero at both cuts by a correction linear along the
+    curve, then smoothed along and around the sections (``smooth``: Gaussian sigmas, in sections
+    and in points) and corrected again, so the sections at the cuts stay the stumps' own."""
+    from scipy.ndimage import gaussian_filter1d
+
+    res = raw.copy()
+    inner = np.flatnonzero((params >= 0) & (params <= 1))
+    s = params[inner]
     r0, r1 = res[inner[0]].copy(), res[inner[-1]].copy()
     res[inner] -= (1 - s)[:, None, None] * r0 + s[:, None, None] * r1
     along, around = smooth
@@ -1236,10 +1278,7 @@ def _model_residual(inst: trimesh.Trimesh, isw, isecs, smooth=tol.SHAPE_MODEL_RE
                             mode="constant")          # zero beyond the cuts, as the residual is
     sm_ -= (1 - s)[:, None, None] * sm_[0] + s[:, None, None] * sm_[-1]
     res[inner] = sm_
-    mag = np.linalg.norm(res, axis=2)
-    return res, {"residual_max_mm": float(mag.max()), "residual_mean_mm": float(mag[inner].mean()),
-                 "sections_missed": int(len(missing)), "end_mismatch_mm": float(max(np.abs(r0).max(),
-                                                                                    np.abs(r1).max()))}
+    return res
 
 
 def _smoothed_repair(shell, seams: list, rs, report: dict) -> tuple[trimesh.Trimesh, int]:
