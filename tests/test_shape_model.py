@@ -112,7 +112,8 @@ def test_real_midline_gap_filled_by_the_shape_model():
     ds = DefectSettings(**ev.defects_for(intact, plane0, -1)["midline"])
     region = defect_region(intact, ds, plane0)
     cut = to_trimesh(to_manifold(intact, "intact") - region.manifold)
-    rep, _, info = repair_model(cut, ds, RepairSettings(hole_fill=HoleFillSettings(method="shape_model")))
+    rep, _, info = repair_model(cut, ds, RepairSettings(hole_fill=HoleFillSettings(method="shape_model",
+                                                                                  shape_model_fit="modes")))
     assert rep.is_volume and len(rep.split(only_watertight=False)) == 1
     assert info["hole_fill_method"] == "shape_model" and info["shape_model"]["rms_mm"] < 2.0
     # the model-guided loft does not cross itself (the unfold rounds) and neither does the repair
