@@ -251,3 +251,20 @@ def test_symmetry_table_shows_the_plane_uncertainty(tmp_path):
     rows = dict(map(tuple, report.case_tables({"plane": tmp_path / "plane.json"})["symmetry"]["rows"]))
     assert rows["plane spread at the rebuilt bone (mm, jackknife)"] == "1.23"
     assert rows["predicted repair error (mm; ranks cases, not calibrated)"] == "1.10"
+
+
+def test_symmetry_table_names_what_bridged_the_midline_gap(tmp_path):
+    """plane.json -> hole_fill (#27): the fill and its shapes, or why it fell back to the loft."""
+    base = {"point": [0, 0, 0], "normal": [1, 0, 0], "rms_mm": 0.4}
+    cases = [({"method": "shape_model", "shape_model_fit": "atlas", "atlas_shapes": 28, "atlas_skipped": 1},
+              "shape_model (atlas: 28 shapes, 1 skipped)"),
+             ({"method": "loft", "shape_model_fit": "atlas", "fell_back_to_loft": "only 3 of 28 atlas shapes"},
+              "loft (shape_model could not be built: only 3 of 28 atlas shapes)"),
+             ({"method": "loft"}, "loft")]
+    for hf, shown in cases:
+        write_json({**base, "hole_fill": hf}, tmp_path / "plane.json")
+        rows = dict(map(tuple, report.case_tables({"plane": tmp_path / "plane.json"})["symmetry"]["rows"]))
+        assert rows["gap across the midline bridged by"] == shown
+    write_json(base, tmp_path / "plane.json")
+    rows = dict(map(tuple, report.case_tables({"plane": tmp_path / "plane.json"})["symmetry"]["rows"]))
+    assert "gap across the midline bridged by" not in rows

@@ -274,6 +274,8 @@ def plane_info(plane: Mapping | None) -> dict:
             out[k] = plane[k]
     if isinstance(plane.get("branch"), Mapping):   # mirror or hole filling, and by what margin
         out["branch"] = dict(plane["branch"])
+    if isinstance(plane.get("hole_fill"), Mapping):   # what bridged a gap across the midline
+        out["hole_fill"] = dict(plane["hole_fill"])
     if isinstance(plane.get("uncertainty"), Mapping):   # the plane's spread at the rebuilt bone
         out["uncertainty"] = {k: number(v) for k, v in plane["uncertainty"].items() if number(v) is not None}
     return out
@@ -558,6 +560,16 @@ def case_tables(artefacts: Mapping[str, str | os.PathLike], provenance: Mapping 
             rows += [["repair branch", str(plane["branch"].get("method"))],
                      ["mirror covers the cuts by (mm; negative: they cross the plane)",
                       _fmt(plane["branch"].get("margin_mm"), 2)]]
+        if "hole_fill" in plane:
+            hf = plane["hole_fill"]
+            how = str(hf.get("method"))
+            if hf.get("fell_back_to_loft"):
+                how += f" (shape_model could not be built: {hf['fell_back_to_loft']})"
+            elif hf.get("method") == "shape_model":
+                how += f" ({hf.get('shape_model_fit')}" + (
+                    f": {hf['atlas_shapes']} shapes, {hf.get('atlas_skipped') or 0} skipped" if hf.get("atlas_shapes")
+                    else "") + ")"
+            rows.append(["gap across the midline bridged by", how])
         unc_labels = {"plane_spread_mm": "plane spread at the rebuilt bone (mm, jackknife)",
                       "stump_misfit_mm": "mirror misfit on the stumps (mm)",
                       "section_difference_mm": "difference of the two sides' sections at the cuts (mm)",

@@ -193,6 +193,11 @@ def run_repair(defect, repair, original_path: str | Path, out_repair: str | Path
     plane.update(frame="LPS", position=report["position"], side=report["side"], method=report["method"])
     plane["branch"] = report.get("branch")   # why mirror or hole filling, and by what margin (mm)
     plane["stump_misfit_mm"] = report.get("stump_misfit_mm")   # the placed mirror's misfit at the stumps
+    if report.get("hole_fill_method"):      # #27: what bridged a gap across the midline, and from what
+        sm = report.get("shape_model") or {}
+        plane["hole_fill"] = {"method": report["hole_fill_method"], "shape_model_fit": sm.get("fit"),
+                              "atlas_shapes": sm.get("atlas_shapes"), "atlas_skipped": len(sm.get("atlas_skipped") or []),
+                              "fell_back_to_loft": sm.get("failed")}
     _add_posture(plane, defect, original, repaired)
     _add_fossa_check(plane, repaired)
     if arch is not None:
