@@ -802,9 +802,8 @@ def loo_atlas(name: str) -> Path:
     from mandible_scaffold.repair import symphysis_atlas as sa
 
     patient = "nikolov_" + name.split("_", 1)[1].rstrip("ab")
-    packaged = Path(sa.__file__).resolve().parents[1] / "data" / "symphysis_atlas.npz"
     out = ROOT / "benchmarks" / "out" / "symphysis_atlas" / f"loo_{patient}.npz"
-    sa.save_atlas(sa.load_atlas(packaged, exclude_patients=(patient,), mirrored=False), out)
+    sa.save_atlas(sa.load_atlas(sa.PACKAGED_FILE, exclude_patients=(patient,), mirrored=False), out)
     sa.ATLAS_FILE = out
     return out
 

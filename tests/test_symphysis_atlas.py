@@ -107,3 +107,23 @@ def test_packaged_atlas_holds_the_shared_clinical_masks():
     assert len(shapes) == 14 and len({s.patient for s in shapes}) == 6
     assert all(3000 < len(s.mesh.faces) < 9000 for s in shapes)
     assert sa.ATLAS_FILE.stat().st_size < 1_200_000
+
+
+def test_a_fill_that_cannot_be_built_falls_back_to_the_loft_and_says_so(tmp_path, monkeypatch):
+    """No atlas to read (here: a missing file): the case is still repaired, by the loft, with the
+    warning hole_fill_fell_back_to_loft naming why, and the report says which fill was used."""
+    from mandible_scaffold.config import DefectSettings, RepairSettings
+    from mandible_scaffold.repair.defect import defect_region, to_manifold, to_trimesh
+    from mandible_scaffold.repair.model import repair_model
+
+    monkeypatch.setattr(sa, "ATLAS_FILE", tmp_path / "missing.npz")
+    intact = _chin(0.3)
+    ds = DefectSettings(planes=[dict(point=[15.0, -41.6, 0], normal=[1, 0.35, 0]),
+                                dict(point=[-15.0, -41.6, 0], normal=[-1, 0.35, 0])], side="midline")
+    region = defect_region(intact, ds, PLANE)
+    cut = to_trimesh(to_manifold(intact, "intact") - region.manifold)
+    rep, _, info = repair_model(cut, ds, RepairSettings(plane=PLANE))      # the default: shape_model, atlas
+    assert rep.is_volume and info["hole_fill_method"] == "loft"
+    assert "missing.npz" in info["shape_model"]["failed"]
+    warn = [w for w in info["plane"]["warnings"] if w["code"] == "hole_fill_fell_back_to_loft"]
+    assert len(warn) == 1 and "missing.npz" in warn[0]["message"] and "repair.hole_fill.method: loft" in warn[0]["message"]

@@ -994,7 +994,7 @@ def _hole_fill_union(A, mm, grown, region: DefectRegion, M, defect_settings, rs,
             if patch.volume() < 0.5 * loft.volume:
                 raise QAError(f"hole filling (shape_model): the fitted mandible fills only {patch.volume():.0f} mm³ of "
                               f"the gap (the loft: {loft.volume:.0f} mm³)")
-        except QAError as e:
+        except (QAError, InputError) as e:
             # the loft is a repair too (the chin's measures a little worse, docs/repair.md): the case
             # goes on with it, and says so, rather than stopping
             from mandible_scaffold.checks import warning
@@ -1067,8 +1067,8 @@ def _shape_model_patch(base: trimesh.Trimesh, region: DefectRegion, secs, sw, de
     cover, without the region and ``tol.SHAPE_MODEL_FIT_MARGIN_MM`` around it, so no cut face), cut
     by the same gap planes and lofted between its own stump sections exactly as the patient's are
     (:func:`defect.sweep_sections`); ``atlas``, the median over the clinical shapes of
-    :mod:`repair.symphysis_atlas`, each cut across the same gap by arc length from its own midline
-    (:func:`_atlas_residual`; needs the mid-sagittal ``plane``). What the shape has and its own loft
+    :mod:`repair.symphysis_atlas`, each cut where its arch lies as far from its own mid-sagittal
+    plane as the patient's stumps lie from ``plane`` (:func:`_atlas_residual`). What the shape has and its own loft
     lacks, section by section (the symphysis's height, the mental protuberance, the lingual
     contour), is the residual (:func:`_model_residual`). Added to the patient's loft ``sw`` in each
     section's own frame, it gives the chin relative to the stumps, while the sections at the cuts
@@ -1138,12 +1138,10 @@ def _fitted_instance_residual(base: trimesh.Trimesh, region: DefectRegion, secs,
                          extend=(1.5, 1.5), shrink_ends=0.2, plane_frames=True)
     info["fit_points"] = int(len(pts))
     raw, raw_info = _raw_residual(inst, isw, isecs)
-    inner = (isw.params >= 0) & (isw.params <= 1)
 
     def residual(smooth):
         res = _smooth_residual(raw, isw.params, smooth)
-        mag = np.linalg.norm(res, axis=2)
-        return res, {**raw_info, "residual_max_mm": float(mag.max()), "residual_mean_mm": float(mag[inner].mean())}
+        return res, {**raw_info, **_residual_size(res, isw.params)}
 
     return residual, info
 
@@ -1156,9 +1154,8 @@ def _atlas_residual(base: trimesh.Trimesh, secs, plane: dict, defect_settings, r
     (:func:`symphysis_atlas.arcs_at_offsets`), perpendicular to its arch. A shape whose
     sections the gap's planes do not meet is skipped (counted). Each shape's residual is scaled by
     the patient's stump sections' RMS radius over the shape's own (a larger jaw, a larger chin). The
-    median, not the mean: where the
-    chins differ (their heights over the parasymphyses span -4 to +12 mm on the shared masks), a
-    mean smooths the protuberance away."""
+    median, not the mean: where the chins differ (their heights over the parasymphyses span -4 to
+    +12 mm on the shared masks), a mean smooths the protuberance away."""
     import time
 
     from mandible_scaffold.repair import symphysis_atlas as sa
@@ -1193,11 +1190,9 @@ def _atlas_residual(base: trimesh.Trimesh, secs, plane: dict, defect_settings, r
             "atlas_size_ratio_median": float(np.median([c[3] for c in cuts]))}
 
     def residual(smooth):
-        per = [_smooth_residual(raw, isw.params, smooth) for _, isw, raw, _ in cuts]
-        res = np.median(np.stack(per), axis=0)
-        mag = np.linalg.norm(res, axis=2)
-        return res, {"residual_max_mm": float(mag.max()), "residual_mean_mm": float(mag.mean()),
-                     "atlas_spread_mm": float(np.median(np.std(np.stack(per), axis=0))),
+        per = np.stack([_smooth_residual(raw, isw.params, smooth) for _, isw, raw, _ in cuts])
+        res = np.median(per, axis=0)
+        return res, {**_residual_size(res, cuts[0][1].params), "atlas_spread_mm": float(np.median(np.std(per, axis=0))),
                      "atlas_seconds": time.perf_counter() - t0}
 
     return residual, info
@@ -1225,9 +1220,14 @@ def _model_residual(inst: trimesh.Trimesh, isw, isecs, smooth=tol.SHAPE_MODEL_RE
     mesh remains. A section the instance lacks (a plane that misses it) takes its neighbours'."""
     raw, info = _raw_residual(inst, isw, isecs)
     res = _smooth_residual(raw, isw.params, smooth)
+    return res, {**info, **_residual_size(res, isw.params)}
+
+
+def _residual_size(res: np.ndarray, params: np.ndarray) -> dict:
+    """The residual's largest and mean offset (mm), the mean over the sections between the cuts."""
     mag = np.linalg.norm(res, axis=2)
-    inner = (isw.params >= 0) & (isw.params <= 1)
-    return res, {**info, "residual_max_mm": float(mag.max()), "residual_mean_mm": float(mag[inner].mean())}
+    return {"residual_max_mm": float(mag.max()),
+            "residual_mean_mm": float(mag[(params >= 0) & (params <= 1)].mean())}
 
 
 def _raw_residual(inst: trimesh.Trimesh, isw, isecs) -> tuple[np.ndarray, dict]:

@@ -41,7 +41,10 @@ from mandible_scaffold.errors import InputError
 from mandible_scaffold.repair.arch import ArchLine, arch_centreline, mandible_frame
 from mandible_scaffold.repair.defect import unit
 
-ATLAS_FILE = Path(__file__).resolve().parents[1] / "data" / "symphysis_atlas.npz"
+#: The atlas shipped with the package; ``ATLAS_FILE`` is the one the repair loads (an evaluation
+#: points it at a leave-one-patient-out copy).
+PACKAGED_FILE = Path(__file__).resolve().parents[1] / "data" / "symphysis_atlas.npz"
+ATLAS_FILE = PACKAGED_FILE
 
 
 @dataclass(frozen=True)
@@ -80,8 +83,7 @@ def atlas_shape(mesh: trimesh.Trimesh, plane: dict, name: str, patient: str) -> 
                          f"less than the atlas's {tol.ATLAS_REACH_MM:g} mm")
     if len(mesh.faces) > tol.ATLAS_FACES:
         mesh = _decimate(mesh, tol.ATLAS_FACES)
-    grid = np.arange(line.s[0], line.s[-1], 0.25)
-    pts = np.array([line.at(float(g))[0] for g in grid])
+    grid, pts = _sampled(line, 0.25)
     _, nearest = cKDTree(pts).query(mesh.vertices)
     near = np.abs(grid[nearest]) <= tol.ATLAS_REACH_MM
     keep = near[mesh.faces].all(axis=1)
@@ -137,23 +139,26 @@ def load_atlas(path=None, exclude_patients=(), mirrored: bool = True) -> list[At
     return out
 
 
+def _sampled(line: ArchLine, step_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(s (n,), points (n, 3))``: the centreline every ``step_mm`` of arc length, interpolated."""
+    grid = np.arange(line.s[0], line.s[-1], step_mm)
+    return grid, np.array([np.interp(grid, line.s, line.points[:, j]) for j in range(3)]).T
+
+
 def arc_length_of(line: ArchLine, point) -> float:
     """Signed arc length (mm) of the centreline point nearest ``point`` (3,)."""
-    grid = np.arange(line.s[0], line.s[-1], 0.1)
-    pts = np.array([np.interp(grid, line.s, line.points[:, j]) for j in range(3)]).T
+    grid, pts = _sampled(line, 0.1)
     return float(grid[int(np.argmin(np.linalg.norm(pts - np.asarray(point, float), axis=1)))])
 
 
 def arcs_at_offsets(line: ArchLine, offsets) -> list[float]:
     """The signed arc lengths (mm) where the centreline first reaches each lateral ``offset`` (mm
-    from its mid-sagittal plane, + left) going out from the midline; the line's end where it never
-    does. How a patient's gap is placed on an atlas shape: the arc length of a cut cannot be read on
+    from its mid-sagittal plane, + left) going out from the midline; an ``InputError`` where it never
+    does (the shape is skipped: its arch ends before the patient's cut). How a patient's gap is placed on an atlas shape: the arc length of a cut cannot be read on
     the patient's own line, whose span across the gap is a bridge (a Hermite curve between the
     stumps, 35-40 % shorter than the arch it replaces on the shared masks)."""
-    e_lr = line.frame[0]
-    p0 = np.asarray(line.plane["point"], float)
-    grid = np.arange(line.s[0], line.s[-1], 0.1)
-    lateral = np.interp(grid, line.s, (line.points - p0) @ e_lr)
+    grid, pts = _sampled(line, 0.1)
+    lateral = (pts - np.asarray(line.plane["point"], float)) @ line.frame[0]
     out = []
     for x in offsets:
         side = grid >= 0 if x >= 0 else grid <= 0
@@ -161,7 +166,10 @@ def arcs_at_offsets(line: ArchLine, offsets) -> list[float]:
         order = np.argsort(np.abs(g))
         g, lat = g[order], lat[order]
         past = np.flatnonzero(np.sign(x) * lat >= abs(x))
-        out.append(float(g[past[0]] if len(past) else g[-1]))
+        if not len(past):
+            raise InputError(f"its arch does not reach {x:+.1f} mm from its mid-sagittal plane "
+                             f"(at most {np.max(np.sign(x) * lat):.1f} mm on that side)")
+        out.append(float(g[past[0]]))
     return out
 
 
