@@ -70,11 +70,17 @@ def test_hole_fill_midline(mandible):
                                dict(point=[-15, -41.6, 0], normal=[-1, 0.35, 0])])
     cut, region = _cut(mandible, d)
     assert len(cut.split()) == 2
+    # the loft rebuilds this tube, which has no chin, closely; the default fill adds the clinical
+    # atlas's median chin to it, which this tube lacks (measured 0.55 / 1.60 mm mean / p95 in the region)
+    loft, _, _ = repair_model(cut, d, RepairSettings(symmetry=FAST.symmetry, hole_fill=HoleFillSettings(method="loft")))
+    dist = _distances_in_region(loft, mandible, region)
+    assert dist.mean() < 0.5 and np.percentile(dist, 95) < 1.5
     rep, _, report = repair_model(cut, d, FAST)
     assert report["position"] == 3 and report["method"] == "hole_fill"
+    assert report["shape_model"]["fit"] == "atlas" and report["shape_model"]["cut_face_used"] == [True, True]
     assert rep.is_volume and len(rep.split(only_watertight=False)) == 1
     dist = _distances_in_region(rep, mandible, region)
-    assert dist.mean() < 0.5 and np.percentile(dist, 95) < 1.5
+    assert dist.mean() < 0.7 and np.percentile(dist, 95) < 2.0
     assert abs(_region_volume(rep, region) / _region_volume(mandible, region) - 1) < 0.08
     # the symmetric cuts of a symmetric model: each stump is the other's mirror image
     compared = report["warp"]["section_compare"]

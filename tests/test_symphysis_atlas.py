@@ -127,3 +127,35 @@ def test_a_fill_that_cannot_be_built_falls_back_to_the_loft_and_says_so(tmp_path
     assert "missing.npz" in info["shape_model"]["failed"]
     warn = [w for w in info["plane"]["warnings"] if w["code"] == "hole_fill_fell_back_to_loft"]
     assert len(warn) == 1 and "missing.npz" in warn[0]["message"] and "repair.hole_fill.method: loft" in warn[0]["message"]
+
+
+def test_atlas_fill_gives_back_a_chin_it_holds_where_the_cut_meets_the_chin_rise(tmp_path, monkeypatch):
+    """An atlas holding only the patient's own shape (three copies, and their mirrors) gives back the
+    patient's chin: cut 20 mm across the midline, where its symphysis already rises (the stumps' end
+    sections, taken ``tol.DEFECT_SECTION_OFFSET_MM`` behind the cuts, are lower than the bone at the
+    cuts). The fill's mid-sagittal height is within 0.9 mm of the intact one: measured 0.54 mm short
+    (the rest is the residual's smoothing); 1.27 mm short when each shape's residual was made zero at
+    its own cuts, throwing that difference away."""
+    from mandible_scaffold.config import DefectSettings, HoleFillSettings, RepairSettings
+    from mandible_scaffold.repair.defect import defect_region, pick_loop, section_loops, to_manifold, to_trimesh
+    from mandible_scaffold.repair.model import repair_model
+
+    intact = _chin(0.4)
+    path = tmp_path / "own.npz"
+    sa.save_atlas([sa.atlas_shape(intact, PLANE, f"own{k}", f"patient{k}") for k in range(3)], path)
+    monkeypatch.setattr(sa, "ATLAS_FILE", path)
+    ds = DefectSettings(planes=[dict(point=[10.0, -45.0, 0], normal=[1, 0.2, 0]),
+                                dict(point=[-10.0, -45.0, 0], normal=[-1, 0.2, 0])], side="midline")
+    region = defect_region(intact, ds, PLANE)
+    cut = to_trimesh(to_manifold(intact, "intact") - region.manifold)
+
+    def height(mesh):
+        c = np.array([0.0, -45.0, 0.0])
+        loop = pick_loop(section_loops(mesh, c, np.array([1.0, 0, 0])), c, np.array([1.0, 0, 0]), 30.0)
+        return float(np.ptp(loop[:, 2]))
+
+    rep, _, info = repair_model(cut, ds, RepairSettings(plane=PLANE, hole_fill=HoleFillSettings(
+        method="shape_model", shape_model_fit="atlas")))
+    assert info["shape_model"]["crossing_faces"] == 0 and rep.is_volume
+    assert abs(height(rep) - height(intact)) < 0.9, (height(rep), height(intact))
+

@@ -1086,12 +1086,13 @@ def _shape_model_patch(base: trimesh.Trimesh, region: DefectRegion, secs, sw, de
         sw = sweep_sections(secs[0], secs[1], n_sections=hf.n_sections, n_points=hf.n_points, extend=(1.5, 1.5),
                             shrink_ends=0.2, plane_frames=True)
     fa, fb = _ring_frames(secs[0], secs[1], sw.params)
+    ends, cut_face_mm = _cut_face_residual(base, sw, secs)
     # carried onto the patient's rings, a residual matched by arc length on another shape can slide
     # round a ring and fold it (a crossing sheet over a dozen sections in 13 of 56 real-mask
     # repairs): smoothed more around the sections, then damped, until the fill does not cross
     smooth = tol.SHAPE_MODEL_RESIDUAL_SMOOTH
     for attempt in range(tol.SHAPE_MODEL_UNFOLD_ROUNDS + 1):
-        res, rinfo = residual(smooth)
+        res, rinfo = residual(smooth, ends)
         half = tol.SHAPE_MODEL_UNFOLD_ROUNDS // 2
         damp = 0.0 if attempt == tol.SHAPE_MODEL_UNFOLD_ROUNDS else 0.5 ** max(0, attempt - half)
         rings = sw.rings + damp * (res[:, :, :1] * fa[:, None, :] + res[:, :, 1:2] * fb[:, None, :])
@@ -1100,7 +1101,9 @@ def _shape_model_patch(base: trimesh.Trimesh, region: DefectRegion, secs, sw, de
         if crossing == 0:
             break
         smooth = (smooth[0], 2.0 * smooth[1])
-    rinfo.update(crossing_faces=crossing, around_smoothing_points=smooth[1], residual_damping=damp,
+    rinfo.update(cut_face_offset_mm=[None if x is None else round(x, 3) for x in cut_face_mm],
+                 cut_face_used=[x is not None and x <= tol.SHAPE_MODEL_CUT_FACE_MAX_MM for x in cut_face_mm],
+                 crossing_faces=crossing, around_smoothing_points=smooth[1], residual_damping=damp,
                  unfold_attempts=attempt)
     if not fill.is_volume:
         raise QAError("hole filling (shape_model): the loft with the shape model's residual is not a closed volume "
@@ -1139,8 +1142,8 @@ def _fitted_instance_residual(base: trimesh.Trimesh, region: DefectRegion, secs,
     info["fit_points"] = int(len(pts))
     raw, raw_info = _raw_residual(inst, isw, isecs)
 
-    def residual(smooth):
-        res = _smooth_residual(raw, isw.params, smooth)
+    def residual(smooth, ends=None):
+        res = _smooth_residual(raw, isw.params, smooth, ends)
         return res, {**raw_info, **_residual_size(res, isw.params)}
 
     return residual, info
@@ -1169,8 +1172,7 @@ def _atlas_residual(base: trimesh.Trimesh, secs, plane: dict, defect_settings, r
     cuts, skipped = [], []
     for sh in shapes:
         try:
-            arcs = sa.arcs_at_offsets(sh.line, offsets)
-            planes = sa.cut_planes(sh, arcs)
+            planes = sa.cut_planes(sh, sa.arcs_at_offsets(sh.line, offsets))
             isecs = [stump_section(sh.mesh, p, n, k, defect_settings, tangent_length=hf.tangent_length_mm,
                                    what=f"hole filling (atlas): {sh.name} at gap stump") for k, (p, n) in enumerate(planes)]
             isw = sweep_sections(isecs[0], isecs[1], n_sections=hf.n_sections, n_points=hf.n_points,
@@ -1189,8 +1191,8 @@ def _atlas_residual(base: trimesh.Trimesh, secs, plane: dict, defect_settings, r
     info = {"atlas_shapes": len(cuts), "atlas_skipped": skipped, "cut_offsets_mm": [round(a, 2) for a in offsets],
             "atlas_size_ratio_median": float(np.median([c[3] for c in cuts]))}
 
-    def residual(smooth):
-        per = np.stack([_smooth_residual(raw, isw.params, smooth) for _, isw, raw, _ in cuts])
+    def residual(smooth, ends=None):
+        per = np.stack([_smooth_residual(raw, isw.params, smooth, ends) for _, isw, raw, _ in cuts])
         res = np.median(per, axis=0)
         return res, {**_residual_size(res, cuts[0][1].params), "atlas_spread_mm": float(np.median(np.std(per, axis=0))),
                      "atlas_seconds": time.perf_counter() - t0}
@@ -1230,26 +1232,63 @@ def _residual_size(res: np.ndarray, params: np.ndarray) -> dict:
             "residual_mean_mm": float(mag[(params >= 0) & (params <= 1)].mean())}
 
 
+def _section_offsets(mesh: trimesh.Trimesh, sw, secs, k: int, shift: float = 0.0):
+    """(n_points, 2) in-plane offsets (u, w; mm) of ``mesh``'s section in the plane of the loft
+    ``sw``'s ring ``k`` (moved ``shift`` mm along its normal) from that ring, both resampled alike
+    (start on the +u ray, by arc length); None where the plane misses ``mesh``."""
+    from mandible_scaffold.repair.defect import _local_coords, pick_loop
+
+    u, w = _ring_frames(secs[0], secs[1], sw.params[k:k + 1])
+    u, w = u[0], w[0]
+    N = np.cross(u, w)
+    c = sw.curve[k] + shift * N
+    loops = section_loops(mesh, c, N)
+    lp = pick_loop(loops, c, N, 2.0 * max(s.radius for s in secs)) if loops else None
+    if lp is None:
+        return None
+    loft = sw.rings[k] - sw.curve[k]
+    own = _local_coords(lp, c, N, u, w, sw.rings.shape[1])[:, :2]
+    return own - np.c_[loft @ u, loft @ w]
+
+
+def _cut_face_residual(base: trimesh.Trimesh, sw, secs) -> tuple[np.ndarray, list]:
+    """(2, n_points, 2): what the patient's own bone at each cut adds to the loft's end ring there
+    (:func:`_section_offsets` ``tol.SHAPE_MODEL_CUT_FACE_SHIFT_MM`` into the stump). The loft's ends
+    are the stumps' sections ``tol.DEFECT_SECTION_OFFSET_MM`` behind the cuts, and near the midline
+    the bone changes fast (the canine eminence, the chin's rise): a shape's residual made zero at its
+    cuts threw that difference away (a clinical mask cut 40 mm across and rebuilt from an atlas of
+    its own surface came out 2.59 mm short at the symphysis; with the patient's own difference at the
+    cuts, 0.71 mm). The fill then meets the stump's real cut face.
+
+    Zeros at a cut where no section is found, or where it lies more than
+    ``tol.SHAPE_MODEL_CUT_FACE_MAX_MM`` from the loft's end ring: that is another loop, not the same
+    bone a millimetre on (the sample phantom's stump keeps its tooth band in the section behind the
+    cut and not at it, which dropped the fill's top 5-6 mm below the stumps). Also returns the largest
+    offset at each cut (mm; None: no section)."""
+    inner = np.flatnonzero((sw.params >= 0) & (sw.params <= 1))
+    out = np.zeros((2, sw.rings.shape[1], 2))
+    largest = []
+    for j, (k, sign) in enumerate(((inner[0], -1.0), (inner[-1], 1.0))):
+        off = _section_offsets(base, sw, secs, int(k), sign * tol.SHAPE_MODEL_CUT_FACE_SHIFT_MM)
+        big = None if off is None else float(np.linalg.norm(off, axis=1).max())
+        largest.append(big)
+        if big is not None and big <= tol.SHAPE_MODEL_CUT_FACE_MAX_MM:
+            out[j] = off
+    return out, largest
+
+
 def _raw_residual(inst: trimesh.Trimesh, isw, isecs) -> tuple[np.ndarray, dict]:
     """The residual of :func:`_model_residual` before the end correction and smoothing: (n_sections,
     n_points, 2), zero beyond the stumps, a missed section filled from its nearest found one."""
-    from mandible_scaffold.repair.defect import _local_coords, pick_loop
-
-    u, w = _ring_frames(isecs[0], isecs[1], isw.params)
-    N = np.cross(u, w)
     ns, npnt, _ = isw.rings.shape
     res = np.zeros((ns, npnt, 2))
     inner = np.flatnonzero((isw.params >= 0) & (isw.params <= 1))
     found = np.zeros(ns, bool)
     for k in inner:
-        c = isw.curve[k]
-        loops = section_loops(inst, c, N[k])
-        lp = pick_loop(loops, c, N[k], 2.0 * max(s.radius for s in isecs)) if loops else None
-        if lp is None:
+        off = _section_offsets(inst, isw, isecs, int(k))
+        if off is None:
             continue
-        loft = isw.rings[k] - c
-        own = _local_coords(lp, c, N[k], u[k], w[k], npnt)[:, :2]
-        res[k] = own - np.c_[loft @ u[k], loft @ w[k]]
+        res[k] = off
         found[k] = True
     if not found[inner].any():
         raise QAError("hole filling (shape_model): the fitted mandible has no section in the gap; use "
@@ -1262,22 +1301,25 @@ def _raw_residual(inst: trimesh.Trimesh, isw, isecs) -> tuple[np.ndarray, dict]:
                  "end_mismatch_mm": float(max(np.abs(res[inner[0]]).max(), np.abs(res[inner[-1]]).max()))}
 
 
-def _smooth_residual(raw: np.ndarray, params: np.ndarray, smooth) -> np.ndarray:
-    """``raw`` (:func:`_raw_residual`) made zero at both cuts by a correction linear along the
-    curve, then smoothed along and around the sections (``smooth``: Gaussian sigmas, in sections
-    and in points) and corrected again, so the sections at the cuts stay the stumps' own."""
+def _smooth_residual(raw: np.ndarray, params: np.ndarray, smooth, ends=None) -> np.ndarray:
+    """``raw`` (:func:`_raw_residual`) made equal at both cuts to ``ends`` ((2, n_points, 2), the
+    patient's own :func:`_cut_face_residual`; zeros: None) by a correction linear along the curve,
+    then smoothed along and around the sections (``smooth``: Gaussian sigmas, in sections and in
+    points) and corrected again, so the sections at the cuts are the stumps' own there."""
     from scipy.ndimage import gaussian_filter1d
 
-    res = raw.copy()
     inner = np.flatnonzero((params >= 0) & (params <= 1))
-    s = params[inner]
-    r0, r1 = res[inner[0]].copy(), res[inner[-1]].copy()
-    res[inner] -= (1 - s)[:, None, None] * r0 + s[:, None, None] * r1
+    s = params[inner][:, None, None]
+    e0, e1 = (np.zeros_like(raw[0]), np.zeros_like(raw[0])) if ends is None else ends
+
+    def to_ends(r):
+        return r - (1 - s) * (r[0] - e0) - s * (r[-1] - e1)
+
     along, around = smooth
-    sm_ = gaussian_filter1d(gaussian_filter1d(res[inner], around, axis=1, mode="wrap"), along, axis=0,
+    res = raw.copy()
+    sm_ = gaussian_filter1d(gaussian_filter1d(to_ends(res[inner]), around, axis=1, mode="wrap"), along, axis=0,
                             mode="constant")          # zero beyond the cuts, as the residual is
-    sm_ -= (1 - s)[:, None, None] * sm_[0] + s[:, None, None] * sm_[-1]
-    res[inner] = sm_
+    res[inner] = to_ends(sm_)
     return res
 
 
