@@ -707,7 +707,8 @@ def main(argv=None):
                                        fit_rms_mm=smr.get("rms_mm"), fit_mahalanobis=smr.get("mahalanobis"),
                                        residual_max_mm=smr.get("residual_max_mm"), atlas_shapes=smr.get("atlas_shapes"),
                                        atlas_skipped=len(smr.get("atlas_skipped") or []),
-                                       unfold_attempts=smr.get("unfold_attempts"))
+                                       unfold_attempts=smr.get("unfold_attempts"),
+                                       cut_face_used=smr.get("cut_face_used"), cut_face_offset_mm=smr.get("cut_face_offset_mm"))
                     if wanted or ci < 2 or kind == "midline":   # masks asked for by name and every midline: always
                         render([cut, mir, rep, intact], ["cut + region", "mirror", f"repair ({label})", "intact"],
                                Path(args.png) / f"eval_{name}_{key}_{label}.png", region=region.mesh)

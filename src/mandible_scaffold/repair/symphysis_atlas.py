@@ -28,6 +28,7 @@ Units: LPS mm, each shape in its own scanner frame.
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -99,7 +100,7 @@ def save_atlas(shapes: list[AtlasShape], path=ATLAS_FILE, **meta) -> None:
     nv = np.cumsum([0] + [len(s.mesh.vertices) for s in shapes])
     nf = np.cumsum([0] + [len(s.mesh.faces) for s in shapes])
     nl = np.cumsum([0] + [len(s.line.s) for s in shapes])
-    tmp = path.with_suffix(".tmp.npz")
+    tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")      # two writers of one path never share a temporary
     np.savez_compressed(
         tmp, names=np.array([s.name for s in shapes]), patients=np.array([s.patient for s in shapes]),
         vertices=np.vstack([s.mesh.vertices for s in shapes]).astype(np.float32),
