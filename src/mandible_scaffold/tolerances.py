@@ -624,7 +624,7 @@ SHAPE_MODEL_RESIDUAL_SMOOTH = (1.5, 2.0)
 #: its cut (repair.model._cut_face_residual): off the cut face's own plane, on the bone behind it.
 SHAPE_MODEL_CUT_FACE_SHIFT_MM = 0.1
 #: The most (mm) that section may differ from the loft's end ring, taken 1 mm further back
-#: (DEFECT_SECTION_OFFSET_MM), and still be the same bone: a surface sloping 63 deg off the cut's normal.
+#: (DEFECT_SECTION_OFFSET_MM), and still be the same bone: a surface sloping about 65 deg off the cut's normal.
 SHAPE_MODEL_CUT_FACE_MAX_MM = 2.0
 #: Rounds against a fill that crosses itself: the first half double the smoothing around the
 #: sections each round, the next also halve the residual each round, the last drops it (the loft alone).
