@@ -1086,7 +1086,7 @@ def _shape_model_patch(base: trimesh.Trimesh, region: DefectRegion, secs, sw, de
         sw = sweep_sections(secs[0], secs[1], n_sections=hf.n_sections, n_points=hf.n_points, extend=(1.5, 1.5),
                             shrink_ends=0.2, plane_frames=True)
     fa, fb = _ring_frames(secs[0], secs[1], sw.params)
-    ends, cut_face_mm = _cut_face_residual(base, sw, secs)
+    ends, cut_face_mm, cut_face_used = _cut_face_residual(base, sw, secs)
     # carried onto the patient's rings, a residual matched by arc length on another shape can slide
     # round a ring and fold it (a crossing sheet over a dozen sections in 13 of 56 real-mask
     # repairs): smoothed more around the sections, then damped, until the fill does not cross
@@ -1102,7 +1102,7 @@ def _shape_model_patch(base: trimesh.Trimesh, region: DefectRegion, secs, sw, de
             break
         smooth = (smooth[0], 2.0 * smooth[1])
     rinfo.update(cut_face_offset_mm=[None if x is None else round(x, 3) for x in cut_face_mm],
-                 cut_face_used=[x is not None and x <= tol.SHAPE_MODEL_CUT_FACE_MAX_MM for x in cut_face_mm],
+                 cut_face_used=cut_face_used,
                  crossing_faces=crossing, around_smoothing_points=smooth[1], residual_damping=damp,
                  unfold_attempts=attempt)
     if not fill.is_volume:
@@ -1251,7 +1251,7 @@ def _section_offsets(mesh: trimesh.Trimesh, sw, secs, k: int, shift: float = 0.0
     return own - np.c_[loft @ u, loft @ w]
 
 
-def _cut_face_residual(base: trimesh.Trimesh, sw, secs) -> tuple[np.ndarray, list]:
+def _cut_face_residual(base: trimesh.Trimesh, sw, secs) -> tuple[np.ndarray, list, list]:
     """(2, n_points, 2): what the patient's own bone at each cut adds to the loft's end ring there
     (:func:`_section_offsets` ``tol.SHAPE_MODEL_CUT_FACE_SHIFT_MM`` into the stump). The loft's ends
     are the stumps' sections ``tol.DEFECT_SECTION_OFFSET_MM`` behind the cuts, and near the midline
@@ -1264,17 +1264,18 @@ def _cut_face_residual(base: trimesh.Trimesh, sw, secs) -> tuple[np.ndarray, lis
     ``tol.SHAPE_MODEL_CUT_FACE_MAX_MM`` from the loft's end ring: that is another loop, not the same
     bone a millimetre on (the sample phantom's stump keeps its tooth band in the section behind the
     cut and not at it, which dropped the fill's top 5-6 mm below the stumps). Also returns the largest
-    offset at each cut (mm; None: no section)."""
+    offset at each cut (mm; None: no section) and whether each cut's section was used."""
     inner = np.flatnonzero((sw.params >= 0) & (sw.params <= 1))
     out = np.zeros((2, sw.rings.shape[1], 2))
-    largest = []
+    largest, used = [], []
     for j, (k, sign) in enumerate(((inner[0], -1.0), (inner[-1], 1.0))):
         off = _section_offsets(base, sw, secs, int(k), sign * tol.SHAPE_MODEL_CUT_FACE_SHIFT_MM)
         big = None if off is None else float(np.linalg.norm(off, axis=1).max())
         largest.append(big)
-        if big is not None and big <= tol.SHAPE_MODEL_CUT_FACE_MAX_MM:
+        used.append(big is not None and big <= tol.SHAPE_MODEL_CUT_FACE_MAX_MM)
+        if used[-1]:
             out[j] = off
-    return out, largest
+    return out, largest, used
 
 
 def _raw_residual(inst: trimesh.Trimesh, isw, isecs) -> tuple[np.ndarray, dict]:
